@@ -1,0 +1,1 @@
+"""The transport robot agent and its navigation stack."""

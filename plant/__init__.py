@@ -1,0 +1,1 @@
+"""The MuJoCo plant: scene generation, simulation, rendering and its zenoh I/O."""
