@@ -1,0 +1,192 @@
+"""The blackboard process: a durable zenoh storage of ``fab/<site>/**``.
+
+Requires: a bus (``Bus``) and a ``Store``. Provides, on the bus:
+
+- a subscriber on ``fab/<site>/**`` that keeps the latest value of every *stored* key
+  (``Keys.is_stored``), validated against its model; invalid payloads are counted by
+  reason, logged with their key, and dropped; puts on wildcard keys are refused;
+- a queryable on ``fab/<site>/**`` answering ``get`` on any key expression with the stored
+  values (the stored timestamp rides along as a ``ts=`` attachment), so
+  ``zenoh get -s 'fab/demo/**'`` lists the blackboard;
+- ``fab/<site>/@blackboard/put``: acknowledged puts — the reply comes only after the
+  value is committed to SQLite; the committed value is then re-published to subscribers;
+- ``fab/<site>/@blackboard/stats``: counters (``BlackboardStats``);
+- a liveliness token ``fab/<site>/alive/blackboard/<id>``.
+
+Non-acknowledged writes are committed in batches every ``commit_interval_s``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+from pydantic import BaseModel
+
+from blackboard.store import Store
+from bus.bridge import Bus, RawSample, Request
+from bus.messages import BlackboardAck, BlackboardPut, BlackboardStats, decode, model_for
+from bus.session import BusSettings
+from fabcore.errors import BlackboardError, KeyExprError, PayloadError
+
+log = logging.getLogger("microfab.blackboard")
+
+MAX_VALUE_BYTES = 512 * 1024
+
+
+@dataclass(frozen=True, kw_only=True)
+class BlackboardSettings:
+    bus: BusSettings
+    db: Path | None
+    server_id: str = "bb"
+    commit_interval_s: float = 0.02
+
+
+class BlackboardServer:
+    def __init__(self, bus: Bus, store: Store, *, settings: BlackboardSettings) -> None:
+        self.bus = bus
+        self.store = store
+        self.settings = settings
+        self.keys = bus.keys
+        self.counts: collections.Counter[str] = collections.Counter()
+        self.invalid_by_reason: collections.Counter[str] = collections.Counter()
+        self._ready = asyncio.Event()
+
+    async def wait_ready(self) -> None:
+        await self._ready.wait()
+
+    # --- validation -----------------------------------------------------------------
+    def _invalid(self, key: str, category: str, reason: str) -> None:
+        self.counts["invalid"] += 1
+        self.invalid_by_reason[category] += 1
+        log.warning("dropped write to %r (%s): %s", key, category, reason)
+
+    def _check(self, key: str, value: bytes) -> str | None:
+        """None if ``value`` may be stored under ``key``; else the category of the refusal."""
+        if any(c in key for c in "*$"):
+            self.counts["refused"] += 1
+            self._invalid(key, "wildcard_key", "puts on wildcard key expressions are refused")
+            return "wildcard_key"
+        try:
+            parsed = self.keys.parse(key)
+        except KeyExprError as err:
+            self._invalid(key, "unknown_key", str(err))
+            return "unknown_key"
+        if not self.keys.is_stored(key):
+            return "not_stored"
+        if len(value) > MAX_VALUE_BYTES:
+            self._invalid(key, "too_large", f"{len(value)} bytes > {MAX_VALUE_BYTES}")
+            return "too_large"
+        model = model_for(parsed.kind, parsed.leaf)
+        if model is None:
+            self._invalid(key, "unknown_key", "no model for this key")
+            return "unknown_key"
+        try:
+            decode(key, value, model)
+        except PayloadError as err:
+            category = "not_json" if err.reason.startswith("not JSON") else "schema"
+            self._invalid(key, category, err.reason)
+            return category
+        return None
+
+    # --- the three entry points ----------------------------------------------------
+    def on_sample(self, raw: RawSample) -> None:
+        if raw.timestamp is None:
+            self._invalid(raw.key, "no_timestamp", "sample carries no timestamp")
+            return
+        if raw.deleted:
+            if any(c in raw.key for c in "*$"):
+                self.counts["refused"] += 1
+                return
+            if self.store.apply_delete(raw.key, raw.timestamp) == "stored":
+                self.counts["deletes"] += 1
+            else:
+                self.counts["stale"] += 1
+            return
+        refusal = self._check(raw.key, raw.payload)
+        if refusal is not None:
+            return
+        if self.store.apply_put(raw.key, raw.payload, raw.timestamp) == "stored":
+            self.counts["puts"] += 1
+        else:
+            self.counts["stale"] += 1
+
+    async def on_get(self, req: Request) -> None:
+        self.counts["gets"] += 1
+        for key, entry in self.store.match(req.key_expr):
+            assert entry.value is not None
+            req.reply(key, entry.value, timestamp=entry.ts)
+
+    async def on_acked_put(self, req: Request) -> None:
+        put = req.decode(BlackboardPut)
+        value = put.value.encode()
+        refusal = self._check(put.key, value)
+        if refusal is not None:
+            reason = "key is not stored by the blackboard" if refusal == "not_stored" else refusal
+            req.reply(self.keys.blackboard_put(), BlackboardAck(key=put.key, timestamp=put.timestamp,
+                                                                committed=False, reason=reason))
+            return
+        outcome = self.store.apply_put(put.key, value, put.timestamp)
+        self.store.commit()
+        self.counts["acked_puts"] += 1
+        stored = self.store.get(put.key)
+        ts = stored.ts if stored is not None else put.timestamp
+        ack = BlackboardAck(key=put.key, timestamp=ts, committed=True,
+                            reason="" if outcome == "stored" else "superseded")
+        req.reply(self.keys.blackboard_put(), ack)
+        if outcome == "stored":
+            self.bus.put(put.key, value, stored_timestamp=put.timestamp, remote_only=True)
+
+    async def on_stats(self, req: Request) -> None:
+        req.reply(self.keys.blackboard_stats(), self.stats())
+
+    def stats(self) -> BlackboardStats:
+        c = self.counts
+        return BlackboardStats(
+            keys=len(self.store), puts=c["puts"], acked_puts=c["acked_puts"], deletes=c["deletes"],
+            invalid=c["invalid"], invalid_by_reason=dict(self.invalid_by_reason), stale=c["stale"],
+            refused=c["refused"], gets=c["gets"],
+        )
+
+    # --- lifecycle ------------------------------------------------------------------
+    async def run(self) -> None:
+        sub = self.bus.subscribe(self.keys.everything(), BaseModel, mode="fifo", include_deletes=True)
+        self.bus.serve(self.keys.everything(), self.on_get, complete=True)
+        self.bus.serve(self.keys.blackboard_put(), self.on_acked_put)
+        self.bus.serve(self.keys.blackboard_stats(), self.on_stats)
+        self.bus.declare_token(self.keys.alive("blackboard", self.settings.server_id))
+        log.info("blackboard %s serving %s (%d keys from %s)", self.settings.server_id,
+                 self.keys.everything(), len(self.store), self.settings.db)
+        self._ready.set()
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(self._committer())
+            while True:
+                try:
+                    raw = await sub.next_raw()
+                except StopAsyncIteration:
+                    return
+                self.on_sample(raw)
+
+    async def _committer(self) -> None:
+        while True:
+            await asyncio.sleep(self.settings.commit_interval_s)
+            try:
+                self.store.commit()
+            except BlackboardError:
+                log.exception("batch commit failed; will retry")
+
+
+async def serve_blackboard(settings: BlackboardSettings) -> int:
+    store = Store(settings.db)
+    try:
+        async with Bus.open(settings.bus) as bus:
+            await BlackboardServer(bus, store, settings=settings).run()
+    finally:
+        store.close()
+    return 0
+
+
+__all__ = ["BlackboardServer", "BlackboardSettings", "serve_blackboard"]

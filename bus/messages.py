@@ -1,0 +1,299 @@
+"""Wire models: every payload on the bus is one of these, JSON-encoded, with a schema version.
+
+Requires: pydantic. Provides: frozen, ``extra="forbid"`` models with units in field names,
+``encode``/``decode`` helpers and ``model_for_key`` (which model a stored key holds; the
+blackboard validates with it). NaN and infinities are refused everywhere.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+
+from fabcore.errors import PayloadError
+from fabcore.scenario import Scenario
+
+SCHEMA_VERSION = 1
+
+Id = Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]{1,64}$")]
+Cell = tuple[int, int]
+XY = tuple[float, float]
+
+
+class Message(BaseModel):
+    """Base of every wire model."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+    schema_version: Literal[1] = SCHEMA_VERSION
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+# --- plant ------------------------------------------------------------------------------
+class Clock(Message):
+    k: int = Field(ge=0, description="tick index")
+    t_s: float = Field(ge=0.0)
+    mode: Literal["lockstep", "realtime"]
+    waiting_for: list[Id] = []
+
+
+class Posture(Message):
+    """The 'global localisation system': the plant's measurement of one robot."""
+
+    robot_id: Id
+    k: int = Field(ge=0)
+    t_s: float
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    v_mps: float
+    omega_radps: float
+    carrying: bool = False
+
+
+class RobotCmd(Message):
+    """A robot's command for tick ``k`` (lock-step) or for 'now' (real-time)."""
+
+    robot_id: Id
+    k: int = Field(ge=0)
+    v_mps: float
+    omega_radps: float
+    pallet: Literal["keep", "attach", "detach"] = "keep"
+    active: bool = Field(True, description="False: the robot leaves the lock-step wait set")
+
+
+class ContactEvent(Message):
+    kind: Literal["contact"] = "contact"
+    a: str
+    b: str
+    t_s: float
+    x_m: float
+    y_m: float
+
+
+class RobotDropped(Message):
+    kind: Literal["robot_dropped"] = "robot_dropped"
+    robot_id: Id
+    t_s: float
+    reason: str
+
+
+class AgentEvent(Message):
+    """A free-form but typed event an agent reports (task failed, order done, solver failure)."""
+
+    kind: Literal["agent"] = "agent"
+    source: str
+    t_s: float
+    what: str
+    detail: dict[str, Any] = {}
+
+
+Event = Annotated[ContactEvent | RobotDropped | AgentEvent, Field(discriminator="kind")]
+EVENT_ADAPTER: TypeAdapter[ContactEvent | RobotDropped | AgentEvent] = TypeAdapter(Event)
+
+
+# --- robot motion ------------------------------------------------------------------------
+class Priority(Message):
+    """Who started first wins; ties are broken by a random draw made once per robot."""
+
+    started_s: float
+    tiebreak: float = Field(ge=0.0, le=1.0)
+    robot_id: Id
+
+    def key(self) -> tuple[float, float, str]:
+        return (self.started_s, self.tiebreak, self.robot_id)
+
+
+class PathMsg(Message):
+    """A grid path with one cell per long-term step ΔT, from ``t0_s``."""
+
+    robot_id: Id
+    priority: Priority
+    task_id: str | None = None
+    t0_s: float
+    dt_s: float = Field(gt=0.0)
+    resolution_m: float = Field(gt=0.0)
+    cells: list[Cell]
+    waypoints_m: list[XY]
+
+
+class TrajectoryMsg(Message):
+    """Long-term optimal trajectory R*, V* (paper Eq. 1-4)."""
+
+    robot_id: Id
+    priority: Priority
+    t0_s: float
+    dt_s: float = Field(gt=0.0)
+    points_m: list[XY]
+    velocities_mps: list[XY]
+
+
+class PredictionMsg(Message):
+    """NMPC predicted states Q* over the horizon (x, y, yaw) at step Δτ from ``t0_s``."""
+
+    robot_id: Id
+    priority: Priority
+    k: int = Field(ge=0)
+    t0_s: float
+    dtau_s: float = Field(gt=0.0)
+    states: list[tuple[float, float, float]]
+
+
+class RobotState(Message):
+    robot_id: Id
+    status: Literal["idle", "to_pickup", "loading", "to_dropoff", "unloading", "parking", "failed"]
+    task_id: str | None = None
+    queue: list[str] = []
+    t_s: float
+    odometer_m: float = 0.0
+    detail: str = ""
+
+
+class MachineState(Message):
+    machine_id: Id
+    status: Literal["idle", "waiting_for_part", "busy", "waiting_for_pickup"]
+    current: str | None = None
+    queue: list[str] = []
+    t_s: float
+    busy_until_s: float | None = None
+
+
+class OrderState(Message):
+    order_id: Id
+    status: Literal["waiting", "running", "done", "failed"]
+    parts_done: int = 0
+    quantity: int
+    spent: float = 0.0
+    budget: float
+    t_s: float
+    reason: str = ""
+
+
+class TaskRecord(Message):
+    """A transport or processing task and its lifecycle. Always written with acknowledged puts."""
+
+    task_id: Id
+    kind: Literal["transport", "process"]
+    order_id: Id
+    part: int = Field(ge=0)
+    step: str | None = None
+    status: Literal["open", "awarded", "picked_up", "delivered", "processing", "done", "failed"]
+    assignee: str | None = None
+    source: str | None = None
+    target: str | None = None
+    price: float | None = None
+    round: int = 0
+    history: list[tuple[float, str, str | None]] = Field(
+        default_factory=list, description="(t_s, status, assignee) transitions"
+    )
+    reason: str = ""
+
+
+class Announce(Message):
+    """A call for bids (sent as the payload of a query to ``<kind>/*/bid``)."""
+
+    auction_id: str
+    task: TaskRecord
+    deadline_s: float
+    budget_left: float
+    earliest_s: float = 0.0
+
+
+class Bid(Message):
+    auction_id: str
+    bidder: Id
+    cost: float = Field(ge=0.0)
+    completion_s: float
+    detail: dict[str, float] = {}
+
+
+class NoBid(Message):
+    auction_id: str
+    bidder: Id
+    reason: str
+
+
+class AwardMsg(Message):
+    auction_id: str
+    task: TaskRecord
+    cost: float
+
+
+class AwardReply(Message):
+    auction_id: str
+    bidder: Id
+    accepted: bool
+    reason: str = ""
+
+
+class BlackboardPut(Message):
+    """Payload of an acknowledged put: the key, the JSON value and the writer's timestamp."""
+
+    key: str
+    value: str
+    timestamp: str
+
+
+class BlackboardAck(Message):
+    key: str
+    timestamp: str
+    committed: bool
+    reason: str = ""
+
+
+class BlackboardStats(Message):
+    keys: int
+    puts: int
+    acked_puts: int
+    deletes: int
+    invalid: int
+    invalid_by_reason: dict[str, int]
+    stale: int
+    refused: int
+    gets: int
+
+
+# --- encoding ----------------------------------------------------------------------------
+def encode(msg: BaseModel) -> bytes:
+    return msg.model_dump_json().encode()
+
+
+def decode(key: str, payload: bytes, model: type[M]) -> M:
+    """Decode and validate; raise PayloadError naming the key and the reason."""
+    try:
+        return model.model_validate_json(payload)
+    except ValidationError as err:
+        first = err.errors()[0]
+        loc = ".".join(str(p) for p in first["loc"]) or "(top level)"
+        raise PayloadError(key, f"{model.__name__}.{loc}: {first['msg']}") from None
+    except (ValueError, UnicodeDecodeError) as err:
+        raise PayloadError(key, f"not JSON: {err}") from None
+
+
+_ROBOT_LEAF_MODELS: dict[str, type[BaseModel]] = {
+    "posture": Posture,
+    "cmd": RobotCmd,
+    "path": PathMsg,
+    "trajectory": TrajectoryMsg,
+    "prediction": PredictionMsg,
+    "state": RobotState,
+}
+
+
+def model_for(kind: str, leaf: str | None) -> type[BaseModel] | None:
+    """The model stored under a parsed key (kind, leaf), or None for keys without one."""
+    if kind == "scenario":
+        return Scenario
+    if kind == "task":
+        return TaskRecord
+    if kind == "robot" and leaf is not None:
+        return _ROBOT_LEAF_MODELS.get(leaf)
+    if kind == "machine" and leaf == "state":
+        return MachineState
+    if kind == "order" and leaf == "state":
+        return OrderState
+    if kind == "clock":
+        return Clock
+    return None

@@ -1,0 +1,62 @@
+"""Process lifecycle shared by every microfab process (router, blackboard, plant, agents).
+
+Requires: a coroutine ``main()`` that opens its bus with ``async with Bus.open(...)`` (which
+closes the zenoh session on every exit path). Provides ``run_process``: logging set up
+once, SIGINT/SIGTERM cancel ``main`` cleanly, an uncaught exception is logged with its
+traceback and turns into exit code 1 — after the session was closed, so the process never
+hangs in zenoh's thread shutdown and its liveliness token vanishes at once
+(zenoh-python #434).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+import sys
+from collections.abc import Awaitable, Callable
+
+from fabcore.errors import MicrofabError
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+
+
+def setup_logging(name: str, *, level: str = "INFO") -> None:
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format=f"%(asctime)s {name} %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+        force=True,
+    )
+
+
+def run_process(main: Callable[[], Awaitable[int | None]], *, name: str) -> int:
+    """Run ``main`` in a fresh event loop; return the process exit code."""
+    log = logging.getLogger("microfab.process")
+
+    async def guarded() -> int:
+        task = asyncio.current_task()
+        loop = asyncio.get_running_loop()
+        assert task is not None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, task.cancel)
+        try:
+            code = await main()
+            return EXIT_OK if code is None else code
+        except asyncio.CancelledError:
+            log.info("%s: stopped by signal", name)
+            return EXIT_OK
+        finally:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.remove_signal_handler(sig)
+
+    try:
+        return asyncio.run(guarded())
+    except MicrofabError as err:
+        log.error("%s failed: %s", name, err)
+        return EXIT_FAILED
+    except Exception:
+        log.exception("%s crashed with an uncaught exception", name)
+        return EXIT_FAILED

@@ -1,0 +1,155 @@
+"""Start a set of processes, prefix their logs, wait for readiness, stop them all together.
+
+Requires: process specs (argv + the liveliness key that says "ready") and a bus to watch
+liveliness on. Provides ``Launcher``:
+
+- ``start(spec)`` spawns a process in its own process group, forwards its stdout/stderr
+  line by line prefixed with ``[name]``, and waits until its liveliness token appears
+  (never by sleeping) — or fails with ``LaunchError`` naming it if it exits first or
+  the token does not appear in time;
+- ``watch()`` returns when a process exits (a ``LaunchError`` naming it if it failed, or
+  if a process marked ``essential`` stopped at all);
+- ``stop()`` sends SIGTERM to every process group in reverse start order, waits, then
+  SIGKILLs what is left.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import signal
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+from bus.bridge import Bus
+from fabcore.errors import BusTimeout, LaunchError
+
+log = logging.getLogger("microfab.launcher")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ProcSpec:
+    name: str
+    argv: Sequence[str]
+    ready_key: str | None = None
+    ready_timeout_s: float = 60.0
+    essential: bool = True
+    env: dict[str, str] = field(default_factory=dict)
+
+
+def python_module_argv(*args: str) -> list[str]:
+    """argv that runs the microfab CLI with this interpreter (works without the console script)."""
+    return [sys.executable, "-m", "deploy.cli", *args]
+
+
+@dataclass
+class Running:
+    spec: ProcSpec
+    proc: asyncio.subprocess.Process
+    pumps: list[asyncio.Task[None]]
+
+
+class Launcher:
+    def __init__(self, bus: Bus | None, *, sink: Callable[[str], None] | None = None) -> None:
+        self.bus = bus
+        self.sink = sink or (lambda line: print(line, file=sys.stderr, flush=True))
+        self.running: list[Running] = []
+        self._stopping = False
+
+    async def _pump(self, name: str, stream: asyncio.StreamReader) -> None:
+        while True:
+            line = await stream.readline()
+            if not line:
+                return
+            self.sink(f"[{name}] {line.decode(errors='replace').rstrip()}")
+
+    async def start(self, spec: ProcSpec) -> Running:
+        env = {**os.environ, **spec.env}
+        proc = await asyncio.create_subprocess_exec(
+            *spec.argv,
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.PIPE,
+            start_new_session=True,
+            env=env,
+        )
+        assert proc.stdout is not None and proc.stderr is not None
+        pumps = [
+            asyncio.create_task(self._pump(spec.name, proc.stdout)),
+            asyncio.create_task(self._pump(spec.name, proc.stderr)),
+        ]
+        run = Running(spec, proc, pumps)
+        self.running.append(run)
+        log.info("started %s (pid %d)", spec.name, proc.pid)
+        if spec.ready_key is not None:
+            await self._wait_ready(run)
+        return run
+
+    async def _wait_ready(self, run: Running) -> None:
+        assert self.bus is not None, "readiness by liveliness needs a bus"
+        assert run.spec.ready_key is not None
+        ready = asyncio.create_task(
+            self.bus.wait_alive([run.spec.ready_key], timeout_s=run.spec.ready_timeout_s)
+        )
+        exited = asyncio.create_task(run.proc.wait())
+        done, _ = await asyncio.wait({ready, exited}, return_when=asyncio.FIRST_COMPLETED)
+        if ready in done:
+            exited.cancel()
+            try:
+                ready.result()
+            except BusTimeout:
+                raise LaunchError(
+                    f"{run.spec.name} did not become ready within {run.spec.ready_timeout_s} s "
+                    f"(no liveliness token {run.spec.ready_key})"
+                ) from None
+            log.info("%s is ready", run.spec.name)
+            return
+        ready.cancel()
+        raise LaunchError(f"{run.spec.name} exited with code {run.proc.returncode} before it was ready")
+
+    async def watch(self) -> None:
+        """Return when any process exits; raise LaunchError naming it if that is a failure."""
+        if not self.running:
+            return
+        waits = {asyncio.create_task(r.proc.wait()): r for r in self.running}
+        try:
+            done, _ = await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for t in waits:
+                t.cancel()
+        run = waits[next(iter(done))]
+        code = run.proc.returncode
+        if code != 0 or run.spec.essential:
+            raise LaunchError(f"process {run.spec.name} exited with code {code}")
+
+    async def wait_for(self, name: str) -> int:
+        for r in self.running:
+            if r.spec.name == name:
+                return await r.proc.wait()
+        raise LaunchError(f"no process named {name!r}")
+
+    def failed(self) -> list[tuple[str, int]]:
+        return [(r.spec.name, r.proc.returncode) for r in self.running
+                if r.proc.returncode not in (None, 0, -signal.SIGTERM)]
+
+    async def stop(self, *, grace_s: float = 5.0) -> None:
+        self._stopping = True
+        for run in reversed(self.running):
+            if run.proc.returncode is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(run.proc.pid, signal.SIGTERM)
+        for run in reversed(self.running):
+            try:
+                await asyncio.wait_for(run.proc.wait(), grace_s)
+            except TimeoutError:
+                log.warning("%s ignored SIGTERM for %.1f s; killing it", run.spec.name, grace_s)
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(run.proc.pid, signal.SIGKILL)
+                await run.proc.wait()
+        for run in self.running:
+            for p in run.pumps:
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(p, 2.0)
