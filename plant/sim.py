@@ -1,0 +1,352 @@
+"""The in-process plant: MuJoCo physics of the factory floor, stepped by (v, ω) commands.
+
+Requires: a validated ``Scenario``; optional ``SimParams`` and ``SceneParams``.
+Provides: ``PlantSim`` — set a robot's (v, ω) command, step the physics, read measured postures, the contacts
+that started (robot-robot and robot-obstacle), and pallet load state. No bus, no clock of its own: the plant
+process (plant/node.py) wraps it for lock-step or real-time pacing.
+
+Determinism: MuJoCo steps single-threaded with no randomness, so the same scenario, parameters and command
+sequence give bit-identical postures in two ``PlantSim`` instances (also in two processes on one machine and
+build of MuJoCo).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from fabcore.errors import PlantError
+from fabcore.scenario import Scenario
+from plant.scene import SceneParams, build_spec, compile_spec, pallet_body, robot_part, wheel_speed_max_radps
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotPosture:
+    """A robot's measured posture: position of the axle midpoint, heading, and its body-frame velocities."""
+
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    v_mps: float
+    omega_radps: float
+    t_s: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class Contact:
+    """A contact between two entities that started at ``t_s``; ``a`` is a robot, ``b`` a robot or an obstacle."""
+
+    a: str
+    b: str
+    t_s: float
+    pos_m: tuple[float, float]
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimParams:
+    """Tuning of the simulator.
+
+    Requires: positive limits where given.
+    Provides: ``drive_accel_factor`` — the motor drivers' set-point ramp; ``wheel_speed_max_radps`` — the motor
+    speed limit; ``None`` means the speed a wheel needs for the
+    robot's own (v_max, ω_max), i.e. (v_max + ω_max · track/2) / wheel radius, so any command within the
+    robot's limits is reachable. A command that needs a faster wheel is scaled down on both wheels alike (the
+    curvature v/ω is kept).
+    """
+
+    wheel_speed_max_radps: float | None = None
+    drive_accel_factor: float | None = 2.0
+    """Motor-driver ramp: a wheel's speed set-point changes at most this many times the wheel acceleration the
+    robot's limits need, (a_x_max + ω̇_max · track/2) / wheel radius, per second. ``None``: set-points jump (a
+    step from +v_max to -v_max then pitches the robot onto its nose, as a real one would)."""
+    scene: SceneParams = SceneParams()
+
+
+class PlantSim:
+    """MuJoCo plant of one scenario.
+
+    Requires: a validated Scenario (robot ids unique, bodies consistent with δ).
+    Provides: ``robot_ids``, ``time_s``, ``set_command``, ``step``, ``step_for``, ``posture``, ``postures``,
+    ``attach_pallet`` / ``detach_pallet`` / ``carrying``, ``tilt_rad``, and ``model`` / ``data`` for the renderer.
+    Raises: PlantError when the model cannot be built, on an unknown robot id, a non-finite command, or when the
+    physics diverges.
+    """
+
+    def __init__(
+        self, scenario: Scenario, *, timestep_s: float | None = None, params: SimParams | None = None
+    ) -> None:
+        self.scenario = scenario
+        self.params = params or SimParams()
+        if timestep_s is not None and not (math.isfinite(timestep_s) and timestep_s > 0):
+            raise PlantError(f"timestep_s={timestep_s} must be a positive number")
+        self.spec = build_spec(scenario, params=self.params.scene, timestep_s=timestep_s)
+        self.model: mujoco.MjModel = compile_spec(self.spec)
+        self.data: mujoco.MjData = mujoco.MjData(self.model)
+        self.timestep_s: float = float(self.model.opt.timestep)
+        self.robot_ids: tuple[str, ...] = tuple(r.id for r in scenario.robots)
+        self._index = {rid: i for i, rid in enumerate(self.robot_ids)}
+        m = self.model
+        body = scenario.robot_body
+
+        def jid(name: str) -> int:
+            i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
+            if i < 0:
+                raise PlantError(f"plant model has no joint {name!r}")
+            return i
+
+        def aid(name: str) -> int:
+            i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+            if i < 0:
+                raise PlantError(f"plant model has no actuator {name!r}")
+            return i
+
+        def bid(name: str) -> int:
+            i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+            if i < 0:
+                raise PlantError(f"plant model has no body {name!r}")
+            return i
+
+        def gid(name: str) -> int:
+            i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
+            if i < 0:
+                raise PlantError(f"plant model has no geom {name!r}")
+            return i
+
+        roots = [jid(robot_part(r, "root")) for r in self.robot_ids]
+        self._qpos_adr = np.array([m.jnt_qposadr[j] for j in roots], dtype=np.intp)
+        self._dof_adr = np.array([m.jnt_dofadr[j] for j in roots], dtype=np.intp)
+        self._act_left = np.array([aid(robot_part(r, "motor_left")) for r in self.robot_ids], dtype=np.intp)
+        self._act_right = np.array([aid(robot_part(r, "motor_right")) for r in self.robot_ids], dtype=np.intp)
+        self._pallet_mocap = np.array(
+            [m.body_mocapid[bid(pallet_body(r))] for r in self.robot_ids], dtype=np.intp
+        )
+        self._pallet_geoms = [(gid(f"{r}/pallet"), gid(f"{r}/cargo")) for r in self.robot_ids]
+        self._carrying = np.zeros(len(self.robot_ids), dtype=bool)
+        deck_z = self.params.scene.chassis_bottom_m + body.chassis_height_m - body.wheel_radius_m
+        self._pallet_offset = np.array([0.0, 0.0, deck_z + self.params.scene.pallet_height_m / 2])
+
+        self._half_track = body.track_m / 2
+        self._wheel_radius = body.wheel_radius_m
+        lim = [scenario.robot(r).limits for r in self.robot_ids]
+        self._v_max = [x.v_max_mps for x in lim]
+        self._omega_max = [x.omega_max_radps for x in lim]
+        self._wheel_max = [
+            self.params.wheel_speed_max_radps
+            if self.params.wheel_speed_max_radps is not None
+            else wheel_speed_max_radps(scenario, scenario.robot(r))
+            for r in self.robot_ids
+        ]
+
+        if m.nu != 2 * len(self.robot_ids) or not (
+            np.array_equal(self._act_left, np.arange(0, m.nu, 2))
+            and np.array_equal(self._act_right, np.arange(1, m.nu, 2))
+        ):
+            raise PlantError("plant model's actuators are not (left, right) per robot in robot order")
+        self._target = np.zeros(m.nu)
+        factor = self.params.drive_accel_factor
+        if factor is not None and not (math.isfinite(factor) and factor > 0):
+            raise PlantError(f"SimParams.drive_accel_factor={factor} must be positive or None")
+        self._ramp_step: np.ndarray | None = None
+        if factor is not None:
+            per_robot = [
+                factor * (x.a_x_max_mps2 + x.omega_dot_max_radps2 * self._half_track) / self._wheel_radius
+                * self.timestep_s
+                for x in lim
+            ]
+            self._ramp_step = np.repeat(np.array(per_robot), 2)
+        self._ramping = False
+
+        # Contact bookkeeping: entity index per geom (-1: not an entity: floor, wheels, visuals, pallets).
+        self._entity_names: list[str] = list(self.robot_ids)
+        geom_entity = np.full(m.ngeom, -1, dtype=np.intp)
+        for i, r in enumerate(self.robot_ids):
+            geom_entity[gid(robot_part(r, "chassis"))] = i
+        for obstacle in scenario.obstacles():
+            geom_entity[gid(obstacle.id)] = len(self._entity_names)
+            self._entity_names.append(obstacle.id)
+        self._geom_entity = geom_entity
+        self._active_pairs: set[tuple[int, int]] = set()
+        mujoco.mj_forward(self.model, self.data)
+
+    # Time -------------------------------------------------------------------------------------------------
+    @property
+    def time_s(self) -> float:
+        """Simulated time since the start [s]."""
+        return float(self.data.time)
+
+    # Commands ---------------------------------------------------------------------------------------------
+    def _robot(self, robot_id: str) -> int:
+        try:
+            return self._index[robot_id]
+        except KeyError:
+            raise PlantError(f"the plant has no robot {robot_id!r} (robots: {', '.join(self.robot_ids)})") from None
+
+    def set_command(self, robot_id: str, v_mps: float, omega_radps: float) -> None:
+        """Set a robot's forward speed and turn rate; held until the next command.
+
+        Clipped to |v| <= v_max, |ω| <= ω_max, then converted to wheel speeds
+        ω_wheel = (v ∓ ω · track/2) / wheel radius, both scaled down alike if a wheel would exceed its limit.
+        Raises: PlantError on an unknown robot or a non-finite value.
+        """
+        i = self._robot(robot_id)
+        if not (math.isfinite(v_mps) and math.isfinite(omega_radps)):
+            raise PlantError(f"non-finite command for {robot_id!r}: v={v_mps}, omega={omega_radps}")
+        v = min(max(v_mps, -self._v_max[i]), self._v_max[i])
+        w = min(max(omega_radps, -self._omega_max[i]), self._omega_max[i])
+        left = (v - w * self._half_track) / self._wheel_radius
+        right = (v + w * self._half_track) / self._wheel_radius
+        peak = max(abs(left), abs(right))
+        if peak > self._wheel_max[i]:
+            scale = self._wheel_max[i] / peak
+            left *= scale
+            right *= scale
+        self._target[2 * i] = left
+        self._target[2 * i + 1] = right
+        if self._ramp_step is None:
+            self.data.ctrl[2 * i : 2 * i + 2] = self._target[2 * i : 2 * i + 2]
+        else:
+            self._ramping = True
+
+    # Stepping ---------------------------------------------------------------------------------------------
+    def step(self, n: int = 1) -> list[Contact]:
+        """Advance ``n`` physics steps; return the contacts that started during them, in order.
+
+        A contact between two entities (robot-robot, robot-wall/machine/station) is reported once when it starts
+        and again only after it has ended for at least one step.
+        Raises: PlantError when the physics state becomes non-finite.
+        """
+        if n < 0:
+            raise PlantError(f"cannot step a negative number of steps ({n})")
+        m, d = self.model, self.data
+        entity = self._geom_entity
+        active = self._active_pairs
+        started: list[Contact] = []
+        mj_step = mujoco.mj_step
+        ctrl, target, ramp = d.ctrl, self._target, self._ramp_step
+        for _ in range(n):
+            if self._ramping:
+                # NOTE: clip(target, ctrl - r, ctrl + r) lands exactly on the target once within reach.
+                np.clip(target, ctrl - ramp, ctrl + ramp, out=ctrl)
+                self._ramping = not np.array_equal(ctrl, target)
+            mj_step(m, d)
+            ncon = d.ncon
+            if ncon == 0:
+                if active:
+                    active = set()
+                continue
+            ent = entity[d.contact.geom]
+            hit = np.flatnonzero((ent[:, 0] >= 0) & (ent[:, 1] >= 0))
+            if hit.size == 0:
+                if active:
+                    active = set()
+                continue
+            active, new = self._scan(hit, ent, active)
+            if new:
+                t = float(d.time)
+                for k, (a, b) in new:
+                    pos = d.contact.pos[k]
+                    started.append(Contact(a=self._entity_names[a], b=self._entity_names[b], t_s=t,
+                                           pos_m=(float(pos[0]), float(pos[1]))))
+        self._active_pairs = active
+        if not np.isfinite(d.qpos).all():
+            raise PlantError(f"plant physics diverged at t={d.time:.4f} s")
+        if self._carrying.any():
+            self._move_pallets()
+        return started
+
+    @staticmethod
+    def _scan(
+        hit: np.ndarray, ent: np.ndarray, previous: set[tuple[int, int]]
+    ) -> tuple[set[tuple[int, int]], list[tuple[int, tuple[int, int]]]]:
+        current: set[tuple[int, int]] = set()
+        new: list[tuple[int, tuple[int, int]]] = []
+        for k in hit.tolist():
+            a, b = int(ent[k, 0]), int(ent[k, 1])
+            pair = (a, b) if a < b else (b, a)
+            if pair in current:
+                continue
+            current.add(pair)
+            if pair not in previous:
+                new.append((k, pair))
+        return current, new
+
+    def step_for(self, duration_s: float) -> list[Contact]:
+        """Advance ``round(duration_s / timestep)`` steps (see ``step``)."""
+        if not (math.isfinite(duration_s) and duration_s >= 0):
+            raise PlantError(f"duration_s={duration_s} must be a non-negative number")
+        return self.step(round(duration_s / self.timestep_s))
+
+    # Postures ---------------------------------------------------------------------------------------------
+    def posture(self, robot_id: str) -> RobotPosture:
+        """The measured posture of one robot: v and ω are the chassis' body-frame velocities, not the command."""
+        return self._posture(self._robot(robot_id))
+
+    def _posture(self, i: int) -> RobotPosture:
+        d = self.data
+        a = self._qpos_adr[i]
+        x, y = float(d.qpos[a]), float(d.qpos[a + 1])
+        qw, qx, qy, qz = (float(c) for c in d.qpos[a + 3 : a + 7])
+        yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        j = self._dof_adr[i]
+        # Free joint: linear velocity in the world frame, angular velocity in the body frame.
+        vx, vy, vz = (float(c) for c in d.qvel[j : j + 3])
+        fx = 1.0 - 2.0 * (qy * qy + qz * qz)
+        fy = 2.0 * (qx * qy + qw * qz)
+        fz = 2.0 * (qx * qz - qw * qy)
+        v = fx * vx + fy * vy + fz * vz
+        omega = float(d.qvel[j + 5])
+        return RobotPosture(x_m=x, y_m=y, yaw_rad=yaw, v_mps=v, omega_radps=omega, t_s=float(d.time))
+
+    def postures(self) -> dict[str, RobotPosture]:
+        """Postures of every robot, keyed by id."""
+        return {rid: self._posture(i) for i, rid in enumerate(self.robot_ids)}
+
+    def tilt_rad(self, robot_id: str) -> float:
+        """Angle between the chassis' z axis and the world's vertical [rad] (0 upright; > π/2 tipped over)."""
+        a = self._qpos_adr[self._robot(robot_id)]
+        _, qx, qy, _ = (float(c) for c in self.data.qpos[a + 3 : a + 7])
+        return math.acos(min(1.0, max(-1.0, 1.0 - 2.0 * (qx * qx + qy * qy))))
+
+    # Pallets ----------------------------------------------------------------------------------------------
+    def attach_pallet(self, robot_id: str) -> None:
+        """Pick up: the robot's pallet appears on its deck and moves with it. Raises PlantError if already loaded."""
+        i = self._robot(robot_id)
+        if self._carrying[i]:
+            raise PlantError(f"robot {robot_id!r} already carries its pallet")
+        self._carrying[i] = True
+        for g in self._pallet_geoms[i]:
+            self.model.geom_rgba[g, 3] = 1.0
+        self._move_pallets()
+
+    def detach_pallet(self, robot_id: str) -> None:
+        """Drop off: the pallet stays where it is now, the robot drives on. Raises PlantError if not loaded."""
+        i = self._robot(robot_id)
+        if not self._carrying[i]:
+            raise PlantError(f"robot {robot_id!r} carries no pallet")
+        self._move_pallets()
+        self._carrying[i] = False
+
+    def carrying(self, robot_id: str) -> bool:
+        """Whether the robot carries its pallet."""
+        return bool(self._carrying[self._robot(robot_id)])
+
+    def pallet_position_m(self, robot_id: str) -> tuple[float, float, float]:
+        """World position of the robot's pallet (carried or where it was last dropped)."""
+        p = self.data.mocap_pos[self._pallet_mocap[self._robot(robot_id)]]
+        return (float(p[0]), float(p[1]), float(p[2]))
+
+    def _move_pallets(self) -> None:
+        # NOTE: the pallet is visual only, so it is placed once per step() call from the chassis qpos rather than
+        # every physics step; renderers call mj_kinematics, which makes xpos agree with mocap_pos.
+        d = self.data
+        offset = np.empty(3)
+        for i in np.flatnonzero(self._carrying).tolist():
+            a = self._qpos_adr[i]
+            quat = d.qpos[a + 3 : a + 7]
+            mujoco.mju_rotVecQuat(offset, self._pallet_offset, quat)
+            k = self._pallet_mocap[i]
+            d.mocap_pos[k] = d.qpos[a : a + 3] + offset
+            d.mocap_quat[k] = quat
