@@ -49,7 +49,8 @@ class Blackboard:
         out: dict[str, Received[M]] = {}
         for r in await self.bus.query(selector, model, timeout_s=self.get_timeout_s):
             cur = out.get(r.key)
-            if cur is None or (r.timestamp and cur.timestamp and ts_order(r.timestamp) > ts_order(cur.timestamp)):
+            newer = bool(r.timestamp and cur and cur.timestamp and ts_order(r.timestamp) > ts_order(cur.timestamp))
+            if cur is None or newer:
                 out[r.key] = r
         return out
 

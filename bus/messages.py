@@ -266,6 +266,8 @@ def decode(key: str, payload: bytes, model: type[M]) -> M:
         return model.model_validate_json(payload)
     except ValidationError as err:
         first = err.errors()[0]
+        if first["type"] == "json_invalid":
+            raise PayloadError(key, f"not JSON: {first['msg']}") from None
         loc = ".".join(str(p) for p in first["loc"]) or "(top level)"
         raise PayloadError(key, f"{model.__name__}.{loc}: {first['msg']}") from None
     except (ValueError, UnicodeDecodeError) as err:
