@@ -49,6 +49,7 @@ class BenchSettings:
     seed: int = 0
     repeat: int = 1
     restarts: int = 10
+    order: str = "shortest_first"
     as_json: bool = False
     paths_out: Path | None = None
 
@@ -80,7 +81,8 @@ def run_method(method: str, grid: GridMap, starts: list[Cell], goals: list[Cell]
     t0 = time.perf_counter()
     if method == "spacetime":
         params = PrioritizedParams(spacetime=SpaceTimeParams(connectivity=4, dt_s=1.0),
-                                   restarts=settings.restarts, seed=settings.seed)
+                                   restarts=settings.restarts, seed=settings.seed,
+                                   order=settings.order)  # type: ignore[arg-type]
         result = plan_all(grid, starts, goals, params=params, distances=DistanceFields(grid, 4))
     else:
         params_p = PaperParams(astar=AStarParams(connectivity=4, dt_s=1.0), seed=settings.seed)
@@ -164,10 +166,13 @@ def _parse(argv: list[str]) -> BenchSettings:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--restarts", type=int, default=10)
+    ap.add_argument("--order", choices=("shortest_first", "given", "random", "longest_first"),
+                    default="shortest_first",
+                    help="space-time priority order (all agents start together, so this is the tie-break)")
     a = ap.parse_args(argv)
     return BenchSettings(map_path=a.map, scen_path=a.scen, agents=a.agents,
                          methods=(a.method,) if a.method else METHODS, seed=a.seed,
-                         repeat=max(1, a.repeat), restarts=a.restarts, as_json=a.json,
+                         repeat=max(1, a.repeat), restarts=a.restarts, order=a.order, as_json=a.json,
                          paths_out=a.paths_out)
 
 

@@ -49,8 +49,7 @@ class Blackboard:
         out: dict[str, Received[M]] = {}
         for r in await self.bus.query(selector, model, timeout_s=self.get_timeout_s):
             cur = out.get(r.key)
-            newer = bool(r.timestamp and cur and cur.timestamp and ts_order(r.timestamp) > ts_order(cur.timestamp))
-            if cur is None or newer:
+            if cur is None or _newer(r.timestamp, cur.timestamp):
                 out[r.key] = r
         return out
 
@@ -102,6 +101,10 @@ class Blackboard:
                 yield r
         finally:
             sub.close()
+
+
+def _newer(a: str | None, b: str | None) -> bool:
+    return bool(a and b and ts_order(a) > ts_order(b))
 
 
 def key_order_le(previous: tuple[int, str] | None, new: tuple[int, str]) -> bool:

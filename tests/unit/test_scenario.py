@@ -29,7 +29,7 @@ def test_unknown_field_and_bad_toml(tmp_path: Path) -> None:
     text = (REPO / "scenarios" / "paper.toml").read_text().replace("[floor]", "[floor]\ncolour = 'red'")
     bad = tmp_path / "bad.toml"
     bad.write_text(text)
-    with pytest.raises(ScenarioError, match="floor.colour"):
+    with pytest.raises(ScenarioError, match=r"floor\.colour"):
         load_scenario(bad)
     bad.write_text("this is = = not toml")
     with pytest.raises(ScenarioError, match="not valid TOML"):
@@ -39,7 +39,8 @@ def test_unknown_field_and_bad_toml(tmp_path: Path) -> None:
 
 
 def test_cross_references_are_checked(tmp_path: Path) -> None:
-    text = (REPO / "scenarios" / "paper.toml").read_text().replace('product = "micromotor"', 'product = "pump"')
+    text = (REPO / "scenarios" / "paper.toml").read_text()
+    text = text.replace('product = "micromotor"', 'product = "pump"')
     bad = tmp_path / "bad.toml"
     bad.write_text(text)
     with pytest.raises(ScenarioError, match="not a known product"):

@@ -42,6 +42,8 @@ _NEVER = 1 << 60
 class SpaceTimeParams:
     """Tuning of space-time A*.
 
+    ``max_expansions`` bounds one search (then ``NoPathFound``); a search still running after
+    ``proof_after_expansions`` first checks whether parked robots seal the goal off for good.
     ``clearance_m``: cells whose centre is closer than this to a higher-priority robot's cell are
     reserved with it (0: the cell only; use the safe distance δ for real robots).
     """
@@ -50,6 +52,7 @@ class SpaceTimeParams:
     dt_s: float = 0.5
     horizon_steps: int = 2000
     max_expansions: int = 40_000
+    proof_after_expansions: int = 2_000
     clearance_m: float = 0.0
 
     def __post_init__(self) -> None:
@@ -63,7 +66,7 @@ class SpaceTimeParams:
 
 def _disk_offsets(radius_cells: float) -> list[tuple[int, int]]:
     """Offsets of cells whose centre is closer than ``radius_cells`` (always includes (0, 0))."""
-    r = int(math.ceil(radius_cells))
+    r = math.ceil(radius_cells)
     out = [(0, 0)]
     for dy in range(-r, r + 1):
         for dx in range(-r, r + 1):
@@ -191,6 +194,7 @@ class SpaceTimePlanner:
         t_static = res.t_static
         succ = self._succ
         max_exp = p.max_expansions
+        proof_at = p.proof_after_expansions
         h0 = max(dist[s], earliest)
         heap: list[tuple[int, int, int, int]] = [(h0, h0, 0, s)]
         best: dict[int, int] = {s: 0}  # state key -> earliest step it was generated at
@@ -210,6 +214,10 @@ class SpaceTimePlanner:
                 goal_key, goal_t = ku, t
                 break
             expansions += 1
+            if expansions == proof_at and self._sealed_off(res, s, g):
+                self.expansions = expansions
+                raise NoPathFound(
+                    f"goal {goal} is sealed off by parked higher-priority robots before {start} can reach it")
             if expansions > max_exp:
                 self.expansions = expansions
                 raise NoPathFound(
@@ -249,6 +257,28 @@ class SpaceTimePlanner:
         ids.reverse()
         assert len(ids) == goal_t + 1
         return TimedPath(tuple(grid.cell_of(k % n) for k in ids), p.dt_s)
+
+
+    def _sealed_off(self, res: Reservations, s: int, g: int) -> bool:
+        """True if the goal's region among never-parked cells can only be entered through parked
+        cells that the robot cannot reach before they are parked (a sound proof of no path)."""
+        park = res.park_from
+        adj = self.grid.adjacency(self.params.connectivity)
+        region = {g}
+        stack = [g]
+        while stack:
+            u = stack.pop()
+            for v in adj[u]:
+                if v not in region and park[v] == _NEVER:
+                    region.add(v)
+                    stack.append(v)
+        if s in region:
+            return False
+        from_start = self.grid.bfs_steps(self.grid.cell_of(s), self.params.connectivity)
+        for c in range(self.grid.n_cells):
+            if park[c] < _NEVER and 0 <= from_start[c] < park[c] and any(v in region for v in adj[c]):
+                return False
+        return True
 
 
 def plan_against(
@@ -300,7 +330,7 @@ class PrioritizedParams:
     retry after a failure, moving the failed robot to the front.
     """
 
-    spacetime: SpaceTimeParams = SpaceTimeParams()
+    spacetime: SpaceTimeParams = field(default_factory=SpaceTimeParams)
     order: Literal["given", "random", "shortest_first", "longest_first"] = "given"
     restarts: int = 10
     seed: int = 0
@@ -418,7 +448,7 @@ class PaperParams:
     ``leave_pairwise``: leave meetings of exactly two robots to the motion layers from the start
     (the paper's last stage); otherwise those are replanned too where possible."""
 
-    astar: AStarParams = AStarParams()
+    astar: AStarParams = field(default_factory=AStarParams)
     delta_m: float = 0.0
     seed: int = 0
     max_rounds: int = 50
