@@ -200,7 +200,7 @@ def build_robot_spec(
         group=VISUAL_GROUP,
         mass=0.0,
     )
-    chassis.add_site(name="deck", pos=[0.0, 0.0, z_bottom + h], size=[0.005, 0.0, 0.0], rgba=[0, 0, 0, 0])
+    chassis.add_site(name="deck", pos=[0.0, 0.0, z_bottom + h], size=[0.005, 0.0, 0.0], rgba=[0.1, 0.1, 0.1, 1.0])
 
     i_wheel_axis = params.wheel_mass_kg * r_w * r_w / 2
     i_wheel_dia = params.wheel_mass_kg * (3 * r_w * r_w + body.wheel_width_m**2) / 12
@@ -355,7 +355,7 @@ def _add_static(
         conaffinity=0,
         group=VISUAL_GROUP,
     )
-    body.add_site(name=ident, pos=[0.0, 0.0, height_m + 0.05], size=[0.005, 0.0, 0.0], rgba=[0, 0, 0, 0])
+    body.add_site(name=ident, pos=[0.0, 0.0, height_m + 0.05], size=[0.005, 0.0, 0.0], rgba=[0.1, 0.1, 0.1, 1.0])
 
 
 def build_spec(
@@ -405,6 +405,10 @@ def build_spec(
         width=64,
         height=64,
     )
+    spec.add_texture(
+        name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+        rgb1=[0.55, 0.6, 0.68], rgb2=[0.2, 0.22, 0.26], width=64, height=64,
+    )
     floor_mat = spec.add_material(name="floor", texrepeat=[w / 0.5, h / 0.5], reflectance=0.0)
     floor_mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "floor_grid"
     spec.worldbody.add_geom(
@@ -425,10 +429,10 @@ def build_spec(
         name="top", pos=[w / 2, h / 2, 2.0 * max(w, h)], quat=[1.0, 0.0, 0.0, 0.0],
         proj=mujoco.mjtProjection.mjPROJ_ORTHOGRAPHIC, fovy=1.05 * h,
     )
-    cam_pos = np.array([w * 0.5, -0.75 * h, 0.85 * max(w, h)])
+    cam_pos = np.array([w * 0.5, -0.5 * max(w, h), 0.72 * max(w, h)])
     spec.worldbody.add_camera(
-        name="perspective", pos=cam_pos.tolist(), quat=_look_at_quat(cam_pos, np.array([w / 2, h * 0.45, 0.0])),
-        fovy=55.0,
+        name="perspective", pos=cam_pos.tolist(), quat=_look_at_quat(cam_pos, np.array([w / 2, h * 0.42, 0.0])),
+        fovy=50.0,
     )
 
     for wall in scenario.walls:
@@ -451,7 +455,7 @@ def build_spec(
             raise PlantError(f"cannot attach robot {robot.id!r}: {err}") from err
         chassis = spec.body(robot_part(robot.id, "chassis"))
         chassis.add_site(name=robot.id, pos=[0.0, 0.0, deck_z - body.wheel_radius_m + 0.12],
-                         size=[0.005, 0.0, 0.0], rgba=[0, 0, 0, 0])
+                         size=[0.005, 0.0, 0.0], rgba=[0.1, 0.1, 0.1, 1.0])
 
         pallet = spec.worldbody.add_body(
             name=pallet_body(robot.id), mocap=True,
