@@ -14,6 +14,7 @@ Internally cells are numbered ``id = iy * width + ix``.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
@@ -344,7 +345,7 @@ class TimedPath:
     def length_cells(self) -> float:
         """Geometric length in cells (diagonal steps count √2)."""
         total = 0.0
-        for (x0, y0), (x1, y1) in zip(self.cells, self.cells[1:], strict=False):
+        for (x0, y0), (x1, y1) in itertools.pairwise(self.cells):
             total += math.hypot(x1 - x0, y1 - y0)
         return total
 
