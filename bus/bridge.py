@@ -199,7 +199,8 @@ class Subscription(Generic[M]):
     async def next(self, timeout_s: float | None = None) -> Received[M]:
         """The next sample, or BusTimeout after ``timeout_s``."""
         try:
-            return await asyncio.wait_for(self.__anext__(), timeout_s)
+            async with asyncio.timeout(timeout_s):  # no extra task, unlike wait_for
+                return await self.__anext__()
         except TimeoutError:
             raise BusTimeout(f"no sample on {self.key_expr} within {timeout_s} s") from None
 
@@ -405,6 +406,7 @@ class Bus:
             timeout=timeout_s,
             target=target,
             consolidation=zenoh.ConsolidationMode.NONE,
+            congestion_control=zenoh.CongestionControl.BLOCK,  # replies inherit it: none dropped
         )
         try:
             await asyncio.wait_for(asyncio.shield(done), timeout_s + 1.0)

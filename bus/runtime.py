@@ -14,9 +14,12 @@ import asyncio
 import logging
 import signal
 import sys
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Coroutine
+from typing import Any, TypeVar
 
 from fabcore.errors import MicrofabError
+
+T = TypeVar("T")
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -30,6 +33,17 @@ def setup_logging(name: str, *, level: str = "INFO") -> None:
         stream=sys.stderr,
         force=True,
     )
+
+
+def run_loop(coro: Coroutine[Any, Any, T]) -> T:
+    """Run ``coro`` on uvloop where available (its cross-thread wake-up, which every zenoh
+    sample takes through ``call_soon_threadsafe``, is about twice as fast as asyncio's: see
+    bench/bus.py), else on the standard asyncio loop."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(coro)
+    return uvloop.run(coro)
 
 
 def run_process(main: Callable[[], Awaitable[int | None]], *, name: str) -> int:
@@ -53,7 +67,7 @@ def run_process(main: Callable[[], Awaitable[int | None]], *, name: str) -> int:
                 loop.remove_signal_handler(sig)
 
     try:
-        return asyncio.run(guarded())
+        return run_loop(guarded())
     except MicrofabError as err:
         log.error("%s failed: %s", name, err)
         return EXIT_FAILED

@@ -1,0 +1,244 @@
+"""Bus benchmark: raw zenoh against our bus layer, same topology, same run.
+
+Starts a router and a blackboard as real processes on loopback TCP, then measures with two
+client sessions in this process (one writer, one reader, both through the router):
+
+- put -> subscriber latency (one sample in flight at a time), raw zenoh (bytes, callback)
+  vs our layer (pydantic model -> JSON -> put -> asyncio bridge -> validated model);
+- get latency of one stored key, raw ``session.get`` vs ``Blackboard.get``;
+- acknowledged put latency (reply only after the SQLite commit);
+- a get of 1,000 stored keys through ``Blackboard.get_many``.
+
+Prints p50 / p99 and the ratio ours / raw. Targets (issue 2): put->sub p50 within 1.5x raw,
+acknowledged put p99 <= 10 ms, get of 1,000 keys <= 50 ms.
+
+    python bench/bus.py [--samples 1000] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from blackboard.client import Blackboard  # noqa: E402
+from bus.bridge import Bus  # noqa: E402
+from bus.messages import OrderState, Posture, encode  # noqa: E402
+from bus.runtime import run_loop  # noqa: E402
+from bus.session import BusSettings, zenoh_config  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def pct(xs: list[float]) -> dict[str, float]:
+    a = np.asarray(xs) * 1e3
+    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": float(a.max()), "n": len(xs)}
+
+
+def posture(k: int) -> Posture:
+    return Posture(robot_id="R1", k=k, t_s=k * 0.1, x_m=1.0 + k * 1e-3, y_m=2.0, yaw_rad=0.3, v_mps=0.4,
+                   omega_radps=0.1)
+
+
+def raw_put_sub(settings: BusSettings, n: int, *, handler: str) -> list[float]:
+    """Raw zenoh: bytes in, bytes out. ``handler``: "callback" (zenoh's network thread hands
+    the sample to the waiting thread) or "recv" (zenoh's default FIFO handler, ``recv()``)."""
+    pub = zenoh.open(zenoh_config(settings))
+    sub_s = zenoh.open(zenoh_config(settings))
+    key = "fab/bench/robot/R1/cmd"
+    got = threading.Event()
+    t_recv: list[float] = [0.0]
+
+    def cb(sample: zenoh.Sample) -> None:
+        sample.payload.to_bytes()
+        t_recv[0] = time.perf_counter()
+        got.set()
+
+    if handler == "callback":
+        sub = sub_s.declare_subscriber(key, zenoh.handlers.Callback(cb, indirect=False))
+    else:
+        sub = sub_s.declare_subscriber(key)
+    publisher = pub.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
+    time.sleep(0.5)
+    lat: list[float] = []
+    for k in range(n + 50):
+        payload = encode(posture(k))
+        got.clear()
+        t0 = time.perf_counter()
+        publisher.put(payload, timestamp=pub.new_timestamp())
+        if handler == "callback":
+            if not got.wait(2.0):
+                continue
+        else:
+            sub.handler.recv().payload.to_bytes()
+            t_recv[0] = time.perf_counter()
+        if k >= 50:
+            lat.append(t_recv[0] - t0)
+    sub.undeclare()
+    pub.close()
+    sub_s.close()
+    return lat
+
+
+async def ours_put_sub(settings: BusSettings, n: int) -> list[float]:
+    async with Bus.open(settings) as pub, Bus.open(settings) as subbus:
+        key = pub.keys.robot("R1", "cmd")
+        sub = subbus.subscribe(key, Posture, mode="fifo")
+        await asyncio.sleep(0.5)
+        lat: list[float] = []
+        for k in range(n + 50):
+            t0 = time.perf_counter()
+            pub.put(key, posture(k))
+            r = await sub.next(2.0)
+            t1 = time.perf_counter()
+            assert r.v.k == k
+            if k >= 50:
+                lat.append(t1 - t0)
+        return lat
+
+
+def raw_get(settings: BusSettings, key: str, n: int) -> list[float]:
+    s = zenoh.open(zenoh_config(settings))
+    lat: list[float] = []
+    for i in range(n + 20):
+        t0 = time.perf_counter()
+        replies = [r.ok.payload.to_bytes() for r in s.get(key, timeout=2.0) if r.ok is not None]
+        t1 = time.perf_counter()
+        assert len(replies) == 1
+        if i >= 20:
+            lat.append(t1 - t0)
+    s.close()
+    return lat
+
+
+async def ours_bb(settings: BusSettings, n: int) -> dict[str, list[float]]:
+    out: dict[str, list[float]] = {"get": [], "acked": [], "get1000": []}
+    async with Bus.open(settings) as bus:
+        bb = Blackboard(bus)
+        key = bus.keys.state("order", "bench")
+        for i in range(n + 20):
+            t0 = time.perf_counter()
+            await bb.put_acked(key, OrderState(order_id="bench", status="running", quantity=1, budget=1.0,
+                                               t_s=float(i)))
+            if i >= 20:
+                out["acked"].append(time.perf_counter() - t0)
+        for i in range(n + 20):
+            t0 = time.perf_counter()
+            r = await bb.get(key, OrderState)
+            t1 = time.perf_counter()
+            assert r is not None
+            if i >= 20:
+                out["get"].append(t1 - t0)
+        for i in range(1000):
+            bb.put(bus.keys.state("order", f"k{i}"), OrderState(order_id=f"k{i}", status="waiting",
+                                                                 quantity=1, budget=1.0, t_s=0.0))
+        for _ in range(100):
+            if len(await bb.get_many(bus.keys.all_states("order"), OrderState)) >= 1001:
+                break
+            await asyncio.sleep(0.05)
+        for _ in range(30):
+            t0 = time.perf_counter()
+            got = await bb.get_many(bus.keys.all_states("order"), OrderState)
+            out["get1000"].append(time.perf_counter() - t0)
+            assert len(got) >= 1000
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--samples", type=int, default=1000)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    tmp = tempfile.mkdtemp(prefix="microfab-bench-")
+    cli = [sys.executable, "-m", "deploy.cli"]
+    procs = [subprocess.Popen([*cli, "router", "--listen", endpoint, "--site", "bench"], cwd=REPO,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)]
+    settings = BusSettings(site="bench", mode="client", connect=(endpoint,))
+    try:
+        procs.append(subprocess.Popen([*cli, "blackboard", "--connect", endpoint, "--site", "bench",
+                                       "--db", os.path.join(tmp, "bb.sqlite3")], cwd=REPO,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                      start_new_session=True))
+
+        async def ready() -> None:
+            async with Bus.open(settings) as bus:
+                await bus.wait_alive([bus.keys.alive("blackboard", "bb")], timeout_s=60)
+
+        asyncio.run(ready())
+        n = args.samples
+        # Interleave the variants over several rounds and pool the samples, so that load from
+        # other processes on this machine hits every variant alike.
+        rounds = 5
+        per = max(n // rounds, 50)
+        pooled: dict[str, list[float]] = {"raw": [], "raw_recv": [], "ours": [], "ours_std": []}
+        for _ in range(rounds):
+            pooled["raw"] += raw_put_sub(settings, per, handler="callback")
+            pooled["ours"] += run_loop(ours_put_sub(settings, per))  # the loop microfab processes run
+            pooled["raw_recv"] += raw_put_sub(settings, per, handler="recv")
+            pooled["ours_std"] += asyncio.run(ours_put_sub(settings, per))  # plain asyncio loop
+        raw_ps, raw_recv = pct(pooled["raw"]), pct(pooled["raw_recv"])
+        ours_ps, ours_std = pct(pooled["ours"]), pct(pooled["ours_std"])
+        bb = run_loop(ours_bb(settings, n))
+        raw_g = pct(raw_get(settings, "fab/bench/order/bench/state", n))
+        ours_g = pct(bb["get"])
+        acked = pct(bb["acked"])
+        g1000 = pct(bb["get1000"])
+    finally:
+        for p in reversed(procs):
+            os.killpg(p.pid, signal.SIGTERM)
+            p.wait(10)
+    result = {
+        "put_sub": {"raw": raw_ps, "ours": ours_ps, "ratio_p50": ours_ps["p50_ms"] / raw_ps["p50_ms"]},
+        "get": {"raw": raw_g, "ours": ours_g, "ratio_p50": ours_g["p50_ms"] / raw_g["p50_ms"]},
+        "put_sub_raw_recv": raw_recv,
+        "put_sub_ours_std_asyncio": ours_std,
+        "acked_put": acked,
+        "get_1000_keys": g1000,
+        "targets": {"put_sub_ratio_p50<=1.5": ours_ps["p50_ms"] / raw_ps["p50_ms"] <= 1.5,
+                    "acked_put_p99<=10ms": acked["p99_ms"] <= 10.0,
+                    "get_1000_p50<=50ms": g1000["p50_ms"] <= 50.0},
+    }
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print(f"bus benchmark, loopback TCP through the router, {n} samples each")
+    print(f"{'measure':<28}{'raw p50':>10}{'raw p99':>10}{'ours p50':>10}{'ours p99':>10}{'ratio p50':>11}")
+    for name, key in (("put -> subscriber [ms]", "put_sub"), ("get one key [ms]", "get")):
+        r, o = result[key]["raw"], result[key]["ours"]  # type: ignore[index]
+        print(f"{name:<28}{r['p50_ms']:>10.3f}{r['p99_ms']:>10.3f}{o['p50_ms']:>10.3f}{o['p99_ms']:>10.3f}"
+              f"{result[key]['ratio_p50']:>10.2f}x")  # type: ignore[index]
+    print(f"{'  raw with recv() handler':<28}{raw_recv['p50_ms']:>10.3f}{raw_recv['p99_ms']:>10.3f}"
+          f"{ours_ps['p50_ms']:>10.3f}{ours_ps['p99_ms']:>10.3f}{ours_ps['p50_ms'] / raw_recv['p50_ms']:>10.2f}x")
+    print(f"{'  ours on std asyncio loop':<28}{raw_ps['p50_ms']:>10.3f}{raw_ps['p99_ms']:>10.3f}"
+          f"{ours_std['p50_ms']:>10.3f}{ours_std['p99_ms']:>10.3f}{ours_std['p50_ms'] / raw_ps['p50_ms']:>10.2f}x")
+    print(f"{'acknowledged put [ms]':<28}{'':>20}{acked['p50_ms']:>10.3f}{acked['p99_ms']:>10.3f}")
+    print(f"{'get of 1,000 keys [ms]':<28}{'':>20}{g1000['p50_ms']:>10.3f}{g1000['p99_ms']:>10.3f}")
+    for t, ok in result["targets"].items():  # type: ignore[union-attr]
+        print(f"target {t}: {'met' if ok else 'MISSED'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
