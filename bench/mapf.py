@@ -1,7 +1,7 @@
 """MAPF benchmark: the paper's method and space-time prioritized planning on MovingAI maps.
 
     python bench/mapf.py --map FILE [--scen FILE] --agents N [--method paper|spacetime] [--json]
-                         [--paths-out FILE] [--seed S] [--repeat R]
+                         [--paths-out FILE] [--seed S] [--repeat R] [--instances K]
 
 Without ``--method`` both methods run and are printed side by side. Without ``--scen`` the agents
 get random distinct starts and goals (seeded by ``--seed``) in the map's largest 4-connected
@@ -9,7 +9,8 @@ region. Metrics: success (every agent has a path and the validator finds no conf
 (median over ``--repeat`` runs, distance fields included), sum of costs, the 4-connected BFS
 lower bound, their ratio, conflicts left, agents failed. ``--paths-out`` writes the solution of
 ``--method`` (space-time if both ran): one list of [x, y] cells per agent, one per time step
-(``null`` for an agent without a path).
+(padded to the makespan: parked agents repeat their goal; ``null`` for an agent without a path).
+``--instances K`` runs K seeded random instances instead and prints success rates.
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ import random
 import statistics
 import sys
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +52,7 @@ class BenchSettings:
     repeat: int = 1
     restarts: int = 10
     order: str = "shortest_first"
+    instances: int = 1
     as_json: bool = False
     paths_out: Path | None = None
 
@@ -109,7 +112,39 @@ def evaluate(result: MapfResult, wall_s: list[float], lower_bound: int) -> dict[
     }
 
 
+def sweep(settings: BenchSettings) -> int:
+    """Success rate over ``instances`` random instances (seeds seed, seed+1, ...)."""
+    grid = load_map(settings.map_path)
+    rows: dict[str, list[dict[str, Any]]] = {m: [] for m in settings.methods}
+    for k in range(settings.instances):
+        one = replace(settings, seed=settings.seed + k, scen_path=None)
+        starts, goals = instance(grid, one)
+        dist = DistanceFields(grid, 4)
+        lower_bound = sum(dist.steps(s, g) for s, g in zip(starts, goals, strict=True))
+        for method in settings.methods:
+            result, wall = run_method(method, grid, starts, goals, one)
+            rows[method].append(evaluate(result, [wall], lower_bound))
+    summary = {m: {"instances": len(r), "success_rate": sum(x["success"] for x in r) / len(r),
+                   "wall_s_median": statistics.median(x["wall_s"] for x in r),
+                   "wall_s_max": max(x["wall_s"] for x in r),
+                   "ratio_median": statistics.median(x["ratio"] for x in r),
+                   "ratio_max": max(x["ratio"] for x in r)} for m, r in rows.items()}
+    if settings.as_json:
+        print(json.dumps({"map": settings.map_path.name, "agents": settings.agents, "summary": summary,
+                          "runs": rows}, indent=2))
+        return 0
+    print(f"map {settings.map_path.name}  agents {settings.agents}  {settings.instances} random instances "
+          f"(seeds {settings.seed}..{settings.seed + settings.instances - 1}, 4-connected)")
+    methods = list(summary)
+    print(f"{'':16s}" + "".join(f"{m:>12s}" for m in methods))
+    for key in ("success_rate", "wall_s_median", "wall_s_max", "ratio_median", "ratio_max"):
+        print(f"{key:16s}" + "".join(f"{summary[m][key]:>12.3f}" for m in methods))
+    return 0
+
+
 def main(settings: BenchSettings) -> int:
+    if settings.instances > 1:
+        return sweep(settings)
     grid = load_map(settings.map_path)
     starts, goals = instance(grid, settings)
     rows: dict[str, dict[str, Any]] = {}
@@ -128,7 +163,8 @@ def main(settings: BenchSettings) -> int:
         solutions[method] = result
     if settings.paths_out is not None:
         chosen = solutions.get("spacetime") or next(iter(solutions.values()))
-        data = [None if p is None else [[x, y] for x, y in p.cells] for p in chosen.paths]
+        makespan = max((len(p.cells) for p in chosen.paths if p is not None), default=1)
+        data = [None if p is None else [list(p.at(k)) for k in range(makespan)] for p in chosen.paths]
         settings.paths_out.write_text(json.dumps(data))
     header = {"map": settings.map_path.name,
               "scen": settings.scen_path.name if settings.scen_path else f"random(seed={settings.seed})",
@@ -138,7 +174,7 @@ def main(settings: BenchSettings) -> int:
         return 0
     print(f"map {header['map']}  scen {header['scen']}  agents {settings.agents}  "
           f"(4-connected, median of {settings.repeat} run(s))")
-    fmt = {
+    fmt: dict[str, Callable[[Any], str]] = {
         "success": lambda v: "yes" if v else "no",
         "wall_s": lambda v: f"{v:.3f}",
         "sum_of_costs": str,
@@ -166,13 +202,16 @@ def _parse(argv: list[str]) -> BenchSettings:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--restarts", type=int, default=10)
+    ap.add_argument("--instances", type=int, default=1,
+                    help="run this many seeded random instances (ignores --scen) and print success rates")
     ap.add_argument("--order", choices=("shortest_first", "given", "random", "longest_first"),
                     default="shortest_first",
                     help="space-time priority order (all agents start together, so this is the tie-break)")
     a = ap.parse_args(argv)
     return BenchSettings(map_path=a.map, scen_path=a.scen, agents=a.agents,
                          methods=(a.method,) if a.method else METHODS, seed=a.seed,
-                         repeat=max(1, a.repeat), restarts=a.restarts, order=a.order, as_json=a.json,
+                         repeat=max(1, a.repeat), restarts=a.restarts, order=a.order,
+                         instances=max(1, a.instances), as_json=a.json,
                          paths_out=a.paths_out)
 
 

@@ -81,7 +81,7 @@ def test_dock_too_close_is_reported() -> None:
 
 def test_paper_scenario_docks_and_starts_are_reachable() -> None:
     sc = load_scenario(REPO / "scenarios" / "paper.toml")
-    docks = [(m.dock.x_m, m.dock.y_m) for m in [*sc.machines, *sc.stations]]
+    docks = [(m.dock.x_m, m.dock.y_m) for m in sc.machines] + [(s.dock.x_m, s.dock.y_m) for s in sc.stations]
     p = InflationParams(resolution_m=sc.planning.grid_resolution_m,
                         robot_radius_m=sc.robot_body.chassis_radius_m,
                         margin_m=sc.planning.inflation_margin_m)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import random
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pytest
@@ -50,7 +51,7 @@ def check_path(g: GridMap, path: TimedPath, start: Cell, goal: Cell, connectivit
 
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("connectivity", [4, 8])
-def test_spacetime_has_zero_conflicts_on_random_instances(seed: int, connectivity: int) -> None:
+def test_spacetime_has_zero_conflicts_on_random_instances(seed: int, connectivity: Literal[4, 8]) -> None:
     g, starts, goals = random_instance(seed, 16, 25, 0.15)
     params = PrioritizedParams(spacetime=SpaceTimeParams(connectivity=connectivity), order="shortest_first",
                                seed=seed)
@@ -178,7 +179,7 @@ def paper_scene() -> tuple[GridMap, list[Cell], list[Cell]]:
     p = InflationParams(resolution_m=sc.planning.grid_resolution_m,
                         robot_radius_m=sc.robot_body.chassis_radius_m,
                         margin_m=sc.planning.inflation_margin_m)
-    docks = [(m.dock.x_m, m.dock.y_m) for m in [*sc.machines, *sc.stations]]
+    docks = [(m.dock.x_m, m.dock.y_m) for m in sc.machines] + [(s.dock.x_m, s.dock.y_m) for s in sc.stations]
     g = GridMap.from_boxes(boxes_from_obstacles(sc.obstacles()), floor_width_m=sc.floor.width_m,
                            floor_height_m=sc.floor.height_m, params=p, docks=docks)
     starts = [g.world_to_cell(r.start.x_m, r.start.y_m) for r in sc.robots]

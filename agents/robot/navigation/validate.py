@@ -104,9 +104,9 @@ def find_conflicts(
         r = delta_m / resolution_m
         pos = np.empty((horizon, len(idx), 2), dtype=float)
         for n, i in enumerate(idx):
-            c = np.asarray(cells[i], dtype=float)
-            pos[: len(c), n] = c
-            pos[len(c):, n] = c[-1]
+            arr = np.asarray(cells[i], dtype=float)
+            pos[: len(arr), n] = arr
+            pos[len(arr):, n] = arr[-1]
         iu, ju = np.triu_indices(len(idx), k=1)
         chunk = max(1, 2_000_000 // max(1, len(iu)))
         for k0 in range(0, horizon, chunk):
