@@ -129,6 +129,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["render"]:  # has its own complete parser (plant/render.py)
+        import os
+
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        from plant.render import render_main
+
+        return render_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(getattr(args, "proc", args.command), level=getattr(args, "log_level", "INFO"))

@@ -1,0 +1,259 @@
+"""The plant process: the MuJoCo plant on the bus — the only writer of postures and the clock.
+
+Requires: a bus and a scenario (from ``--scenario FILE`` or the blackboard's ``scenario`` key).
+Provides, every control period (tick ``k``): ``robot/<id>/posture`` for each robot (the
+paper's "global localisation system"), then ``clock`` (k, t); consumes ``robot/<id>/cmd``
+(v, ω clipped by the plant to the robot's limits; pallet attach/detach); publishes contacts
+on ``events/plant`` (safety violations) and robots dropped from the lock-step wait.
+
+Time (DESIGN.md, "Time"):
+
+- **lock-step**: tick k → k+1 only after every *participating* robot sent its command for
+  k. A robot participates from its first active command until it sends ``active=False``,
+  its liveliness token vanishes, or it stays silent for ``lockstep_timeout_s`` (then it is
+  dropped, reported, braked, and rejoins with its next command). ``max_rtf`` caps the pace
+  (simulated seconds per wall second) so that wall-clock work — auctions, a machine's
+  bookkeeping — keeps a sensible share of simulated time when no robot holds the clock.
+- **real-time**: paced to the wall clock; a late command keeps the previous one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from blackboard.client import Blackboard
+from bus.bridge import Bus
+from bus.messages import Clock, ContactEvent, Posture, RobotCmd, RobotDropped
+from bus.session import BusSettings
+from fabcore.errors import PlantError, ScenarioError
+from fabcore.scenario import Scenario, load_scenario
+from plant.sim import PlantSim
+
+log = logging.getLogger("microfab.plant")
+
+Mode = Literal["lockstep", "realtime"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlantNodeSettings:
+    bus: BusSettings
+    scenario_path: Path | None = None
+    mode: Mode = "lockstep"
+    max_rtf: float | None = 20.0
+    max_sim_s: float | None = None
+    record: Path | None = None
+    record_fps: float = 10.0
+    plant_id: str = "plant"
+
+
+@dataclass
+class TickGate:
+    """Who the lock-step clock waits for, and whether tick ``k`` may advance. Pure: no bus, no loop.
+
+    ``clock`` is injectable so the timeout logic is testable without waiting.
+    """
+
+    timeout_s: float
+    clock: Callable[[], float] = time.monotonic
+    participants: set[str] = field(default_factory=set)
+    latest: dict[str, RobotCmd] = field(default_factory=dict)
+    answered: set[str] = field(default_factory=set)
+    _last_heard: dict[str, float] = field(default_factory=dict)
+
+    def offer(self, cmd: RobotCmd, k_now: int) -> None:
+        rid = cmd.robot_id
+        self._last_heard[rid] = self.clock()
+        if not cmd.active:
+            self.participants.discard(rid)
+            self.answered.discard(rid)
+            self.latest[rid] = cmd
+            return
+        prev = self.latest.get(rid)
+        if prev is not None and prev.active and prev.k == cmd.k and cmd.k == k_now and rid in self.answered:
+            return  # a duplicate for this tick: the first command of a tick is the one applied
+        self.latest[rid] = cmd
+        if rid not in self.participants:
+            self.participants.add(rid)
+            self.answered.add(rid)  # a (re)joining robot does not hold up the tick it joined in
+        elif cmd.k >= k_now:
+            self.answered.add(rid)
+
+    def ready(self) -> bool:
+        return self.participants <= self.answered
+
+    def waiting_for(self) -> list[str]:
+        return sorted(self.participants - self.answered)
+
+    def overdue(self, since_tick_start_s: float) -> list[str]:
+        """Participants that have not answered and were last heard more than ``timeout_s`` ago."""
+        now = self.clock()
+        return [r for r in self.waiting_for()
+                if now - max(self._last_heard.get(r, 0.0), since_tick_start_s) > self.timeout_s]
+
+    def drop(self, robot_id: str) -> None:
+        self.participants.discard(robot_id)
+        self.answered.discard(robot_id)
+
+    def next_tick(self) -> None:
+        self.answered.clear()
+
+
+class PlantNode:
+    def __init__(self, bus: Bus, sim: PlantSim, scenario: Scenario, *, settings: PlantNodeSettings) -> None:
+        self.bus = bus
+        self.sim = sim
+        self.scenario = scenario
+        self.settings = settings
+        self.keys = bus.keys
+        self.gate = TickGate(timeout_s=scenario.plant.lockstep_timeout_s)
+        self.k = 0
+        self._wake = asyncio.Event()
+        self._robot_ids = set(sim.robot_ids)
+        self._pallet_pending: dict[str, str] = {}
+        self.contacts = 0
+
+    # --- inputs ---------------------------------------------------------------------
+    async def _consume_cmds(self) -> None:
+        sub = self.bus.subscribe(self.keys.all_robots("cmd"), RobotCmd, mode="fifo")
+        async for r in sub:
+            cmd = r.v
+            if cmd.robot_id not in self._robot_ids or r.key != self.keys.cmd(cmd.robot_id):
+                log.warning("ignored command on %s for robot %r: not a robot of this scenario or wrong key",
+                            r.key, cmd.robot_id)
+                continue
+            if cmd.pallet != "keep":
+                self._pallet_pending[cmd.robot_id] = cmd.pallet
+            self.gate.offer(cmd, self.k)
+            self._wake.set()
+
+    async def _watch_robots(self) -> None:
+        async for key, alive in self.bus.watch_alive(self.keys.all_alive("robot")):
+            rid = key.rsplit("/", 1)[-1]
+            if not alive and rid in self.gate.participants:
+                self._drop(rid, "liveliness token lost")
+
+    def _drop(self, rid: str, reason: str) -> None:
+        self.gate.drop(rid)
+        self.sim.set_command(rid, 0.0, 0.0)
+        self.gate.latest.pop(rid, None)
+        log.warning("robot %s dropped from the lock-step wait at k=%d: %s", rid, self.k, reason)
+        self.bus.put(self.keys.events("plant"),
+                     RobotDropped(robot_id=rid, t_s=self.sim.time_s, reason=reason), block=True)
+        self._wake.set()
+
+    # --- outputs --------------------------------------------------------------------
+    def publish(self) -> None:
+        t = self.sim.time_s
+        for rid, p in self.sim.postures().items():
+            self.bus.put(self.keys.posture(rid), Posture(
+                robot_id=rid, k=self.k, t_s=t, x_m=p.x_m, y_m=p.y_m, yaw_rad=p.yaw_rad, v_mps=p.v_mps,
+                omega_radps=p.omega_radps, carrying=self.sim.carrying(rid)))
+        self.bus.put(self.keys.clock(), Clock(k=self.k, t_s=t, mode=self.settings.mode,
+                                              waiting_for=sorted(self.gate.participants)))
+
+    def _apply_commands(self) -> None:
+        for rid, cmd in self.gate.latest.items():
+            if cmd.active:
+                self.sim.set_command(rid, cmd.v_mps, cmd.omega_radps)
+            else:
+                self.sim.set_command(rid, 0.0, 0.0)
+        for rid, action in self._pallet_pending.items():
+            if action == "attach" and not self.sim.carrying(rid):
+                self.sim.attach_pallet(rid)
+            elif action == "detach" and self.sim.carrying(rid):
+                self.sim.detach_pallet(rid)
+        self._pallet_pending.clear()
+
+    def _step(self) -> None:
+        self._apply_commands()
+        for c in self.sim.step_for(self.scenario.plant.control_period_s):
+            self.contacts += 1
+            log.warning("contact %s-%s at t=%.2f s (%.2f, %.2f)", c.a, c.b, c.t_s, *c.pos_m)
+            self.bus.put(self.keys.events("plant"),
+                         ContactEvent(a=c.a, b=c.b, t_s=c.t_s, x_m=c.pos_m[0], y_m=c.pos_m[1]), block=True)
+        self.k += 1
+        self.gate.next_tick()
+
+    # --- the clock ------------------------------------------------------------------
+    async def run(self) -> None:
+        dt = self.scenario.plant.control_period_s
+        recorder = None
+        if self.settings.record is not None:
+            from plant.render import Recorder
+
+            recorder = Recorder(self.sim, self.settings.record, self.settings.record_fps)
+        self.bus.declare_token(self.keys.alive("plant", self.settings.plant_id))
+        log.info("plant up: %d robots, %s, tick %.3f s", len(self._robot_ids), self.settings.mode, dt)
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._consume_cmds())
+                tg.create_task(self._watch_robots())
+                await self._clock_loop(dt, recorder)
+                raise _Finished
+        except* _Finished:
+            pass
+        finally:
+            if recorder is not None:
+                recorder.close()
+
+    async def _clock_loop(self, dt: float, recorder: object | None) -> None:
+        wall0 = time.monotonic()
+        t0 = self.sim.time_s
+        self.publish()
+        while self.settings.max_sim_s is None or self.sim.time_s < self.settings.max_sim_s:
+            tick_start = time.monotonic()
+            if self.settings.mode == "lockstep":
+                while not self.gate.ready():
+                    self._wake.clear()
+                    try:
+                        await asyncio.wait_for(self._wake.wait(), 0.05)
+                    except TimeoutError:
+                        pass
+                    for rid in self.gate.overdue(tick_start):
+                        self._drop(rid, f"no command for tick {self.k} within "
+                                        f"{self.gate.timeout_s} s")
+            self._step()
+            if recorder is not None:
+                recorder.maybe_capture()  # type: ignore[attr-defined]
+            self.publish()
+            rtf = 1.0 if self.settings.mode == "realtime" else self.settings.max_rtf
+            if rtf:
+                ahead = (self.sim.time_s - t0) / rtf - (time.monotonic() - wall0)
+                if ahead > 0:
+                    await asyncio.sleep(ahead)
+                elif self.settings.mode == "lockstep":
+                    await asyncio.sleep(0)
+            else:
+                await asyncio.sleep(0)
+
+
+class _Finished(Exception):
+    """Raised inside the task group to end its sibling tasks when the clock loop is done."""
+
+
+async def load_plant_scenario(bus: Bus, path: Path | None) -> Scenario:
+    if path is not None:
+        return load_scenario(path)
+    got = await Blackboard(bus).get(bus.keys.scenario(), Scenario)
+    if got is None:
+        raise ScenarioError(f"no --scenario given and no scenario on the blackboard at {bus.keys.scenario()}")
+    return got.v
+
+
+async def serve_plant(settings: PlantNodeSettings) -> int:
+    if settings.scenario_path is not None:
+        load_scenario(settings.scenario_path)  # fail fast (exit 2) before joining the bus
+    async with Bus.open(settings.bus) as bus:
+        scenario = await load_plant_scenario(bus, settings.scenario_path)
+        try:
+            sim = PlantSim(scenario)
+        except PlantError:
+            raise
+        await PlantNode(bus, sim, scenario, settings=settings).run()
+    return 0

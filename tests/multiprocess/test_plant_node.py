@@ -1,0 +1,100 @@
+"""The plant as a real process: a scripted client drives a robot through zenoh, lock-step."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from pathlib import Path
+
+import pytest
+
+from bus.bridge import Bus
+from bus.messages import EVENT_ADAPTER, Clock, Posture, RobotCmd, RobotDropped
+from tests.conftest import REPO, Cell, run
+
+pytestmark = pytest.mark.multiprocess
+
+
+def paper_with(tmp: Path, **plant: float) -> Path:
+    text = (REPO / "scenarios" / "paper.toml").read_text()
+    text += "\n[plant]\n" + "".join(f"{k} = {v}\n" for k, v in plant.items())
+    p = tmp / "paper.toml"
+    p.write_text(text)
+    return p
+
+
+def test_scripted_client_drives_a_robot_lockstep_and_reads_postures(cell: Cell) -> None:
+    scen = paper_with(cell.tmp, lockstep_timeout_s=30.0)
+    cell.spawn("plant", "plant", "--connect", cell.endpoint, "--site", cell.site, "--scenario", str(scen),
+               "--max-rtf", "0")
+
+    async def main() -> None:
+        async with Bus.open(cell.settings()) as bus:
+            k = bus.keys
+            await cell.wait_alive(bus, ("plant", "plant"))
+            postures = bus.subscribe(k.all_robots("posture"), Posture, mode="fifo")
+            clock = bus.subscribe(k.clock(), Clock, mode="latest")
+            bus.declare_token(k.alive("robot", "R1"))
+            c = (await clock.next(10)).v
+            k0 = c.k
+            start = None
+            last: Posture | None = None
+            # Drive R1 forward with a slight turn for 60 ticks, one command per tick.
+            for i in range(60):
+                while True:
+                    p = (await postures.next(10)).v
+                    if p.robot_id == "R1" and p.k >= k0 + i:
+                        break
+                if start is None:
+                    start = p
+                last = p
+                bus.put(k.cmd("R1"), RobotCmd(robot_id="R1", k=p.k, v_mps=0.3, omega_radps=0.2), block=True)
+            assert start is not None and last is not None
+            assert last.k == start.k + 59, "lock-step must advance exactly one tick per command"
+            # The plant must wait for us: no new tick while we stay silent.
+            await asyncio.sleep(0.5)
+            assert (await clock.next(5)).v.k <= last.k + 1
+            dist = math.hypot(last.x_m - start.x_m, last.y_m - start.y_m)
+            assert 1.2 < dist < 1.8, dist  # ~0.3 m/s for 5.9 s, minus the acceleration ramp
+            assert last.yaw_rad - start.yaw_rad == pytest.approx(0.2 * 5.9, abs=0.25)
+            assert abs(last.v_mps - 0.3) < 0.02
+
+    run(main(), 120)
+
+
+def test_silent_robot_is_dropped_and_reported(cell: Cell) -> None:
+    scen = paper_with(cell.tmp, lockstep_timeout_s=0.5)
+    cell.spawn("plant", "plant", "--connect", cell.endpoint, "--site", cell.site, "--scenario", str(scen),
+               "--max-rtf", "0")
+
+    async def main() -> None:
+        async with Bus.open(cell.settings()) as bus:
+            k = bus.keys
+            await cell.wait_alive(bus, ("plant", "plant"))
+            from pydantic import BaseModel
+
+            events = bus.subscribe(k.events("plant"), BaseModel, mode="fifo")
+            clock = bus.subscribe(k.clock(), Clock, mode="latest")
+            c = (await clock.next(10)).v
+            bus.put(k.cmd("R2"), RobotCmd(robot_id="R2", k=c.k, v_mps=0.1, omega_radps=0.0), block=True)
+            raw = await asyncio.wait_for(events.next_raw(), 10)
+            ev = EVENT_ADAPTER.validate_json(raw.payload)
+            assert isinstance(ev, RobotDropped) and ev.robot_id == "R2"
+            c2 = (await clock.next(5)).v
+            await asyncio.sleep(0.3)
+            c3 = (await clock.next(5)).v
+            assert c3.k > c2.k, "after dropping the silent robot the clock runs again"
+
+    run(main(), 120)
+
+
+def test_invalid_scenario_exits_2_naming_the_field(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text((REPO / "scenarios" / "paper.toml").read_text().replace("delta_m = 0.4", "delta_m = 0.2"))
+    out = subprocess.run([sys.executable, "-m", "deploy.cli", "plant", "--scenario", str(bad)],
+                         capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert out.returncode == 2
+    assert str(bad) in out.stderr and "delta_m" in out.stderr

@@ -1,0 +1,56 @@
+from bus.messages import RobotCmd
+from plant.node import TickGate
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def cmd(rid: str, k: int, active: bool = True) -> RobotCmd:
+    return RobotCmd(robot_id=rid, k=k, v_mps=0.1, omega_radps=0.0, active=active)
+
+
+def test_tick_waits_for_every_participant_and_joining_robots_do_not_block() -> None:
+    g = TickGate(timeout_s=1.0, clock=FakeClock())
+    assert g.ready()  # nobody participates: the clock may run
+    g.offer(cmd("R1", 0), 0)
+    g.offer(cmd("R2", 0), 0)
+    assert g.ready()
+    g.next_tick()
+    assert not g.ready() and g.waiting_for() == ["R1", "R2"]
+    g.offer(cmd("R1", 1), 1)
+    assert g.waiting_for() == ["R2"]
+    g.offer(cmd("R2", 0), 1)  # a stale command for an old tick does not count
+    assert not g.ready()
+    g.offer(cmd("R2", 1), 1)
+    assert g.ready()
+
+
+def test_inactive_robots_leave_and_silent_robots_become_overdue() -> None:
+    clock = FakeClock()
+    g = TickGate(timeout_s=1.0, clock=clock)
+    g.offer(cmd("R1", 0), 0)
+    g.offer(cmd("R2", 0), 0)
+    g.next_tick()
+    g.offer(cmd("R2", 1, active=False), 1)
+    assert g.waiting_for() == ["R1"]
+    clock.t = 0.5
+    assert g.overdue(since_tick_start_s=0.0) == []
+    clock.t = 1.6
+    assert g.overdue(since_tick_start_s=0.0) == ["R1"]
+    g.drop("R1")
+    assert g.ready()
+
+
+def test_first_command_of_a_tick_is_kept() -> None:
+    g = TickGate(timeout_s=1.0, clock=FakeClock())
+    g.offer(cmd("R1", 0), 0)
+    g.next_tick()
+    first = RobotCmd(robot_id="R1", k=1, v_mps=0.2, omega_radps=0.0)
+    g.offer(first, 1)
+    g.offer(RobotCmd(robot_id="R1", k=1, v_mps=-0.2, omega_radps=0.0), 1)
+    assert g.latest["R1"] == first
