@@ -68,6 +68,7 @@ class SceneParams:
     castor_wheel_friction: tuple[float, float, float] = (0.8, 0.005, 0.0001)
     chassis_friction: tuple[float, float, float] = (0.3, 0.005, 0.0001)
     contact_solref: tuple[float, float] = (0.01, 1.0)
+    solver: str = "newton"
     solver_iterations: int = 30
     solver_ls_iterations: int = 10
     cone: str = "pyramidal"
@@ -377,6 +378,11 @@ def build_spec(
     opt = spec.option
     opt.timestep = scenario.plant.timestep_s if timestep_s is None else timestep_s
     opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    solvers = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG,
+               "pgs": mujoco.mjtSolver.mjSOL_PGS}
+    if params.solver not in solvers:
+        raise PlantError(f"SceneParams.solver={params.solver!r} must be one of {', '.join(solvers)}")
+    opt.solver = solvers[params.solver]
     opt.iterations = params.solver_iterations
     opt.ls_iterations = params.solver_ls_iterations
     if params.cone == "elliptic":

@@ -59,9 +59,9 @@ class SimParams:
 
     wheel_speed_max_radps: float | None = None
     drive_accel_factor: float | None = 2.0
-    """Motor-driver ramp: a wheel's speed set-point changes at most this many times the wheel acceleration the
-    robot's limits need, (a_x_max + ω̇_max · track/2) / wheel radius, per second. ``None``: set-points jump (a
-    step from +v_max to -v_max then pitches the robot onto its nose, as a real one would)."""
+    """Drive-controller ramp: the set-point (v, ω) moves towards the command at most ``factor · a_x_max`` and
+    ``factor · ω̇_max`` (the robot's limits); ``None``: set-points jump (a step from +v_max to -v_max then
+    pitches the robot onto its nose, as a real one would)."""
     scene: SceneParams = SceneParams()
 
 
@@ -145,18 +145,18 @@ class PlantSim:
             and np.array_equal(self._act_right, np.arange(1, m.nu, 2))
         ):
             raise PlantError("plant model's actuators are not (left, right) per robot in robot order")
-        self._target = np.zeros(m.nu)
+        n_robots = len(self.robot_ids)
+        self._vw_target = np.zeros((n_robots, 2))  # commanded (v, ω) after clipping
+        self._vw = np.zeros((n_robots, 2))  # the drivers' current set-point (v, ω)
         factor = self.params.drive_accel_factor
         if factor is not None and not (math.isfinite(factor) and factor > 0):
             raise PlantError(f"SimParams.drive_accel_factor={factor} must be positive or None")
-        self._ramp_step: np.ndarray | None = None
+        self._ramp: np.ndarray | None = None
         if factor is not None:
-            per_robot = [
-                factor * (x.a_x_max_mps2 + x.omega_dot_max_radps2 * self._half_track) / self._wheel_radius
-                * self.timestep_s
-                for x in lim
-            ]
-            self._ramp_step = np.repeat(np.array(per_robot), 2)
+            self._ramp = np.array(
+                [[factor * x.a_x_max_mps2 * self.timestep_s, factor * x.omega_dot_max_radps2 * self.timestep_s]
+                 for x in lim]
+            )
         self._ramping = False
 
         # Contact bookkeeping: entity index per geom (-1: not an entity: floor, wheels, visuals, pallets).
@@ -196,19 +196,24 @@ class PlantSim:
             raise PlantError(f"non-finite command for {robot_id!r}: v={v_mps}, omega={omega_radps}")
         v = min(max(v_mps, -self._v_max[i]), self._v_max[i])
         w = min(max(omega_radps, -self._omega_max[i]), self._omega_max[i])
-        left = (v - w * self._half_track) / self._wheel_radius
-        right = (v + w * self._half_track) / self._wheel_radius
-        peak = max(abs(left), abs(right))
+        peak = (abs(v) + abs(w) * self._half_track) / self._wheel_radius
         if peak > self._wheel_max[i]:
             scale = self._wheel_max[i] / peak
-            left *= scale
-            right *= scale
-        self._target[2 * i] = left
-        self._target[2 * i + 1] = right
-        if self._ramp_step is None:
-            self.data.ctrl[2 * i : 2 * i + 2] = self._target[2 * i : 2 * i + 2]
+            v *= scale
+            w *= scale
+        self._vw_target[i, 0] = v
+        self._vw_target[i, 1] = w
+        if self._ramp is None:
+            self._vw[i] = self._vw_target[i]
+            self._set_wheels()
         else:
             self._ramping = True
+
+    def _set_wheels(self) -> None:
+        vw, ctrl = self._vw, self.data.ctrl
+        turn = vw[:, 1] * self._half_track
+        ctrl[0::2] = (vw[:, 0] - turn) / self._wheel_radius
+        ctrl[1::2] = (vw[:, 0] + turn) / self._wheel_radius
 
     # Stepping ---------------------------------------------------------------------------------------------
     def step(self, n: int = 1) -> list[Contact]:
@@ -225,12 +230,14 @@ class PlantSim:
         active = self._active_pairs
         started: list[Contact] = []
         mj_step = mujoco.mj_step
-        ctrl, target, ramp = d.ctrl, self._target, self._ramp_step
+        vw, target, ramp = self._vw, self._vw_target, self._ramp
         for _ in range(n):
             if self._ramping:
-                # NOTE: clip(target, ctrl - r, ctrl + r) lands exactly on the target once within reach.
-                np.clip(target, ctrl - ramp, ctrl + ramp, out=ctrl)
-                self._ramping = not np.array_equal(ctrl, target)
+                # NOTE: the drivers ramp v and ω (not each wheel), so the path's curvature is kept while ramping;
+                # clip(target, cur - r, cur + r) lands exactly on the target once within reach.
+                np.clip(target, vw - ramp, vw + ramp, out=vw)
+                self._set_wheels()
+                self._ramping = not np.array_equal(vw, target)
             mj_step(m, d)
             ncon = d.ncon
             if ncon == 0:
