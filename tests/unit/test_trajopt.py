@@ -39,7 +39,9 @@ def test_three_robots_lower_priorities_yield(opt: TrajectoryOptimizer) -> None:
     """A, B, C all cross (2, 2) at the same time on their grid paths; B yields to A, C to A and B."""
     p = opt.params
     a = opt.optimise(start_xy_m=(0.0, 2.0), goal_xy_m=(4.0, 2.0), path_xy_m=_line((0, 2), (4, 2)), steps=K)
-    b_alone = opt.optimise(start_xy_m=(2.0, 0.0), goal_xy_m=(2.0, 4.0), path_xy_m=_line((2, 0), (2, 4)), steps=K)
+    b_alone = opt.optimise(
+        start_xy_m=(2.0, 0.0), goal_xy_m=(2.0, 4.0), path_xy_m=_line((2, 0), (2, 4)), steps=K
+    )
     b = opt.optimise(
         start_xy_m=(2.0, 0.0), goal_xy_m=(2.0, 4.0), path_xy_m=_line((2, 0), (2, 4)), steps=K,
         higher=[a.waypoints_xy_m],

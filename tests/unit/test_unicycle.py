@@ -16,7 +16,9 @@ def test_dynamics_match_eq5() -> None:
     u = np.array([0.4, 0.7])
     phi = 0.5
     qdot = np.asarray(m.f(q, u, phi)).ravel()
-    expected = [0.4 * math.cos(0.3), 0.4 * math.sin(0.3), 0.7, 0.4 * math.cos(0.3 - phi), 0.4 * math.sin(0.3 - phi)]
+    expected = [
+        0.4 * math.cos(0.3), 0.4 * math.sin(0.3), 0.7, 0.4 * math.cos(0.3 - phi), 0.4 * math.sin(0.3 - phi)
+    ]
     np.testing.assert_allclose(qdot, expected, atol=1e-12)
     np.testing.assert_allclose(m.step_np(q, u, phi, 0.1), q + 0.1 * np.array(expected), atol=1e-12)
 

@@ -334,12 +334,15 @@ class Nmpc:
         self._nlp = nlp
         self._eq = eq
         self._solvers[p.solver] = self._make_solver(p.solver)
+        if p.solver == "fatrop":
+            self._solvers["fatrop_warm"] = self._make_solver("fatrop_warm")
         if p.fallback_ipopt and p.solver != "ipopt":
             self._solvers["ipopt"] = self._make_solver("ipopt")
 
     def _make_solver(self, name: str) -> ca.Function:
         p, n = self.params, self._n
-        if name == "fatrop":
+        if name in ("fatrop", "fatrop_warm"):
+            mu, push = (p.mu_init, p.bound_push) if name == "fatrop_warm" else (1e-1, 1e-2)
             ng = []
             per = 3 + self._m
             for k in range(n + 1):
@@ -358,12 +361,12 @@ class Nmpc:
                     "print_level": 0,
                     "max_iter": p.max_iter,
                     "tol": p.tol,
-                    "mu_init": p.mu_init,
-                    "bound_push": p.bound_push,
+                    "mu_init": mu,
+                    "bound_push": push,
                     **dict(p.fatrop_options),
                 },
             }
-            return ca.nlpsol("nmpc_fatrop", "fatrop", self._nlp, opts)
+            return ca.nlpsol(f"nmpc_{name}", "fatrop", self._nlp, opts)
         opts = {
             "expand": True,
             "print_time": False,
@@ -428,6 +431,10 @@ class Nmpc:
         if self._path is None:
             raise ControlError("Nmpc.step called before set_path")
         p, n, path = self.params, self._n, self._path
+        if not all(math.isfinite(float(a)) for a in (x_m, y_m, yaw_rad)):
+            bad = np.array([x_m, y_m, yaw_rad, 0.0, 0.0, self._u_prev[0], self._u_prev[1]], dtype=float)
+            return self._brake(bad, 0.0, solver or p.solver, {}, "non-finite posture", math.nan,
+                               math.nan, math.nan, ())
         xy0 = np.array([x_m, y_m], dtype=float)
         self._seg = path.advance(self._seg, xy0)
         # Position estimates per stage: the shifted previous prediction (the current posture first).
@@ -459,17 +466,23 @@ class Nmpc:
         nb_par, used = self._neighbour_params(xy0, neighbours)
         par = np.concatenate([stage.ravel(), nb_par, x_init])
 
-        x0 = self._initial_guess(x_init, stage)
+        nb_xy = nb_par.reshape(self._m, n, 2)
         name = solver or p.solver
+        warm = self._x_warm is not None
         t0 = time.perf_counter()
-        sol, stats, msg = self._solve(name, x0, par)
+        # The primary solver (fatrop: a warm-start variant with a small initial barrier); on failure
+        # the cold variant from a cold guess, then ipopt (cold) if the fallback is enabled.
+        first = name + "_warm" if (name == "fatrop" and warm) else name
+        sol, stats, msg = self._solve(first, self._initial_guess(x_init, nb_xy), par)
         fallback = False
+        if sol is None and first != name:
+            sol, stats, msg2 = self._solve(name, self._initial_guess(x_init, nb_xy, cold=True), par)
+            msg = msg if sol is None else msg + "; cold retry ok"
+            msg = msg + "; " + msg2 if msg2 else msg
         if sol is None and p.fallback_ipopt and name != "ipopt":
-            # Retry cold with ipopt (the warm start may be what hurt).
-            sol, stats2, msg2 = self._solve("ipopt", self._initial_guess(x_init, stage, cold=True), par)
+            sol, stats, msg2 = self._solve("ipopt", self._initial_guess(x_init, nb_xy, cold=True), par)
             fallback = sol is not None
-            stats = stats2
-            msg = msg + "; ipopt: " + msg2 if sol is None else msg
+            msg = msg + ("; ipopt: " + msg2 if sol is None else "")
             name = "ipopt"
         dt = time.perf_counter() - t0
         rem0 = path.remaining(self._seg, xy0)
@@ -539,7 +552,7 @@ class Nmpc:
         idx = np.arange(n)[:, None] * (NX + NU) + NX + np.arange(NU)[None, :]
         return self._x_warm[idx]
 
-    def _initial_guess(self, x_init: np.ndarray, stage: np.ndarray, *, cold: bool = False) -> np.ndarray:
+    def _initial_guess(self, x_init: np.ndarray, nb_xy: np.ndarray, *, cold: bool = False) -> np.ndarray:
         n = self._n
         w0 = np.zeros(self._nvar)
         if self._x_warm is not None and not cold:
@@ -548,11 +561,15 @@ class Nmpc:
             xs = np.vstack([xs[1:], xs[-1:]])
             us = np.vstack([us[1:], us[-1:]])
             xs[0] = x_init
-            us[:, 2] = 0.0
         else:
             xs = np.repeat(x_init[None, :], n + 1, axis=0)
             us = np.zeros((n, NU))
             us[:, 0] = x_init[5]
+        # Slack guess that makes every collision constraint hold at the guessed positions.
+        if self._m > 0:
+            r2 = (self.params.delta_m + self.params.safety_margin_m) ** 2
+            d2 = np.min(np.sum((xs[None, 1:, :2] - nb_xy) ** 2, axis=2), axis=0)
+            us[:, 2] = np.maximum(r2 - d2, 0.0) * 1.01
         for k in range(n + 1):
             o = k * (NX + NU)
             w0[o : o + NX] = xs[k]

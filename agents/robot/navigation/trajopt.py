@@ -275,7 +275,8 @@ class TrajectoryOptimizer:
         warm[1:] = _push_out(warm[1:], others[: len(higher)], self.params.delta_m)
         v0 = np.diff(warm, axis=0) / self.params.dt_long_s
         speed = np.linalg.norm(v0, axis=1, keepdims=True)
-        v0 = np.where(speed > self.params.v_max_mps, v0 * self.params.v_max_mps / np.maximum(speed, 1e-12), v0)
+        vmax = self.params.v_max_mps
+        v0 = np.where(speed > vmax, v0 * vmax / np.maximum(speed, 1e-12), v0)
         x0 = np.concatenate([warm.ravel(), v0.ravel()])  # column-major vec of 2 x n == row-major ravel
         lbx = np.full(x0.shape, -np.inf)
         ubx = np.full(x0.shape, np.inf)
@@ -297,7 +298,8 @@ class TrajectoryOptimizer:
         stats = solver.stats()
         status = str(stats.get("return_status", "?"))
         if not stats.get("success", False):
-            raise SolverFailed(status, f"trajectory optimisation K={n}, {len(higher)} higher-priority robots")
+            what = f"trajectory optimisation K={n}, {len(higher)} higher-priority robots"
+            raise SolverFailed(status, what)
         w = np.asarray(sol["x"], float).ravel()
         r = w[: 2 * (n + 1)].reshape(n + 1, 2)
         v = w[2 * (n + 1) :].reshape(n, 2)

@@ -1,0 +1,122 @@
+"""The paper's Figure 5 scene with steps A-F: robot 2 keeps its path, robot 1 gives way.
+
+Run on the kinematic unicycle plant (the NMPC's own model, and with 10 Euler sub-steps as a model
+mismatch) and on the MuJoCo plant (``plant.sim.PlantSim``, differential drive with castor).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.robot.mujoco_plant import MujocoPlant
+from agents.robot.navigation.nmpc import Nmpc, NmpcParams, NmpcStatus
+from agents.robot.navigation.twobot import (
+    KinematicPlant,
+    Plant,
+    Posture,
+    RobotSpec,
+    TwoRobotLog,
+    TwoRobotParams,
+    TwoRobotRoutine,
+)
+from agents.robot.navigation.unicycle import UnicycleModel
+from fabcore.scenario import Scenario, load_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+EPS = 1e-6
+# Measured on MuJoCo (velocity-servoed wheels, castor): tolerances on the plant's own v, ω estimates.
+MEASURED_V_TOL_MPS = 0.02
+MEASURED_OMEGA_TOL_RADPS = 0.05
+MEASURED_AX_TOL_MPS2 = 0.1
+MEASURED_AY_TOL_MPS2 = 0.05
+
+
+@pytest.fixture(scope="module")
+def scenario() -> Scenario:
+    return load_scenario(ROOT / "scenarios" / "paper.toml")
+
+
+def paths(scenario: Scenario) -> dict[str, np.ndarray]:
+    """Straight routes (the grid planner's are nearly straight here): R2 to M2's dock, R1 to M3's."""
+    out = {}
+    for rid, place in (("R2", "M2"), ("R1", "M3")):
+        s = scenario.robot(rid).start
+        d = scenario.dock(place)
+        out[rid] = np.array([[s.x_m, s.y_m], [d.x_m, d.y_m]])
+    return out
+
+
+def run_fig5(scenario: Scenario, plant: Plant, model: UnicycleModel) -> TwoRobotLog:
+    p = paths(scenario)
+    specs = {}
+    for rid, nnb in (("R2", 0), ("R1", 1)):
+        c = Nmpc(model, params=NmpcParams.from_scenario(scenario, rid, max_neighbours=nnb))
+        c.set_path(p[rid])
+        specs[rid] = RobotSpec(robot_id=rid, nmpc=c, path_xy_m=p[rid])
+    routine = TwoRobotRoutine(plant, specs["R2"], specs["R1"], params=TwoRobotParams(max_steps=300))
+    return routine.run()
+
+
+def kinematic(scenario: Scenario, model: UnicycleModel, substeps: int) -> KinematicPlant:
+    init = {r.id: Posture(x_m=r.start.x_m, y_m=r.start.y_m, yaw_rad=r.start.yaw_rad) for r in scenario.robots}
+    return KinematicPlant(model, init, substeps=substeps)
+
+
+def check_paper_result(log: TwoRobotLog, scenario: Scenario) -> None:
+    delta = scenario.delta_m
+    r12 = log.distance_m()
+    assert np.min(r12) >= delta, f"R12 fell to {np.min(r12):.3f} m"
+    assert log.reached == {"R2": True, "R1": True}
+    for rid in log.ids:
+        lim = scenario.robot(rid).limits
+        cmd = log.commands(rid)
+        a_x, a_y = log.accelerations(rid)
+        assert np.max(np.abs(cmd[:, 0])) <= lim.v_max_mps + EPS
+        assert np.max(np.abs(cmd[:, 1])) <= lim.omega_max_radps + EPS
+        assert np.max(np.abs(a_x)) <= lim.a_x_max_mps2 + EPS
+        assert np.max(np.abs(a_y)) <= lim.a_y_max_mps2 + EPS
+        assert all(r.status is not NmpcStatus.FAILED_BRAKING for r in log.results[rid])
+    # Robot 2 keeps its path; robot 1 returns to its path after robot 2 has passed.
+    d2 = log.lateral_offsets("R2")
+    d1 = log.lateral_offsets("R1")
+    assert np.max(np.abs(d2)) < 0.06
+    assert abs(d1[-1]) < 0.02 and abs(d2[-1]) < 0.02
+    # Robot 1 gave way: it is the one that is late (robot 2 arrives first).
+    arrive = {
+        rid: next(i for i, xy in enumerate(log.xy_m[rid]) if np.linalg.norm(xy - log.paths[rid][-1]) < 0.1)
+        for rid in log.ids
+    }
+    assert arrive["R2"] < arrive["R1"]
+
+
+@pytest.mark.parametrize("substeps", [1, 10])
+def test_fig5_on_the_kinematic_plant(scenario: Scenario, substeps: int) -> None:
+    model = UnicycleModel()
+    log = run_fig5(scenario, kinematic(scenario, model, substeps), model)
+    check_paper_result(log, scenario)
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("plant.sim") is None,
+    reason="plant/sim.py (the MuJoCo plant) is not in this tree",
+)
+def test_fig5_on_the_mujoco_plant(scenario: Scenario) -> None:
+    from plant.sim import PlantSim
+
+    model = UnicycleModel()
+    plant = MujocoPlant(PlantSim(scenario))
+    log = run_fig5(scenario, plant, model)
+    check_paper_result(log, scenario)
+    assert plant.contacts == []
+    for rid in log.ids:
+        lim = scenario.robot(rid).limits
+        v = np.array(log.measured_v[rid])
+        om = np.array(log.measured_omega[rid])
+        assert np.max(np.abs(v)) <= lim.v_max_mps + MEASURED_V_TOL_MPS
+        assert np.max(np.abs(om)) <= lim.omega_max_radps + MEASURED_OMEGA_TOL_RADPS
+        assert np.max(np.abs(np.diff(v))) / log.dtau_s <= lim.a_x_max_mps2 + MEASURED_AX_TOL_MPS2
+        assert np.max(np.abs(v * om)) <= lim.a_y_max_mps2 + MEASURED_AY_TOL_MPS2

@@ -1,0 +1,156 @@
+"""NMPC (Eq. 5-13): path following with corners, limits, neighbours, soft collisions, failure handling."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.robot.navigation.nmpc import NeighbourPrediction, Nmpc, NmpcParams, NmpcStatus
+from agents.robot.navigation.unicycle import UnicycleModel
+from fabcore.scenario import load_scenario
+
+EPS = 1e-6
+SCENARIO = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
+
+
+@pytest.fixture(scope="module")
+def model() -> UnicycleModel:
+    return UnicycleModel()
+
+
+def _check_limits(cmds: np.ndarray, p: NmpcParams) -> None:
+    c = np.vstack([[0.0, 0.0], cmds])
+    assert np.max(np.abs(c[:, 0])) <= p.v_max_mps + EPS
+    assert np.max(np.abs(c[:, 1])) <= p.omega_max_radps + EPS
+    assert np.max(np.abs(np.diff(c[:, 0]))) / p.dtau_s <= p.a_x_max_mps2 + EPS
+    assert np.max(np.abs(np.diff(c[:, 1]))) / p.dtau_s <= p.omega_dot_max_radps2 + EPS
+    assert np.max(np.abs(c[:, 0] * c[:, 1])) <= p.a_y_max_mps2 + EPS
+
+
+def test_params_from_scenario() -> None:
+    sc = load_scenario(SCENARIO)
+    p = NmpcParams.from_scenario(sc, "R1", max_neighbours=3)
+    assert (p.horizon_steps, p.dtau_s, p.v_max_mps, p.a_y_max_mps2) == (30, 0.1, 0.5, 0.5)
+    assert p.delta_m == 0.4 and p.max_neighbours == 3 and p.solver == "fatrop"
+
+
+def test_follows_a_path_with_corners_to_the_goal(model: UnicycleModel) -> None:
+    p = NmpcParams(max_neighbours=1)
+    c = Nmpc(model, params=p)
+    path = np.array([[0.5, 0.5], [2.5, 0.5], [2.5, 2.0], [1.0, 3.0]])
+    c.set_path(path)
+    q = np.array([0.5, 0.5, 0.0, 0.0, 0.0])
+    cmds, ds, segs = [], [], []
+    r = None
+    for _ in range(250):
+        r = c.step(q[0], q[1], q[2])
+        assert r.ok and r.solver == "fatrop" and r.solve_time_s > 0
+        assert r.predicted_states.shape == (p.horizon_steps + 1, 5)
+        assert r.predicted_inputs.shape == (p.horizon_steps, 2)
+        cmds.append((r.v_mps, r.omega_radps))
+        ds.append(r.d_m)
+        segs.append(r.segment_index)
+        q = model.step_np(q, np.array([r.v_mps, r.omega_radps]), 0.0, p.dtau_s)
+    assert r is not None
+    _check_limits(np.array(cmds), p)
+    assert segs == sorted(segs) and segs[-1] == 2  # segments switch forward only
+    assert np.linalg.norm(q[:2] - path[-1]) < 0.05
+    assert max(abs(d) for d in ds) < 0.25  # corners are cut a little, within the a_y limit
+    assert abs(ds[-1]) < 0.01
+    # The robot drives forward along the path (projected speed, not |v|): it never turned around.
+    assert min(v for v, _ in cmds) > -EPS
+
+
+def test_gives_way_to_a_crossing_neighbour(model: UnicycleModel) -> None:
+    p = NmpcParams(max_neighbours=1)
+    c = Nmpc(model, params=p)
+    c.set_path([[1.0, 3.3], [5.0, 1.0]])
+    q = np.array([1.0, 3.3, 0.0, 0.0, 0.0])
+    d = np.array([4.0, 2.3])
+    length = float(np.linalg.norm(d))
+    d /= length
+
+    def other(t: float) -> np.ndarray:
+        return np.array([1.0, 0.7]) + min(0.4 * t, length) * d
+
+    dmin = math.inf
+    for k in range(160):
+        t = k * p.dtau_s
+        pred = np.array([other(t + p.dtau_s * j) for j in range(p.horizon_steps + 1)])
+        r = c.step(q[0], q[1], q[2], neighbours=[NeighbourPrediction(robot_id="R2", xy_m=pred)])
+        assert r.ok
+        q = model.step_np(q, np.array([r.v_mps, r.omega_radps]), 0.0, p.dtau_s)
+        dmin = min(dmin, float(np.linalg.norm(q[:2] - other(t + p.dtau_s))))
+    assert dmin >= p.delta_m
+    assert np.linalg.norm(q[:2] - (5.0, 1.0)) < 0.05
+
+
+def test_neighbours_outside_the_radius_are_ignored_and_nearest_are_used(model: UnicycleModel) -> None:
+    p = NmpcParams(max_neighbours=1, neighbour_radius_m=2.0)
+    c = Nmpc(model, params=p)
+    c.set_path([[0.0, 0.0], [3.0, 0.0]])
+    far = NeighbourPrediction(robot_id="far", xy_m=np.array([[0.0, 2.5]]))
+    near = NeighbourPrediction(robot_id="near", xy_m=np.array([[1.5, 1.0]]))
+    nearer = NeighbourPrediction(robot_id="nearer", xy_m=np.array([[1.0, 1.0]]))
+    assert c.step(0.0, 0.0, 0.0, neighbours=[far]).neighbours_used == ()
+    assert c.step(0.0, 0.0, 0.0, neighbours=[far, near, nearer]).neighbours_used == ("nearer",)
+
+
+def test_overlapping_neighbour_uses_the_slack_instead_of_failing(model: UnicycleModel) -> None:
+    """A model mismatch leaves the robot inside δ: the softened constraint keeps the problem feasible."""
+    p = NmpcParams(max_neighbours=1)
+    c = Nmpc(model, params=p)
+    c.set_path([[0.0, 0.0], [3.0, 0.0]])
+    blocker = NeighbourPrediction(robot_id="R2", xy_m=np.array([[0.2, 0.0]]))
+    r = c.step(0.0, 0.0, 0.0, neighbours=[blocker])
+    assert r.status in (NmpcStatus.OK_SLACK, NmpcStatus.OK)
+    assert r.ok and r.slack_max_m2 > 0.0
+    assert r.v_mps <= EPS  # it does not push towards the neighbour
+
+
+def test_ipopt_backend_solves_the_same_problem(model: UnicycleModel) -> None:
+    c = Nmpc(model, params=NmpcParams(max_neighbours=1, solver="ipopt"))
+    c.set_path([[0.0, 0.0], [3.0, 0.0]])
+    r = c.step(0.0, 0.0, 0.0)
+    assert r.status is NmpcStatus.OK and r.solver == "ipopt"
+    assert 0.0 < r.v_mps <= 0.05 + EPS
+
+
+def test_primary_failure_falls_back_to_ipopt(model: UnicycleModel) -> None:
+    c = Nmpc(model, params=NmpcParams(max_neighbours=1, max_iter=1, fallback_ipopt=True))
+    c.set_path([[0.0, 0.0], [3.0, 0.0]])
+    r = c.step(0.0, 0.3, 1.0)
+    assert r.status is NmpcStatus.OK_FALLBACK and r.solver == "ipopt"
+    assert "fatrop" in r.message
+
+
+def test_solver_failure_returns_typed_status_and_brakes_within_limits(model: UnicycleModel) -> None:
+    p = NmpcParams(max_neighbours=1, max_iter=1, fallback_ipopt=False)
+    c = Nmpc(model, params=p)
+    c.set_path([[0.0, 0.0], [3.0, 0.0]])
+    c.note_applied(0.4, 1.0)
+    r = c.step(0.0, 0.3, 1.0)
+    assert r.status is NmpcStatus.FAILED_BRAKING and not r.ok
+    assert r.solver_status != "SOLVER_RET_SUCCESS"
+    assert abs(r.v_mps - (0.4 - p.a_x_max_mps2 * p.dtau_s)) < 1e-12
+    assert abs(r.omega_radps - (1.0 - p.omega_dot_max_radps2 * p.dtau_s)) < 1e-12
+    # The braking prediction decelerates to a stop within a_x.
+    v = np.concatenate([[0.4], r.predicted_inputs[:, 0]])
+    assert np.all(np.abs(np.diff(v)) <= p.a_x_max_mps2 * p.dtau_s + 1e-12) and v[-1] == 0.0
+    # Repeated failures keep braking; never an exception.
+    for _ in range(8):
+        r = c.step(0.0, 0.3, 1.0)
+        assert r.status is NmpcStatus.FAILED_BRAKING
+    assert r.v_mps == 0.0
+
+
+def test_non_finite_posture_brakes_instead_of_raising(model: UnicycleModel) -> None:
+    c = Nmpc(model, params=NmpcParams(max_neighbours=1))
+    c.set_path([[0.0, 0.0], [3.0, 0.0]])
+    c.note_applied(0.3, 0.0)
+    r = c.step(float("nan"), 0.0, 0.0)
+    assert r.status is NmpcStatus.FAILED_BRAKING
+    assert abs(r.v_mps - 0.25) < 1e-12
