@@ -139,6 +139,8 @@ class PredictionMsg(Message):
     t0_s: float
     dtau_s: float = Field(gt=0.0)
     states: list[tuple[float, float, float]]
+    solve_ms: float = 0.0
+    solver_status: str = "ok"
 
 
 class RobotState(Message):
@@ -192,27 +194,28 @@ class TaskRecord(Message):
 
 
 class Announce(Message):
-    """A call for bids (sent as the payload of a query to ``<kind>/*/bid``)."""
+    """A call for bids, sent as the payload of a query to ``<kind>/*/bid``.
+
+    ``deadline_s`` is the wall-clock time bidders have to answer; ``budget_left`` lets a
+    bidder skip what the order cannot pay; ``t_s`` is the plant's simulated time.
+    """
 
     auction_id: str
     task: TaskRecord
-    deadline_s: float
+    deadline_s: float = Field(gt=0.0)
     budget_left: float
-    earliest_s: float = 0.0
+    t_s: float = 0.0
 
 
-class Bid(Message):
+class BidReply(Message):
+    """A bid (``cost`` set) or a refusal to bid (``cost`` None, ``reason`` says why)."""
+
     auction_id: str
     bidder: Id
-    cost: float = Field(ge=0.0)
-    completion_s: float
+    cost: float | None = Field(default=None, ge=0.0)
+    completion_s: float | None = None
+    reason: str = ""
     detail: dict[str, float] = {}
-
-
-class NoBid(Message):
-    auction_id: str
-    bidder: Id
-    reason: str
 
 
 class AwardMsg(Message):

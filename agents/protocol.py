@@ -1,0 +1,146 @@
+"""The auction protocol (contract net) over zenoh queries.
+
+Requires: a ``Bus``. Provides:
+
+- ``Auctioneer.collect_bids(announce)``: one query to ``fab/<site>/<kind>/*/bid`` carrying the
+  ``Announce``; zenoh finishes it as soon as every live bidder's queryable answered, or at the
+  deadline — whichever comes first;
+- ``Auctioneer.run(announce, …)``: bids sorted by cost (lowest wins), over-budget bids
+  refused, the award sent to one bidder at a time with accept/decline (a bidder that got busier
+  meanwhile may decline: then the next bid), a new round when every bid failed, ``AuctionError``
+  with the reason after ``max_rounds``;
+- ``Bidder``: the two queryables ``<kind>/<id>/bid`` and ``<kind>/<id>/award`` of a bidder,
+  answering with coroutines the agent supplies.
+
+Exactly-once: the auctioneer records the award (the blackboard's acknowledged put, done by the
+caller through ``before_award``) before it sends it; a bidder executes a task only while the
+stored record names it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from typing import Literal
+
+from bus.bridge import Bus, Request
+from bus.messages import Announce, AwardMsg, AwardReply, BidReply
+from fabcore.errors import AuctionError
+
+log = logging.getLogger("microfab.auction")
+
+Kind = Literal["robot", "machine"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class AuctionParams:
+    bid_deadline_s: float = 0.5
+    award_timeout_s: float = 1.0
+    max_rounds: int = 20
+    retry_pause_s: float = 0.2
+
+
+@dataclass(frozen=True, kw_only=True)
+class AuctionOutcome:
+    winner: str
+    cost: float
+    completion_s: float | None
+    bids: tuple[BidReply, ...]
+    rounds: int
+    wall_s: float
+
+
+class Auctioneer:
+    def __init__(self, bus: Bus, *, kind: Kind, params: AuctionParams) -> None:
+        self.bus = bus
+        self.kind = kind
+        self.params = params
+
+    async def collect_bids(self, announce: Announce) -> list[BidReply]:
+        replies = await self.bus.query(self.bus.keys.all_bids(self.kind), BidReply, payload=announce,
+                                       timeout_s=announce.deadline_s)
+        return [r.v for r in replies if r.v.auction_id == announce.auction_id]
+
+    async def offer(self, bidder: str, award: AwardMsg) -> AwardReply | None:
+        replies = await self.bus.query(self.bus.keys.award(self.kind, bidder), AwardReply, payload=award,
+                                       timeout_s=self.params.award_timeout_s)
+        for r in replies:
+            if r.v.auction_id == award.auction_id and r.v.bidder == bidder:
+                return r.v
+        return None
+
+    async def run(
+        self,
+        announce: Announce,
+        *,
+        max_cost: float,
+        before_award: Callable[[str, BidReply], Awaitable[None]] | None = None,
+        after_decline: Callable[[str, str], Awaitable[None]] | None = None,
+        sleep: Callable[[float], Awaitable[None]] | None = None,
+    ) -> AuctionOutcome:
+        """Run rounds until a bidder accepts. ``before_award(bidder, bid)`` records the award
+        (acknowledged) before it is sent; ``after_decline(bidder, reason)`` undoes that record."""
+        pause = sleep or asyncio.sleep
+        t0 = time.monotonic()
+        reasons: list[str] = []
+        for rnd in range(1, self.params.max_rounds + 1):
+            bids = await self.collect_bids(announce)
+            valid = sorted((b for b in bids if b.cost is not None), key=lambda b: (b.cost, b.bidder))
+            refusals = [f"{b.bidder}: {b.reason}" for b in bids if b.cost is None]
+            affordable = [b for b in valid if b.cost is not None and b.cost <= max_cost + 1e-9]
+            if valid and not affordable:
+                cheapest = valid[0].cost
+                raise AuctionError(
+                    f"{announce.task.task_id}: cheapest bid {cheapest:.2f} ({valid[0].bidder}) exceeds "
+                    f"the budget left {max_cost:.2f}"
+                )
+            for bid in affordable:
+                assert bid.cost is not None
+                if before_award is not None:
+                    await before_award(bid.bidder, bid)
+                award = AwardMsg(auction_id=announce.auction_id, task=announce.task, cost=bid.cost)
+                reply = await self.offer(bid.bidder, award)
+                if reply is not None and reply.accepted:
+                    return AuctionOutcome(winner=bid.bidder, cost=bid.cost, completion_s=bid.completion_s,
+                                          bids=tuple(bids), rounds=rnd, wall_s=time.monotonic() - t0)
+                reason = "no answer to the award" if reply is None else f"declined: {reply.reason}"
+                log.info("%s: %s %s", announce.task.task_id, bid.bidder, reason)
+                if after_decline is not None:
+                    await after_decline(bid.bidder, reason)
+            reasons = refusals or ["no bidder answered"]
+            await pause(self.params.retry_pause_s)
+        raise AuctionError(f"{announce.task.task_id}: no {self.kind} accepted after "
+                           f"{self.params.max_rounds} rounds ({'; '.join(reasons)})")
+
+
+BidFn = Callable[[Announce], Awaitable[BidReply]]
+AwardFn = Callable[[AwardMsg], Awaitable[AwardReply]]
+
+
+class Bidder:
+    """The bid and award queryables of one agent."""
+
+    def __init__(self, bus: Bus, *, kind: Kind, agent_id: str, on_bid: BidFn, on_award: AwardFn) -> None:
+        self.bus = bus
+        self.kind = kind
+        self.agent_id = agent_id
+        self.on_bid = on_bid
+        self.on_award = on_award
+
+    def serve(self) -> None:
+        k = self.bus.keys
+        self.bus.serve(k.bid(self.kind, self.agent_id), self._bid)
+        self.bus.serve(k.award(self.kind, self.agent_id), self._award)
+
+    async def _bid(self, req: Request) -> None:
+        ann = req.decode(Announce)
+        reply = await self.on_bid(ann)
+        req.reply(self.bus.keys.bid(self.kind, self.agent_id), reply)
+
+    async def _award(self, req: Request) -> None:
+        award = req.decode(AwardMsg)
+        reply = await self.on_award(award)
+        req.reply(self.bus.keys.award(self.kind, self.agent_id), reply)
