@@ -13,7 +13,7 @@ build of MuJoCo).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -50,7 +50,7 @@ class SimParams:
     """Tuning of the simulator.
 
     Requires: positive limits where given.
-    Provides: ``drive_accel_factor`` — the motor drivers' set-point ramp; ``wheel_speed_max_radps`` — the motor
+    Provides: ``contact_release_s`` — contact debouncing; ``drive_accel_factor`` — the motor drivers' set-point ramp; ``wheel_speed_max_radps`` — the motor
     speed limit; ``None`` means the speed a wheel needs for the
     robot's own (v_max, ω_max), i.e. (v_max + ω_max · track/2) / wheel radius, so any command within the
     robot's limits is reachable. A command that needs a faster wheel is scaled down on both wheels alike (the
@@ -62,7 +62,9 @@ class SimParams:
     """Drive-controller ramp: the set-point (v, ω) moves towards the command at most ``factor · a_x_max`` and
     ``factor · ω̇_max`` (the robot's limits); ``None``: set-points jump (a step from +v_max to -v_max then
     pitches the robot onto its nose, as a real one would)."""
-    scene: SceneParams = SceneParams()
+    contact_release_s: float = 0.1
+    """A contact has ended once the two entities were apart this long (debounces chattering contacts)."""
+    scene: SceneParams = field(default_factory=SceneParams)
 
 
 class PlantSim:
@@ -168,7 +170,12 @@ class PlantSim:
             geom_entity[gid(obstacle.id)] = len(self._entity_names)
             self._entity_names.append(obstacle.id)
         self._geom_entity = geom_entity
-        self._active_pairs: set[tuple[int, int]] = set()
+        self._last_seen: dict[tuple[int, int], int] = {}  # entity pair -> step it was last in contact
+        release_s = self.params.contact_release_s
+        if not (math.isfinite(release_s) and release_s >= 0):
+            raise PlantError(f"SimParams.contact_release_s={release_s} must be >= 0")
+        self._release_steps = max(1, round(release_s / self.timestep_s))
+        self._step_count = 0
         mujoco.mj_forward(self.model, self.data)
 
     # Time -------------------------------------------------------------------------------------------------
@@ -219,18 +226,21 @@ class PlantSim:
     def step(self, n: int = 1) -> list[Contact]:
         """Advance ``n`` physics steps; return the contacts that started during them, in order.
 
-        A contact between two entities (robot-robot, robot-wall/machine/station) is reported once when it starts
-        and again only after it has ended for at least one step.
+        A contact between two entities (robot-robot, robot-wall/machine/station) is reported when it starts;
+        it counts as ended (and may be reported again) only after the two have been apart for
+        ``SimParams.contact_release_s`` — a robot pushing against a wall chatters in and out of contact.
         Raises: PlantError when the physics state becomes non-finite.
         """
         if n < 0:
             raise PlantError(f"cannot step a negative number of steps ({n})")
         m, d = self.model, self.data
         entity = self._geom_entity
-        active = self._active_pairs
+        last_seen = self._last_seen
+        release = self._release_steps
         started: list[Contact] = []
         mj_step = mujoco.mj_step
         vw, target, ramp = self._vw, self._vw_target, self._ramp
+        k_step = self._step_count
         for _ in range(n):
             if self._ramping:
                 # NOTE: the drivers ramp v and ω (not each wheel), so the path's curvature is kept while ramping;
@@ -239,46 +249,28 @@ class PlantSim:
                 self._set_wheels()
                 self._ramping = not np.array_equal(vw, target)
             mj_step(m, d)
-            ncon = d.ncon
-            if ncon == 0:
-                if active:
-                    active = set()
+            k_step += 1
+            if d.ncon == 0:
                 continue
             ent = entity[d.contact.geom]
             hit = np.flatnonzero((ent[:, 0] >= 0) & (ent[:, 1] >= 0))
             if hit.size == 0:
-                if active:
-                    active = set()
                 continue
-            active, new = self._scan(hit, ent, active)
-            if new:
-                t = float(d.time)
-                for k, (a, b) in new:
+            for k in hit.tolist():
+                a, b = int(ent[k, 0]), int(ent[k, 1])
+                pair = (a, b) if a < b else (b, a)
+                seen = last_seen.get(pair)
+                last_seen[pair] = k_step
+                if seen is None or k_step - seen > release:
                     pos = d.contact.pos[k]
-                    started.append(Contact(a=self._entity_names[a], b=self._entity_names[b], t_s=t,
-                                           pos_m=(float(pos[0]), float(pos[1]))))
-        self._active_pairs = active
+                    started.append(Contact(a=self._entity_names[pair[0]], b=self._entity_names[pair[1]],
+                                           t_s=float(d.time), pos_m=(float(pos[0]), float(pos[1]))))
+        self._step_count = k_step
         if not np.isfinite(d.qpos).all():
             raise PlantError(f"plant physics diverged at t={d.time:.4f} s")
         if self._carrying.any():
             self._move_pallets()
         return started
-
-    @staticmethod
-    def _scan(
-        hit: np.ndarray, ent: np.ndarray, previous: set[tuple[int, int]]
-    ) -> tuple[set[tuple[int, int]], list[tuple[int, tuple[int, int]]]]:
-        current: set[tuple[int, int]] = set()
-        new: list[tuple[int, tuple[int, int]]] = []
-        for k in hit.tolist():
-            a, b = int(ent[k, 0]), int(ent[k, 1])
-            pair = (a, b) if a < b else (b, a)
-            if pair in current:
-                continue
-            current.add(pair)
-            if pair not in previous:
-                new.append((k, pair))
-        return current, new
 
     def step_for(self, duration_s: float) -> list[Contact]:
         """Advance ``round(duration_s / timestep)`` steps (see ``step``)."""
