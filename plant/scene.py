@@ -106,14 +106,20 @@ def entity_rgba(scenario: Scenario) -> dict[str, tuple[float, float, float, floa
     Robots are saturated and bright, machines mid-tone, stations and walls pale, so that kinds are told apart too.
     """
     colours: dict[str, tuple[float, float, float, float]] = {}
-    for i, r in enumerate(scenario.robots):
-        colours[r.id] = r.rgba if r.rgba is not None else _distinct_rgba(i, saturation=0.85, value=0.95, hue0=0.0)
-    for i, m in enumerate(scenario.machines):
-        colours[m.id] = _distinct_rgba(i, saturation=0.55, value=0.7, hue0=0.55)
-    for i, s in enumerate(scenario.stations):
-        colours[s.id] = _distinct_rgba(i, saturation=0.35, value=0.85, hue0=0.3)
-    for i, w in enumerate(scenario.walls):
-        colours[w.id] = _distinct_rgba(i, saturation=0.08, value=0.55 + 0.1 * (i % 3), hue0=0.1)
+    kinds = [
+        ([r.id for r in scenario.robots], 0.85, 0.95),
+        ([m.id for m in scenario.machines], 0.6, 0.75),
+        ([x.id for x in scenario.stations], 0.45, 0.9),
+        ([w.id for w in scenario.walls], 0.12, 0.6),
+    ]
+    i = 0  # one hue sequence over all entities, so no two ids share a hue
+    for ids, saturation, value in kinds:
+        for ident in ids:
+            colours[ident] = _distinct_rgba(i, saturation=saturation, value=value, hue0=0.0)
+            i += 1
+    for r in scenario.robots:
+        if r.rgba is not None:
+            colours[r.id] = r.rgba
     return colours
 
 
@@ -169,6 +175,7 @@ def build_robot_spec(
     dark = [0.12, 0.12, 0.12, 1.0]
     light = [min(1.0, c * 0.5 + 0.5) for c in rgba[:3]] + [1.0]
 
+    _add_matte(spec)
     chassis = spec.worldbody.add_body(name="chassis")
     chassis.add_freejoint(name="root")
     # NOTE: an unset ipos (NaN) makes the compiler put the centre of mass at the body's pos in its parent;
@@ -183,6 +190,7 @@ def build_robot_spec(
         size=[R, h / 2, 0.0],
         pos=[0.0, 0.0, z_bottom + h / 2],
         rgba=list(rgba),
+        material="matte",
         contype=CHASSIS_BIT,
         conaffinity=CHASSIS_BIT | OBSTACLE_BIT | FLOOR_BIT,
         friction=list(params.chassis_friction),
@@ -321,6 +329,11 @@ def build_robot_spec(
     return spec
 
 
+def _add_matte(spec: mujoco.MjSpec) -> None:
+    # Low specular so that flat tops seen from the top camera keep their colour under the headlight.
+    spec.add_material(name="matte", specular=0.05, shininess=0.1, reflectance=0.0)
+
+
 def _wheel_speed_max_radps(body: RobotBody, limits: RobotLimits) -> float:
     """The fastest a wheel needs to turn for any (v, ω) within the limits."""
     return (limits.v_max_mps + limits.omega_max_radps * body.track_m / 2) / body.wheel_radius_m
@@ -341,17 +354,19 @@ def _add_static(
         size=[box.size_x_m / 2, box.size_y_m / 2, height_m / 2],
         pos=[0.0, 0.0, height_m / 2],
         rgba=list(rgba),
+        material="matte",
         contype=OBSTACLE_BIT,
         conaffinity=CHASSIS_BIT,
     )
     # A darker top plate reads well from the top camera; the site carries the id as its render label.
-    darker = [c * 0.7 for c in rgba[:3]] + [1.0]
+    darker = [c * 0.85 for c in rgba[:3]] + [1.0]
     body.add_geom(
         name=f"{ident}/top",
         type=mujoco.mjtGeom.mjGEOM_BOX,
         size=[box.size_x_m / 2 * 0.8, box.size_y_m / 2 * 0.8, 0.003],
         pos=[0.0, 0.0, height_m + 0.003],
         rgba=darker,
+        material="matte",
         contype=0,
         conaffinity=0,
         group=VISUAL_GROUP,
@@ -397,8 +412,10 @@ def build_spec(
     spec.visual.global_.offwidth = params.offscreen_width_px
     spec.visual.global_.offheight = params.offscreen_height_px
     spec.visual.quality.shadowsize = 2048
-    spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
-    spec.visual.headlight.diffuse = [0.45, 0.45, 0.45]
+    spec.visual.headlight.ambient = [0.3, 0.3, 0.3]
+    spec.visual.headlight.diffuse = [0.35, 0.35, 0.35]
+    spec.visual.headlight.specular = [0.05, 0.05, 0.05]
+    _add_matte(spec)
     spec.stat.extent = max(scenario.floor.width_m, scenario.floor.height_m)
 
     w, h = scenario.floor.width_m, scenario.floor.height_m
@@ -429,7 +446,8 @@ def build_spec(
     )
     spec.worldbody.add_light(
         name="sun", pos=[w / 2, h / 2, 2.5 * max(w, h)], dir=[0.2, 0.3, -1.0],
-        type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.6, 0.6, 0.6], castshadow=True,
+        type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.45, 0.45, 0.45], specular=[0.05, 0.05, 0.05],
+        castshadow=True,
     )
     spec.worldbody.add_camera(
         name="top", pos=[w / 2, h / 2, 2.0 * max(w, h)], quat=[1.0, 0.0, 0.0, 0.0],
