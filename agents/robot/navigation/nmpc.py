@@ -165,6 +165,19 @@ class NmpcResult:
         return self.status is not NmpcStatus.FAILED_BRAKING
 
 
+@dataclass(frozen=True, kw_only=True)
+class Prepared:
+    """The numeric data of one tick's NLP (see ``Nmpc.prepare``)."""
+
+    par: np.ndarray  # the packed parameter vector
+    x_init: np.ndarray  # [x, y, θ, s, d, v_prev, ω_prev]
+    nb_xy: np.ndarray  # (max_neighbours, N, 2) neighbour positions for k = 1..N
+    neighbours_used: tuple[str, ...]
+    s_m: float
+    d_m: float
+    xy_m: np.ndarray
+
+
 @dataclass
 class _Path:
     waypoints: np.ndarray  # (M, 2)
@@ -412,6 +425,11 @@ class Nmpc:
     def horizon_steps(self) -> int:
         return self._n
 
+    @property
+    def parameter_size(self) -> int:
+        """Length of the packed parameter vector (``Prepared.par``)."""
+        return self._np
+
     # ------------------------------------------------------------------ step
     def step(
         self,
@@ -435,38 +453,9 @@ class Nmpc:
             bad = np.array([x_m, y_m, yaw_rad, 0.0, 0.0, self._u_prev[0], self._u_prev[1]], dtype=float)
             return self._brake(bad, 0.0, solver or p.solver, {}, "non-finite posture", math.nan,
                                math.nan, math.nan, ())
-        xy0 = np.array([x_m, y_m], dtype=float)
-        self._seg = path.advance(self._seg, xy0)
-        # Position estimates per stage: the shifted previous prediction (the current posture first).
-        est = np.repeat(xy0[None, :], n + 1, axis=0)
-        if self._x_warm is not None:
-            xs = self._x_warm_states()
-            est[1:n] = xs[2 : n + 1, :2]
-            est[n] = xs[n, :2]
-        segs = np.empty(n + 1, dtype=int)
-        i = self._seg
-        stage = np.empty((n + 1, NSTAGE_P))
-        a_dec = p.goal_decel_fraction * p.a_x_max_mps2
-        for k in range(n + 1):
-            i = path.advance(i, est[k]) if k > 0 else i
-            segs[k] = i
-            rem = path.remaining(i, est[k])
-            vd = min(p.v_desired_mps, math.sqrt(2.0 * a_dec * abs(rem)))
-            stage[k] = [path.anchors[i, 0], path.anchors[i, 1], path.phi[i], vd if rem > 0 else 0.0]
-        s0, d0 = path.sd(self._seg, xy0)
-        u_prev = np.clip(
-            self._u_prev,
-            [-p.v_max_mps if p.allow_reverse else 0.0, -p.omega_max_radps],
-            [p.v_max_mps, p.omega_max_radps],
-        )
-        # The measured heading, unwrapped near the path angle so that cos/sin stay smooth.
-        phi0 = path.phi[self._seg]
-        th0 = phi0 + math.atan2(math.sin(yaw_rad - phi0), math.cos(yaw_rad - phi0))
-        x_init = np.array([x_m, y_m, th0, s0, d0, u_prev[0], u_prev[1]])
-        nb_par, used = self._neighbour_params(xy0, neighbours)
-        par = np.concatenate([stage.ravel(), nb_par, x_init])
-
-        nb_xy = nb_par.reshape(self._m, n, 2)
+        pr = self.prepare(x_m, y_m, yaw_rad, neighbours=neighbours)
+        par, x_init, nb_xy, used = pr.par, pr.x_init, pr.nb_xy, pr.neighbours_used
+        s0, d0, xy0, u_prev = pr.s_m, pr.d_m, pr.xy_m, x_init[5:7]
         name = solver or p.solver
         warm = self._x_warm is not None
         t0 = time.perf_counter()
@@ -516,6 +505,64 @@ class Nmpc:
             slack_max_m2=slack, segment_index=self._seg, s_m=s0, d_m=d0, remaining_m=rem0,
             neighbours_used=used, message=msg,
         )
+
+    def prepare(
+        self,
+        x_m: float,
+        y_m: float,
+        yaw_rad: float,
+        *,
+        neighbours: Sequence[NeighbourPrediction] = (),
+        estimate_xy_m: np.ndarray | None = None,
+    ) -> Prepared:
+        """Step B: path coordinates, per-stage segments and v_D, neighbour slots -> the parameter vector.
+
+        Advances the active segment. The stage segments come from ``estimate_xy_m`` (a previous
+        prediction, (N+1, 2)) if given, else from this controller's shifted last solution.
+        Public so that a baseline can solve the very same problem.
+        """
+        if self._path is None:
+            raise ControlError("Nmpc.prepare called before set_path")
+        p, n, path = self.params, self._n, self._path
+        xy0 = np.array([x_m, y_m], dtype=float)
+        self._seg = path.advance(self._seg, xy0)
+        # Position estimates per stage: the shifted previous prediction (the current posture first).
+        est = np.repeat(xy0[None, :], n + 1, axis=0)
+        if estimate_xy_m is not None:
+            pred = np.asarray(estimate_xy_m, dtype=float)[:, :2]
+            est[1:n] = pred[2 : n + 1]
+            est[n] = pred[n]
+        elif self._x_warm is not None:
+            xs = self._x_warm_states()
+            est[1:n] = xs[2 : n + 1, :2]
+            est[n] = xs[n, :2]
+        segs = np.empty(n + 1, dtype=int)
+        i = self._seg
+        stage = np.empty((n + 1, NSTAGE_P))
+        a_dec = p.goal_decel_fraction * p.a_x_max_mps2
+        for k in range(n + 1):
+            i = path.advance(i, est[k]) if k > 0 else i
+            segs[k] = i
+            rem = path.remaining(i, est[k])
+            vd = min(p.v_desired_mps, math.sqrt(2.0 * a_dec * abs(rem)))
+            stage[k] = [path.anchors[i, 0], path.anchors[i, 1], path.phi[i], vd if rem > 0 else 0.0]
+        s0, d0 = path.sd(self._seg, xy0)
+        u_prev = np.clip(
+            self._u_prev,
+            [-p.v_max_mps if p.allow_reverse else 0.0, -p.omega_max_radps],
+            [p.v_max_mps, p.omega_max_radps],
+        )
+        # The measured heading, unwrapped near the path angle so that cos/sin stay smooth.
+        phi0 = path.phi[self._seg]
+        th0 = phi0 + math.atan2(math.sin(yaw_rad - phi0), math.cos(yaw_rad - phi0))
+        x_init = np.array([x_m, y_m, th0, s0, d0, u_prev[0], u_prev[1]])
+        nb_par, used = self._neighbour_params(xy0, neighbours)
+        par = np.concatenate([stage.ravel(), nb_par, x_init])
+        return Prepared(
+            par=par, x_init=x_init, nb_xy=nb_par.reshape(self._m, n, 2), neighbours_used=used,
+            s_m=s0, d_m=d0, xy_m=xy0,
+        )
+
 
     def note_applied(self, v_mps: float, omega_radps: float) -> None:
         """Tell the controller that a different command was applied (e.g. an override)."""
