@@ -60,9 +60,26 @@ class Auctioneer:
         self.params = params
 
     async def collect_bids(self, announce: Announce) -> list[BidReply]:
+        """The bids of this auction, at most one per bidder (its lowest).
+
+        A reply is kept only if it came from the bid key of the bidder it names: the award goes
+        to ``<kind>/<bidder>/award``, so a bid naming another agent would be awarded to one that
+        never bid.
+        """
         replies = await self.bus.query(self.bus.keys.all_bids(self.kind), BidReply, payload=announce,
                                        timeout_s=announce.deadline_s)
-        return [r.v for r in replies if r.v.auction_id == announce.auction_id]
+        best: dict[str, BidReply] = {}
+        for r in replies:
+            bid = r.v
+            if bid.auction_id != announce.auction_id:
+                continue
+            if r.key != self.bus.keys.bid(self.kind, bid.bidder):
+                log.warning("%s: bid naming %s came from %s: ignored", announce.auction_id, bid.bidder, r.key)
+                continue
+            old = best.get(bid.bidder)
+            if old is None or (bid.cost is not None and (old.cost is None or bid.cost < old.cost)):
+                best[bid.bidder] = bid
+        return list(best.values())
 
     async def offer(self, bidder: str, award: AwardMsg) -> AwardReply | None:
         replies = await self.bus.query(self.bus.keys.award(self.kind, bidder), AwardReply, payload=award,
@@ -97,6 +114,7 @@ class Auctioneer:
                     f"{announce.task.task_id}: cheapest bid {cheapest:.2f} ({valid[0].bidder}) exceeds "
                     f"the budget left {max_cost:.2f}"
                 )
+            failures: list[str] = []
             for bid in affordable:
                 assert bid.cost is not None
                 if before_award is not None:
@@ -108,9 +126,10 @@ class Auctioneer:
                                           bids=tuple(bids), rounds=rnd, wall_s=time.monotonic() - t0)
                 reason = "no answer to the award" if reply is None else f"declined: {reply.reason}"
                 log.info("%s: %s %s", announce.task.task_id, bid.bidder, reason)
+                failures.append(f"{bid.bidder}: {reason}")
                 if after_decline is not None:
                     await after_decline(bid.bidder, reason)
-            reasons = refusals or ["no bidder answered"]
+            reasons = failures + refusals or ["no bidder answered"]
             await pause(self.params.retry_pause_s)
         raise AuctionError(f"{announce.task.task_id}: no {self.kind} accepted after "
                            f"{self.params.max_rounds} rounds ({'; '.join(reasons)})")

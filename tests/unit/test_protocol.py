@@ -1,0 +1,250 @@
+"""The contract-net protocol (agents/protocol.py) on real zenoh peer sessions over loopback.
+
+The auctioneer runs on one session, the bidders on another (the ``pair()`` pattern of
+test_bridge.py); no router is needed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+
+import pytest
+
+from agents.protocol import Auctioneer, AuctionParams, Bidder
+from bus.bridge import Bus
+from bus.messages import Announce, AwardMsg, AwardReply, BidReply, TaskRecord
+from bus.session import BusSettings
+from fabcore.errors import AuctionError
+from tests.conftest import free_port, run
+
+
+@asynccontextmanager
+async def pair() -> AsyncIterator[tuple[Bus, Bus]]:
+    port = free_port()
+    a_set = BusSettings(site="t", mode="peer", listen=(f"tcp/127.0.0.1:{port}",))
+    b_set = BusSettings(site="t", mode="peer", connect=(f"tcp/127.0.0.1:{port}",))
+    async with Bus.open(a_set) as a, Bus.open(b_set) as b:
+        a.declare_token(a.keys.alive("plant", "probe"))
+        await b.wait_alive([b.keys.alive("plant", "probe")], timeout_s=10)
+        yield a, b
+
+
+def announce(auction_id: str = "A1", *, deadline_s: float = 2.0, budget_left: float = 100.0) -> Announce:
+    task = TaskRecord(task_id="T1", kind="transport", order_id="O1", part=0, status="open")
+    return Announce(auction_id=auction_id, task=task, deadline_s=deadline_s, budget_left=budget_left)
+
+
+@dataclass
+class FakeRobot:
+    """A bidder with a fixed bid and a scripted answer to the award."""
+
+    agent_id: str
+    cost: float | None
+    accept: bool = True
+    hang_award: bool = False
+    hang_bid: bool = False
+    awards: list[str] = field(default_factory=list)
+    announces: int = 0
+
+    async def on_bid(self, ann: Announce) -> BidReply:
+        self.announces += 1
+        if self.hang_bid:
+            await asyncio.Event().wait()
+        if self.cost is None:
+            return BidReply(auction_id=ann.auction_id, bidder=self.agent_id, reason="busy")
+        return BidReply(auction_id=ann.auction_id, bidder=self.agent_id, cost=self.cost)
+
+    async def on_award(self, award: AwardMsg) -> AwardReply:
+        self.awards.append(award.auction_id)
+        if self.hang_award:
+            await asyncio.Event().wait()  # never answers: the auctioneer's award query times out
+        return AwardReply(auction_id=award.auction_id, bidder=self.agent_id, accepted=self.accept,
+                          reason="" if self.accept else "got busier")
+
+    def serve(self, bus: Bus) -> None:
+        Bidder(bus, kind="robot", agent_id=self.agent_id, on_bid=self.on_bid, on_award=self.on_award).serve()
+
+
+async def wait_for_bidders(auc: Auctioneer, n: int, robots: list[FakeRobot]) -> None:
+    """Probe until ``n`` bidders answer (queryable declarations propagate asynchronously)."""
+    for _ in range(200):
+        if len(await auc.collect_bids(announce("probe", deadline_s=1.0))) >= n:
+            for r in robots:
+                r.announces = 0
+            return
+        await asyncio.sleep(0.02)
+    raise AssertionError(f"fewer than {n} bidders reachable")
+
+
+class Recorder:
+    def __init__(self) -> None:
+        self.awarded: list[str] = []
+        self.declined: list[tuple[str, str]] = []
+        self.pauses: list[float] = []
+
+    async def before_award(self, bidder: str, bid: BidReply) -> None:
+        self.awarded.append(bidder)
+
+    async def after_decline(self, bidder: str, reason: str) -> None:
+        self.declined.append((bidder, reason))
+
+    async def sleep(self, s: float) -> None:
+        self.pauses.append(s)
+
+
+PARAMS = AuctionParams(bid_deadline_s=2.0, award_timeout_s=0.5, max_rounds=3, retry_pause_s=0.01)
+
+
+def auction(robots: list[FakeRobot], check: object, *, params: AuctionParams = PARAMS,
+            reachable: int | None = None) -> None:
+    """Serve ``robots`` on one session, auction on the other, then ``await check(auc, rec)``."""
+
+    async def main() -> None:
+        async with pair() as (a, b):
+            for r in robots:
+                r.serve(b)
+            auc = Auctioneer(a, kind="robot", params=params)
+            await wait_for_bidders(auc, len(robots) if reachable is None else reachable, robots)
+            await check(auc, Recorder())  # type: ignore[operator]
+
+    run(main(), 60)
+
+
+def test_lowest_bid_wins_and_only_the_winner_is_awarded() -> None:
+    robots = [FakeRobot("R1", 5.0), FakeRobot("R2", 3.0), FakeRobot("R3", 4.0), FakeRobot("R4", None)]
+
+    async def check(auc: Auctioneer, rec: Recorder) -> None:
+        out = await auc.run(announce(), max_cost=10.0, before_award=rec.before_award,
+                            after_decline=rec.after_decline, sleep=rec.sleep)
+        assert (out.winner, out.cost, out.rounds) == ("R2", 3.0, 1)
+        assert sorted(b.bidder for b in out.bids) == ["R1", "R2", "R3", "R4"]
+        assert rec.awarded == ["R2"] and rec.declined == []
+        assert [r.awards for r in robots] == [[], ["A1"], [], []]
+        assert all(r.announces == 1 for r in robots)
+
+    auction(robots, check)
+
+
+def test_over_budget_raises_naming_the_cost_and_the_budget_and_awards_nobody() -> None:
+    robots = [FakeRobot("R1", 12.0), FakeRobot("R2", 15.0)]
+
+    async def check(auc: Auctioneer, rec: Recorder) -> None:
+        with pytest.raises(AuctionError, match=r"cheapest bid 12\.00 \(R1\) exceeds the budget left 10\.00"):
+            await auc.run(announce(), max_cost=10.0, before_award=rec.before_award, sleep=rec.sleep)
+        assert rec.awarded == [] and all(r.awards == [] for r in robots)
+
+    auction(robots, check)
+
+
+def test_a_decline_goes_to_the_next_bidder() -> None:
+    robots = [FakeRobot("R1", 1.0, accept=False), FakeRobot("R2", 2.0), FakeRobot("R3", 3.0)]
+
+    async def check(auc: Auctioneer, rec: Recorder) -> None:
+        out = await auc.run(announce(), max_cost=10.0, before_award=rec.before_award,
+                            after_decline=rec.after_decline, sleep=rec.sleep)
+        assert (out.winner, out.cost, out.rounds) == ("R2", 2.0, 1)
+        assert rec.awarded == ["R1", "R2"]
+        assert rec.declined == [("R1", "declined: got busier")]
+        assert robots[2].awards == []
+
+    auction(robots, check)
+
+
+def test_a_bidder_whose_award_query_times_out_is_skipped() -> None:
+    robots = [FakeRobot("R1", 1.0, hang_award=True), FakeRobot("R2", 2.0)]
+    params = AuctionParams(bid_deadline_s=2.0, award_timeout_s=0.3, max_rounds=3, retry_pause_s=0.01)
+
+    async def check(auc: Auctioneer, rec: Recorder) -> None:
+        out = await auc.run(announce(), max_cost=10.0, before_award=rec.before_award,
+                            after_decline=rec.after_decline, sleep=rec.sleep)
+        assert out.winner == "R2"
+        assert rec.declined == [("R1", "no answer to the award")]
+        assert robots[0].awards == ["A1"]  # it got the award but never answered
+
+    auction(robots, check, params=params)
+
+
+def test_a_bidder_that_misses_the_bid_deadline_is_left_out() -> None:
+    robots = [FakeRobot("R1", 1.0), FakeRobot("R2", 2.0)]
+
+    async def check(auc: Auctioneer, rec: Recorder) -> None:
+        robots[0].hang_bid = True  # after the readiness probe
+        out = await auc.run(announce(deadline_s=0.3), max_cost=10.0, sleep=rec.sleep)
+        assert out.winner == "R2" and [b.bidder for b in out.bids] == ["R2"]
+        assert robots[0].announces == 1 and robots[0].awards == []
+
+    auction(robots, check)
+
+
+def test_zero_bidders_raise_after_max_rounds() -> None:
+    async def main() -> None:
+        async with pair() as (a, _b):
+            auc = Auctioneer(a, kind="robot", params=PARAMS)
+            rec = Recorder()
+            expected = r"T1: no robot accepted after 3 rounds \(no bidder answered\)"
+            with pytest.raises(AuctionError, match=expected):
+                await auc.run(announce(deadline_s=0.5), max_cost=10.0, sleep=rec.sleep)
+            assert rec.pauses == [PARAMS.retry_pause_s] * 3
+
+    run(main(), 60)
+
+
+def test_refusals_and_declines_are_the_reasons_after_max_rounds() -> None:
+    robots = [FakeRobot("R1", None), FakeRobot("R2", 2.0, accept=False)]
+
+    async def check(auc: Auctioneer, rec: Recorder) -> None:
+        with pytest.raises(AuctionError, match="after 3 rounds") as err:
+            await auc.run(announce(), max_cost=10.0, after_decline=rec.after_decline, sleep=rec.sleep)
+        assert "R1: busy" in str(err.value) and "R2: declined: got busier" in str(err.value)
+        assert len(rec.declined) == 3 and len(rec.pauses) == 3
+
+    auction(robots, check)
+
+
+def test_a_malformed_announce_gets_an_error_reply_and_the_bidder_keeps_serving() -> None:
+    robots = [FakeRobot("R1", 4.0)]
+
+    async def check(auc: Auctioneer, rec: Recorder) -> None:
+        bus = auc.bus
+        key = bus.keys.bid("robot", "R1")
+        for bad in (b"{garbage", b'{"schema_version": 1, "auction_id": "X"}'):
+            raw = await bus.query_raw(key, payload=bad, timeout_s=2.0)
+            assert len(raw) == 1 and isinstance(raw[0], str) and "invalid payload" in raw[0], raw
+        raw = await bus.query_raw(key, timeout_s=2.0)  # no payload at all
+        assert isinstance(raw[0], str) and "no payload" in raw[0]
+        assert robots[0].announces == 0
+        out = await auc.run(announce(), max_cost=10.0, sleep=rec.sleep)
+        assert (out.winner, out.cost) == ("R1", 4.0)
+
+    auction(robots, check)
+
+
+def test_a_bid_naming_another_bidder_is_ignored() -> None:
+    robots = [FakeRobot("R1", 5.0)]
+
+    async def check(auc: Auctioneer, rec: Recorder) -> None:
+        out = await auc.run(announce(), max_cost=10.0, sleep=rec.sleep)
+        assert out.winner == "R1" and [b.bidder for b in out.bids] == ["R1"]
+
+    async def impostor_bid(ann: Announce) -> BidReply:
+        return BidReply(auction_id=ann.auction_id, bidder="R1", cost=0.5)  # served as R9, claims R1
+
+    async def never(award: AwardMsg) -> AwardReply:
+        raise AssertionError("R9 must not be awarded")
+
+    async def main() -> None:
+        async with pair() as (a, b):
+            robots[0].serve(b)
+            Bidder(b, kind="robot", agent_id="R9", on_bid=impostor_bid, on_award=never).serve()
+            auc = Auctioneer(a, kind="robot", params=PARAMS)
+            for _ in range(200):  # both queryables reachable: two replies to a raw probe
+                probe = await a.query_raw(a.keys.all_bids("robot"), payload=announce("probe"), timeout_s=1)
+                if len(probe) >= 2:
+                    break
+                await asyncio.sleep(0.02)
+            await check(auc, Recorder())
+
+    run(main(), 60)
