@@ -1,12 +1,12 @@
 """Headless rendering of the plant: PNG snapshots (top-down and perspective) and videos (MP4 or GIF).
 
 Requires: an OpenGL backend MuJoCo can use off-screen. On these machines that is EGL (``MUJOCO_GL=egl``).
-``MUJOCO_GL`` is honoured when set; when it is unset on a Linux host without a display the renderer makes an EGL
-context itself, so neither the CLI nor a test has to set the variable before mujoco is first imported (mujoco
-reads it only at import).
-Provides: ``Renderer`` (one off-screen context for a ``PlantSim``), ``render_snapshot``, ``Recorder`` (frames on
-simulated time, streamed to MP4 through imageio-ffmpeg or collected for a GIF) and ``render_main``, the entry
-point of ``microfab render SCENARIO --out DIR [--seconds S]``.
+``MUJOCO_GL`` is honoured when set; when it is unset on a Linux host without a display the renderer makes an
+EGL context itself, so neither the CLI nor a test has to set the variable before mujoco is first imported
+(mujoco reads it only at import).
+Provides: ``Renderer`` (one off-screen context for a ``PlantSim``), ``render_snapshot``, ``Recorder`` (frames
+on simulated time, streamed to MP4 through imageio-ffmpeg or collected for a GIF) and ``render_main``, the
+entry point of ``microfab render SCENARIO --out DIR [--seconds S]``.
 
 Robots, machines, stations and walls are coloured per id (``plant.scene.entity_rgba``) and labelled with their
 ids (MuJoCo site labels).
@@ -18,11 +18,11 @@ import argparse
 import math
 import os
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from collections.abc import Callable
 from types import TracebackType
-from typing import Literal
+from typing import Literal, Protocol
 
 import mujoco
 import numpy as np
@@ -49,12 +49,19 @@ class RenderParams:
     shadows: bool = False
 
 
-def _make_gl_context(width: int, height: int) -> object:
+class _GLContext(Protocol):
+    def make_current(self) -> None: ...
+    def free(self) -> None: ...
+
+
+def _make_gl_context(width: int, height: int) -> _GLContext:
     """An off-screen GL context: the backend named by MUJOCO_GL (egl, osmesa, glfw), EGL when it is unset on a
     Linux host without a display, otherwise the one mujoco picked at import."""
     backend = os.environ.get("MUJOCO_GL", "").strip().lower()
-    if not backend and sys.platform.startswith("linux") and not (
-        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    if (
+        not backend
+        and sys.platform.startswith("linux")
+        and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
     ):
         backend = "egl"
     try:
@@ -64,7 +71,8 @@ def _make_gl_context(width: int, height: int) -> object:
             from mujoco.osmesa import GLContext
         else:
             GLContext = mujoco.GLContext
-        return GLContext(width, height)
+        context: _GLContext = GLContext(width, height)
+        return context
     except Exception as err:  # ImportError, RuntimeError, OSError, or EGL errors, depending on the backend
         raise PlantError(
             f"cannot create an off-screen OpenGL context with MUJOCO_GL={backend or '(default)'} ({err}); "
@@ -104,9 +112,7 @@ class Renderer:
         self._rgb = np.empty((height, width, 3), dtype=np.uint8)
         self._closed = False
         self.width, self.height = width, height
-        self._cam = {
-            v: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, v) for v in VIEWS
-        }
+        self._cam = {v: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, v) for v in VIEWS}
         if min(self._cam.values()) < 0:
             raise PlantError("plant model lacks the 'top' and 'perspective' cameras")
         # Fit the orthographic top camera's vertical extent to the floor for this aspect ratio.
@@ -124,7 +130,9 @@ class Renderer:
     def _site_names_visible(self) -> None:
         # Only sites named exactly by an entity id carry labels; other sites are hidden (group 5).
         m = self.sim.model
-        ids = {*self.sim.robot_ids, *(o.id for o in self.sim.scenario.obstacles())}
+        sc = self.sim.scenario
+        ids = {*self.sim.robot_ids, *(w.id for w in sc.walls), *(x.id for x in sc.machines)}
+        ids |= {x.id for x in sc.stations}
         for s in range(m.nsite):
             if mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_SITE, s) not in ids:
                 m.site_group[s] = 5
@@ -199,8 +207,8 @@ def render_snapshot(
 class Recorder:
     """Frames of a run at ``fps`` of simulated time, written as MP4 (H.264, imageio-ffmpeg) or GIF.
 
-    Requires: a path ending in ``.mp4`` or ``.gif``; even ``width`` and ``height`` for MP4 (multiples of 16 avoid
-    any rescaling).
+    Requires: a path ending in ``.mp4`` or ``.gif``; even ``width`` and ``height`` for MP4 (multiples of 16
+    avoid any rescaling).
     Provides: ``capture()`` (a frame now), ``maybe_capture()`` (a frame if the simulated time reached the next
     frame's time; call it after every ``sim.step``), ``frames``, ``close()`` (finishes the file; also on
     ``with`` exit).
@@ -236,8 +244,15 @@ class Recorder:
         if suffix == ".mp4":
             try:
                 self._writer = iio2.get_writer(
-                    self.path, format="FFMPEG", mode="I", fps=fps, codec="libx264", quality=7,
-                    macro_block_size=1, pixelformat="yuv420p", ffmpeg_log_level="error",
+                    self.path,
+                    format="FFMPEG",
+                    mode="I",
+                    fps=fps,
+                    codec="libx264",
+                    quality=7,
+                    macro_block_size=1,
+                    pixelformat="yuv420p",
+                    ffmpeg_log_level="error",
                 )
             except (OSError, RuntimeError) as err:
                 self._renderer.close()
@@ -247,22 +262,28 @@ class Recorder:
         self.frames = 0
         self._next_t_s = sim.time_s
 
-    def capture(self) -> None:
-        """Append a frame of the current state."""
+    def capture(self, repeat: int = 1) -> None:
+        """Append a frame of the current state (``repeat`` times: frame times that passed unseen)."""
         frame = self._renderer.render(self.view)
-        if self._writer is not None:
-            self._writer.append_data(frame)
-        elif self._gif_frames is not None:
-            self._gif_frames.append(frame)
-        self.frames += 1
-        self._next_t_s += 1.0 / self.fps
+        for _ in range(repeat):
+            if self._writer is not None:
+                self._writer.append_data(frame)
+            elif self._gif_frames is not None:
+                self._gif_frames.append(frame)
+        self.frames += repeat
+        self._next_t_s += repeat / self.fps
 
     def maybe_capture(self) -> bool:
-        """Capture a frame if the simulated time has reached the next frame's time; say whether it did."""
-        if self.sim.time_s + 1e-9 >= self._next_t_s:
-            self.capture()
-            return True
-        return False
+        """Capture if the simulated time has reached the next frame's time; say whether it did.
+
+        Called less often than ``fps``, it repeats the frame for every frame time that passed, so that the
+        video keeps simulated time.
+        """
+        due = math.floor((self.sim.time_s + 1e-9 - self._next_t_s) * self.fps) + 1
+        if due <= 0:
+            return False
+        self.capture(due)
+        return True
 
     def close(self) -> None:
         """Finish the video file."""
@@ -274,8 +295,13 @@ class Recorder:
                 import imageio.v3 as iio
 
                 if self._gif_frames:
-                    iio.imwrite(self.path, np.stack(self._gif_frames), extension=".gif",
-                                duration=1000.0 / self.fps, loop=0)
+                    iio.imwrite(
+                        self.path,
+                        np.stack(self._gif_frames),
+                        extension=".gif",
+                        duration=1000.0 / self.fps,
+                        loop=0,
+                    )
                 self._gif_frames = None
         except OSError as err:
             raise PlantError(f"cannot write video {self.path}: {err}") from err
@@ -299,8 +325,8 @@ class DemoScript:
     """The scripted commands of ``microfab render``.
 
     Every robot picks up its pallet at ``pick_at_s``, drives a gentle S-curve at ``v_mps`` with turn rate
-    ``omega_amp_radps`` · sin(2π t / ``period_s``), first turning towards the floor's centre, and drops the pallet
-    ``drop_before_end_s`` before the end. ``idle`` keeps every robot still.
+    ``omega_amp_radps`` · sin(2π t / ``period_s``), first turning towards the floor's centre, and drops the
+    pallet ``drop_before_end_s`` before the end. ``idle`` keeps every robot still.
     """
 
     v_mps: float = 0.25
@@ -369,7 +395,8 @@ def run_demo(
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(
         prog="microfab render",
-        description="Render a scenario headless: PNG snapshots (top, perspective) and a video of a scripted run.",
+        description="Render a scenario headless: PNG snapshots (top, perspective) and a video of a "
+        "scripted run.",
     )
     ap.add_argument("scenario", type=Path, help="scenario TOML file")
     ap.add_argument("--out", type=Path, required=True, help="output directory (created if missing)")
@@ -380,8 +407,12 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--video", choices=("mp4", "gif", "none"), default="mp4")
     ap.add_argument("--view", choices=VIEWS, default="perspective", help="camera of the video")
     ap.add_argument("--idle", action="store_true", help="keep the robots still instead of the demo script")
-    ap.add_argument("--snapshot-at", type=float, default=None,
-                    help="simulated time of the snapshots (default: the end of the run)")
+    ap.add_argument(
+        "--snapshot-at",
+        type=float,
+        default=None,
+        help="simulated time of the snapshots (default: the end of the run)",
+    )
     return ap.parse_args(argv)
 
 
@@ -397,7 +428,9 @@ def render_main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # argparse exits 2 on bad arguments, 0 on --help
         return int(exc.code or 0)
     if not (math.isfinite(args.seconds) and args.seconds >= 0):
-        print(f"microfab render: --seconds must be a non-negative number, not {args.seconds}", file=sys.stderr)
+        print(
+            f"microfab render: --seconds must be a non-negative number, not {args.seconds}", file=sys.stderr
+        )
         return 2
     try:
         scenario: Scenario = load_scenario(args.scenario)
@@ -427,11 +460,23 @@ def _render_run(scenario: Scenario, args: argparse.Namespace) -> list[Path]:
 
     recorder = None
     if args.video != "none":
-        recorder = Recorder(sim, out / f"{scenario.name}.{args.video}", args.fps, view=args.view,
-                            width=args.width, height=args.height)
+        recorder = Recorder(
+            sim,
+            out / f"{scenario.name}.{args.video}",
+            args.fps,
+            view=args.view,
+            width=args.width,
+            height=args.height,
+        )
     try:
-        run_demo(sim, args.seconds, script=DemoScript(idle=args.idle), recorder=recorder,
-                 snapshot=snapshots, snapshot_at_s=args.snapshot_at)
+        run_demo(
+            sim,
+            args.seconds,
+            script=DemoScript(idle=args.idle),
+            recorder=recorder,
+            snapshot=snapshots,
+            snapshot_at_s=args.snapshot_at,
+        )
     finally:
         if recorder is not None:
             recorder.close()

@@ -6,20 +6,22 @@ Provides: ``build_spec`` (the whole floor, not compiled), ``build_robot_spec`` (
 robot with the prefix ``"<robot id>/"``), the name conventions (``robot_part``, ``pallet_body``) and the
 colour of every entity (``entity_rgba``).
 
-The robot (its body frame = the chassis frame, origin at the midpoint of the drive axle at axle height, x forward,
-z up): a chassis disc of ``chassis_radius_m`` centred on the axle midpoint, so that the posture point is both the
-unicycle reference point and the centre of the disc the safety distance δ is measured between; two drive wheels on
-hinge joints with velocity servos (``motor_kv``, ``motor_torque_max_nm``, ``motor_armature_kgm2`` reflected rotor
-inertia); a castor behind the axle (vertical swivel hinge, a trailing fork and a wheel hinge); the centre of mass
-between the axle and the castor. Collision geometry: the wheels are spheres (one contact point each on the floor,
-cheap and smooth), the chassis a cylinder that collides with other chassis and with walls, machines and stations.
+The robot (its body frame = the chassis frame, origin at the midpoint of the drive axle at axle height, x
+forward, z up): a chassis disc of ``chassis_radius_m`` centred on the axle midpoint, so that the posture point
+is both the unicycle reference point and the centre of the disc the safety distance δ is measured between; two
+drive wheels on hinge joints with velocity servos (``motor_kv``, ``motor_torque_max_nm``,
+``motor_armature_kgm2`` reflected rotor inertia); a castor behind the axle (vertical swivel hinge, a trailing
+fork and a wheel hinge); the centre of mass between the axle and the castor. Collision geometry: the wheels
+are spheres (one contact point each on the floor, cheap and smooth), the chassis a cylinder that collides with
+other chassis and with walls, machines and stations.
 
-Collision bits (contype / conaffinity): floor 1, chassis 2, static obstacles 4, wheels 8. Wheels touch only the
-floor; a chassis touches other chassis, obstacles and (only if it tips over) the floor; obstacles never touch each
-other. Visual-only geoms have contype = conaffinity = 0.
+Collision bits (contype / conaffinity): floor 1, chassis 2, static obstacles 4, wheels 8. Wheels touch only
+the floor; a chassis touches other chassis, obstacles and (only if it tips over) the floor; obstacles never
+touch each other. Visual-only geoms have contype = conaffinity = 0.
 
-The pallet of each robot is a mocap body ``"<robot id>/pallet"``: visual only (no collision, no mass), hidden until
-it is first picked up; the simulator moves it with its robot while carried and leaves it where it was dropped.
+The pallet of each robot is a mocap body ``"<robot id>/pallet"``: visual only (no collision, no mass), hidden
+until it is first picked up; the simulator moves it with its robot while carried and leaves it where it was
+dropped.
 """
 
 from __future__ import annotations
@@ -68,7 +70,7 @@ class SceneParams:
     castor_wheel_friction: tuple[float, float, float] = (0.8, 0.005, 0.0001)
     chassis_friction: tuple[float, float, float] = (0.3, 0.005, 0.0001)
     contact_solref: tuple[float, float] = (0.01, 1.0)
-    solver: str = "newton"
+    solver: str = "cg"
     solver_iterations: int = 30
     solver_ls_iterations: int = 10
     cone: str = "pyramidal"
@@ -93,7 +95,9 @@ def pallet_body(robot_id: str) -> str:
     return f"{robot_id}/pallet"
 
 
-def _distinct_rgba(i: int, *, saturation: float, value: float, hue0: float) -> tuple[float, float, float, float]:
+def _distinct_rgba(
+    i: int, *, saturation: float, value: float, hue0: float
+) -> tuple[float, float, float, float]:
     # NOTE: golden-angle hue steps keep any number of ids distinct (neighbours far apart on the colour wheel).
     hue = (hue0 + i * 0.618033988749895) % 1.0
     r, g, b = colorsys.hsv_to_rgb(hue, saturation, value)
@@ -103,7 +107,8 @@ def _distinct_rgba(i: int, *, saturation: float, value: float, hue0: float) -> t
 def entity_rgba(scenario: Scenario) -> dict[str, tuple[float, float, float, float]]:
     """A distinct colour per robot, machine, station and wall id (a robot's own ``rgba`` wins).
 
-    Robots are saturated and bright, machines mid-tone, stations and walls pale, so that kinds are told apart too.
+    Robots are saturated and bright, machines mid-tone, stations and walls pale, so that kinds are told apart
+    too.
     """
     colours: dict[str, tuple[float, float, float, float]] = {}
     kinds = [
@@ -147,8 +152,13 @@ def _check_params(body: RobotBody, params: SceneParams) -> None:
             f"SceneParams.chassis_bottom_m={params.chassis_bottom_m} leaves no room for the castor wheel "
             f"(diameter {2 * body.castor_wheel_radius_m})"
         )
-    if body.castor_offset_m + params.castor_trail_m + body.castor_wheel_radius_m > body.chassis_radius_m + 0.03:
-        raise PlantError("castor_offset_m + castor trail + castor wheel radius reaches far beyond the chassis")
+    if (
+        body.castor_offset_m + params.castor_trail_m + body.castor_wheel_radius_m
+        > body.chassis_radius_m + 0.03
+    ):
+        raise PlantError(
+            "castor_offset_m + castor trail + castor wheel radius reaches far beyond the chassis"
+        )
 
 
 def build_robot_spec(
@@ -160,10 +170,11 @@ def build_robot_spec(
 ) -> mujoco.MjSpec:
     """One differential-drive robot with a castor, as a spec whose world body holds the body ``chassis``.
 
-    Requires: a RobotBody validated by the scenario; the robot's limits (they bound the wheel servo's ctrlrange).
+    Requires: a RobotBody validated by the scenario; the robot's limits (they bound the wheel servo's
+    ctrlrange).
     Provides: bodies ``chassis``, ``wheel_left``, ``wheel_right``, ``castor_swivel``, ``castor_wheel``; joints
-    ``root`` (free) and the four hinges of the same names as their bodies; velocity actuators ``motor_left`` and
-    ``motor_right``; collision geom ``chassis``. Meant to be attached with a prefix (see ``build_spec``).
+    ``root`` (free) and the four hinges of the same names as their bodies; velocity actuators ``motor_left``
+    and ``motor_right``; collision geom ``chassis``. Meant to be attached with a prefix (see ``build_spec``).
     """
     _check_params(body, params)
     spec = mujoco.MjSpec()
@@ -209,7 +220,9 @@ def build_robot_spec(
         group=VISUAL_GROUP,
         mass=0.0,
     )
-    chassis.add_site(name="deck", pos=[0.0, 0.0, z_bottom + h], size=[0.005, 0.0, 0.0], rgba=[0.1, 0.1, 0.1, 1.0])
+    chassis.add_site(
+        name="deck", pos=[0.0, 0.0, z_bottom + h], size=[0.005, 0.0, 0.0], rgba=[0.1, 0.1, 0.1, 1.0]
+    )
 
     i_wheel_axis = params.wheel_mass_kg * r_w * r_w / 2
     i_wheel_dia = params.wheel_mass_kg * (3 * r_w * r_w + body.wheel_width_m**2) / 12
@@ -259,8 +272,9 @@ def build_robot_spec(
             group=VISUAL_GROUP,
             mass=0.0,
         )
-        act = spec.add_actuator(name=f"motor_{side}", target=f"wheel_{side}",
-                                trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act = spec.add_actuator(
+            name=f"motor_{side}", target=f"wheel_{side}", trntype=mujoco.mjtTrn.mjTRN_JOINT
+        )
         act.set_to_velocity(kv=body.motor_kv)
         act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
         act.forcerange = [-body.motor_torque_max_nm, body.motor_torque_max_nm]
@@ -371,7 +385,9 @@ def _add_static(
         conaffinity=0,
         group=VISUAL_GROUP,
     )
-    body.add_site(name=ident, pos=[0.0, 0.0, height_m + 0.05], size=[0.005, 0.0, 0.0], rgba=[0.1, 0.1, 0.1, 1.0])
+    body.add_site(
+        name=ident, pos=[0.0, 0.0, height_m + 0.05], size=[0.005, 0.0, 0.0], rgba=[0.1, 0.1, 0.1, 1.0]
+    )
 
 
 def build_spec(
@@ -382,7 +398,8 @@ def build_spec(
     Requires: a validated scenario. ``timestep_s`` defaults to ``scenario.plant.timestep_s``.
     Provides: the floor plane, walls / machines / stations as static bodies named by their ids, one robot per
     scenario robot attached with the prefix ``"<id>/"`` at its start pose, one pallet mocap body per robot,
-    sites named by entity ids (render labels), cameras ``top`` (orthographic) and ``perspective``, a light.
+    sites named by entity ids (render labels), a contact sensor ``"<id>/touch"`` per robot chassis, cameras
+    ``top`` (orthographic) and ``perspective``, a light.
     Raises: PlantError if the scene cannot be built.
     """
     params = params or SceneParams()
@@ -393,8 +410,11 @@ def build_spec(
     opt = spec.option
     opt.timestep = scenario.plant.timestep_s if timestep_s is None else timestep_s
     opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    solvers = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG,
-               "pgs": mujoco.mjtSolver.mjSOL_PGS}
+    solvers = {
+        "newton": mujoco.mjtSolver.mjSOL_NEWTON,
+        "cg": mujoco.mjtSolver.mjSOL_CG,
+        "pgs": mujoco.mjtSolver.mjSOL_PGS,
+    }
     if params.solver not in solvers:
         raise PlantError(f"SceneParams.solver={params.solver!r} must be one of {', '.join(solvers)}")
     opt.solver = solvers[params.solver]
@@ -429,8 +449,13 @@ def build_spec(
         height=64,
     )
     spec.add_texture(
-        name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
-        rgb1=[0.55, 0.6, 0.68], rgb2=[0.2, 0.22, 0.26], width=64, height=64,
+        name="sky",
+        type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
+        builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+        rgb1=[0.55, 0.6, 0.68],
+        rgb2=[0.2, 0.22, 0.26],
+        width=64,
+        height=64,
     )
     floor_mat = spec.add_material(name="floor", texrepeat=[w / 0.5, h / 0.5], reflectance=0.0)
     floor_mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "floor_grid"
@@ -445,26 +470,39 @@ def build_spec(
         solref=list(params.contact_solref),
     )
     spec.worldbody.add_light(
-        name="sun", pos=[w / 2, h / 2, 2.5 * max(w, h)], dir=[0.2, 0.3, -1.0],
-        type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.45, 0.45, 0.45], specular=[0.05, 0.05, 0.05],
+        name="sun",
+        pos=[w / 2, h / 2, 2.5 * max(w, h)],
+        dir=[0.2, 0.3, -1.0],
+        type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+        diffuse=[0.45, 0.45, 0.45],
+        specular=[0.05, 0.05, 0.05],
         castshadow=True,
     )
     spec.worldbody.add_camera(
-        name="top", pos=[w / 2, h / 2, 2.0 * max(w, h)], quat=[1.0, 0.0, 0.0, 0.0],
-        proj=mujoco.mjtProjection.mjPROJ_ORTHOGRAPHIC, fovy=1.05 * h,
+        name="top",
+        pos=[w / 2, h / 2, 2.0 * max(w, h)],
+        quat=[1.0, 0.0, 0.0, 0.0],
+        proj=mujoco.mjtProjection.mjPROJ_ORTHOGRAPHIC,
+        fovy=1.05 * h,
     )
     cam_pos = np.array([w * 0.5, -0.5 * max(w, h), 0.72 * max(w, h)])
     spec.worldbody.add_camera(
-        name="perspective", pos=cam_pos.tolist(), quat=_look_at_quat(cam_pos, np.array([w / 2, h * 0.42, 0.0])),
+        name="perspective",
+        pos=cam_pos.tolist(),
+        quat=_look_at_quat(cam_pos, np.array([w / 2, h * 0.42, 0.0])),
         fovy=50.0,
     )
 
     for wall in scenario.walls:
         _add_static(spec, wall, ident=wall.id, height_m=params.wall_height_m, rgba=colours[wall.id])
     for machine in scenario.machines:
-        _add_static(spec, machine, ident=machine.id, height_m=params.machine_height_m, rgba=colours[machine.id])
+        _add_static(
+            spec, machine, ident=machine.id, height_m=params.machine_height_m, rgba=colours[machine.id]
+        )
     for station in scenario.stations:
-        _add_static(spec, station, ident=station.id, height_m=params.station_height_m, rgba=colours[station.id])
+        _add_static(
+            spec, station, ident=station.id, height_m=params.station_height_m, rgba=colours[station.id]
+        )
 
     deck_z = params.chassis_bottom_m + body.chassis_height_m
     for robot in scenario.robots:
@@ -478,11 +516,25 @@ def build_spec(
         except Exception as err:  # MuJoCo raises plain ValueError / mujoco.FatalError
             raise PlantError(f"cannot attach robot {robot.id!r}: {err}") from err
         chassis = spec.body(robot_part(robot.id, "chassis"))
-        chassis.add_site(name=robot.id, pos=[0.0, 0.0, deck_z - body.wheel_radius_m + 0.12],
-                         size=[0.005, 0.0, 0.0], rgba=[0.1, 0.1, 0.1, 1.0])
+        # Contact sensor: number of contacts of the chassis this step (the simulator's cheap "any touch?"
+        # test).
+        spec.add_sensor(
+            name=robot_part(robot.id, "touch"),
+            type=mujoco.mjtSensor.mjSENS_CONTACT,
+            objtype=mujoco.mjtObj.mjOBJ_GEOM,
+            objname=robot_part(robot.id, "chassis"),
+            intprm=[1, 0, 1],
+        )
+        chassis.add_site(
+            name=robot.id,
+            pos=[0.0, 0.0, deck_z - body.wheel_radius_m + 0.12],
+            size=[0.005, 0.0, 0.0],
+            rgba=[0.1, 0.1, 0.1, 1.0],
+        )
 
         pallet = spec.worldbody.add_body(
-            name=pallet_body(robot.id), mocap=True,
+            name=pallet_body(robot.id),
+            mocap=True,
             pos=[robot.start.x_m, robot.start.y_m, deck_z + params.pallet_height_m / 2],
             quat=_yaw_quat(robot.start.yaw_rad),
         )
@@ -492,7 +544,8 @@ def build_spec(
             type=mujoco.mjtGeom.mjGEOM_BOX,
             size=[half, half, params.pallet_height_m / 2],
             rgba=[0.62, 0.45, 0.25, 0.0],
-            contype=0, conaffinity=0,
+            contype=0,
+            conaffinity=0,
         )
         pallet.add_geom(
             name=f"{robot.id}/cargo",
@@ -500,7 +553,8 @@ def build_spec(
             size=[0.7 * half, 0.7 * half, params.cargo_height_m / 2],
             pos=[0.0, 0.0, (params.pallet_height_m + params.cargo_height_m) / 2],
             rgba=[*[min(1.0, c * 0.6 + 0.4) for c in rgba[:3]], 0.0],
-            contype=0, conaffinity=0,
+            contype=0,
+            conaffinity=0,
         )
     return spec
 

@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from fabcore.errors import PlantError
-from fabcore.scenario import Scenario
+from fabcore.scenario import Machine, Scenario, Station, Wall
 from plant.scene import SceneParams, build_spec, compile_spec, pallet_body, robot_part, wheel_speed_max_radps
 
 
@@ -37,7 +37,10 @@ class RobotPosture:
 
 @dataclass(frozen=True, kw_only=True)
 class Contact:
-    """A contact between two entities that started at ``t_s``; ``a`` is a robot, ``b`` a robot or an obstacle."""
+    """A contact between two entities that started at ``t_s``.
+
+    ``a`` is a robot, ``b`` a robot or an obstacle (wall, machine, station); ``pos_m`` is the contact point.
+    """
 
     a: str
     b: str
@@ -50,11 +53,11 @@ class SimParams:
     """Tuning of the simulator.
 
     Requires: positive limits where given.
-    Provides: ``contact_release_s`` — contact debouncing; ``drive_accel_factor`` — the motor drivers' set-point ramp; ``wheel_speed_max_radps`` — the motor
-    speed limit; ``None`` means the speed a wheel needs for the
-    robot's own (v_max, ω_max), i.e. (v_max + ω_max · track/2) / wheel radius, so any command within the
-    robot's limits is reachable. A command that needs a faster wheel is scaled down on both wheels alike (the
-    curvature v/ω is kept).
+    Provides: ``contact_release_s`` — contact debouncing; ``drive_accel_factor`` — the motor drivers'
+    set-point ramp; ``wheel_speed_max_radps`` — the motor speed limit; ``None`` means the speed a wheel needs
+    for the robot's own (v_max, ω_max), i.e. (v_max + ω_max · track/2) / wheel radius, so any command within
+    the robot's limits is reachable. A command that needs a faster wheel is scaled down on both wheels alike
+    (the curvature v/ω is kept).
     """
 
     wheel_speed_max_radps: float | None = None
@@ -72,9 +75,10 @@ class PlantSim:
 
     Requires: a validated Scenario (robot ids unique, bodies consistent with δ).
     Provides: ``robot_ids``, ``time_s``, ``set_command``, ``step``, ``step_for``, ``posture``, ``postures``,
-    ``attach_pallet`` / ``detach_pallet`` / ``carrying``, ``tilt_rad``, and ``model`` / ``data`` for the renderer.
-    Raises: PlantError when the model cannot be built, on an unknown robot id, a non-finite command, or when the
-    physics diverges.
+    ``attach_pallet`` / ``detach_pallet`` / ``carrying``, ``tilt_rad``, and ``model`` / ``data`` for the
+    renderer.
+    Raises: PlantError when the model cannot be built, on an unknown robot id, a non-finite command, or when
+    the physics diverges.
     """
 
     def __init__(
@@ -156,8 +160,13 @@ class PlantSim:
         self._ramp: np.ndarray | None = None
         if factor is not None:
             self._ramp = np.array(
-                [[factor * x.a_x_max_mps2 * self.timestep_s, factor * x.omega_dot_max_radps2 * self.timestep_s]
-                 for x in lim]
+                [
+                    [
+                        factor * x.a_x_max_mps2 * self.timestep_s,
+                        factor * x.omega_dot_max_radps2 * self.timestep_s,
+                    ]
+                    for x in lim
+                ]
             )
         self._ramping = False
 
@@ -166,7 +175,8 @@ class PlantSim:
         geom_entity = np.full(m.ngeom, -1, dtype=np.intp)
         for i, r in enumerate(self.robot_ids):
             geom_entity[gid(robot_part(r, "chassis"))] = i
-        for obstacle in scenario.obstacles():
+        obstacles: list[Wall | Machine | Station] = [*scenario.walls, *scenario.machines, *scenario.stations]
+        for obstacle in obstacles:
             geom_entity[gid(obstacle.id)] = len(self._entity_names)
             self._entity_names.append(obstacle.id)
         self._geom_entity = geom_entity
@@ -176,6 +186,11 @@ class PlantSim:
             raise PlantError(f"SimParams.contact_release_s={release_s} must be >= 0")
         self._release_steps = max(1, round(release_s / self.timestep_s))
         self._step_count = 0
+        touch = [
+            mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, robot_part(r, "touch")) for r in self.robot_ids
+        ]
+        if min(touch) < 0 or m.nsensordata != len(touch):
+            raise PlantError("plant model's sensors are not one chassis contact sensor per robot")
         mujoco.mj_forward(self.model, self.data)
 
     # Time -------------------------------------------------------------------------------------------------
@@ -189,7 +204,9 @@ class PlantSim:
         try:
             return self._index[robot_id]
         except KeyError:
-            raise PlantError(f"the plant has no robot {robot_id!r} (robots: {', '.join(self.robot_ids)})") from None
+            raise PlantError(
+                f"the plant has no robot {robot_id!r} (robots: {', '.join(self.robot_ids)})"
+            ) from None
 
     def set_command(self, robot_id: str, v_mps: float, omega_radps: float) -> None:
         """Set a robot's forward speed and turn rate; held until the next command.
@@ -239,18 +256,20 @@ class PlantSim:
         release = self._release_steps
         started: list[Contact] = []
         mj_step = mujoco.mj_step
-        vw, target, ramp = self._vw, self._vw_target, self._ramp
+        vw, target = self._vw, self._vw_target
+        ramp = self._ramp if self._ramp is not None else np.zeros_like(vw)
         k_step = self._step_count
+        touch = d.sensordata
         for _ in range(n):
             if self._ramping:
-                # NOTE: the drivers ramp v and ω (not each wheel), so the path's curvature is kept while ramping;
-                # clip(target, cur - r, cur + r) lands exactly on the target once within reach.
+                # NOTE: the drivers ramp v and ω (not each wheel), so the path's curvature is kept while
+                # ramping; clip(target, cur - r, cur + r) lands exactly on the target once within reach.
                 np.clip(target, vw - ramp, vw + ramp, out=vw)
                 self._set_wheels()
                 self._ramping = not np.array_equal(vw, target)
             mj_step(m, d)
             k_step += 1
-            if d.ncon == 0:
+            if not touch.any():  # no chassis touches anything: the common case, one C-level test
                 continue
             ent = entity[d.contact.geom]
             hit = np.flatnonzero((ent[:, 0] >= 0) & (ent[:, 1] >= 0))
@@ -263,8 +282,14 @@ class PlantSim:
                 last_seen[pair] = k_step
                 if seen is None or k_step - seen > release:
                     pos = d.contact.pos[k]
-                    started.append(Contact(a=self._entity_names[pair[0]], b=self._entity_names[pair[1]],
-                                           t_s=float(d.time), pos_m=(float(pos[0]), float(pos[1]))))
+                    started.append(
+                        Contact(
+                            a=self._entity_names[pair[0]],
+                            b=self._entity_names[pair[1]],
+                            t_s=float(d.time),
+                            pos_m=(float(pos[0]), float(pos[1])),
+                        )
+                    )
         self._step_count = k_step
         if not np.isfinite(d.qpos).all():
             raise PlantError(f"plant physics diverged at t={d.time:.4f} s")
@@ -280,7 +305,10 @@ class PlantSim:
 
     # Postures ---------------------------------------------------------------------------------------------
     def posture(self, robot_id: str) -> RobotPosture:
-        """The measured posture of one robot: v and ω are the chassis' body-frame velocities, not the command."""
+        """The measured posture of one robot.
+
+        v and ω are the chassis' body-frame velocities (measured, not the command).
+        """
         return self._posture(self._robot(robot_id))
 
     def _posture(self, i: int) -> RobotPosture:
@@ -311,7 +339,10 @@ class PlantSim:
 
     # Pallets ----------------------------------------------------------------------------------------------
     def attach_pallet(self, robot_id: str) -> None:
-        """Pick up: the robot's pallet appears on its deck and moves with it. Raises PlantError if already loaded."""
+        """Pick up: the robot's pallet appears on its deck and moves with it.
+
+        Raises: PlantError if the robot already carries it.
+        """
         i = self._robot(robot_id)
         if self._carrying[i]:
             raise PlantError(f"robot {robot_id!r} already carries its pallet")
@@ -321,7 +352,10 @@ class PlantSim:
         self._move_pallets()
 
     def detach_pallet(self, robot_id: str) -> None:
-        """Drop off: the pallet stays where it is now, the robot drives on. Raises PlantError if not loaded."""
+        """Drop off: the pallet stays where it is now, the robot drives on.
+
+        Raises: PlantError if the robot carries no pallet.
+        """
         i = self._robot(robot_id)
         if not self._carrying[i]:
             raise PlantError(f"robot {robot_id!r} carries no pallet")
@@ -338,8 +372,8 @@ class PlantSim:
         return (float(p[0]), float(p[1]), float(p[2]))
 
     def _move_pallets(self) -> None:
-        # NOTE: the pallet is visual only, so it is placed once per step() call from the chassis qpos rather than
-        # every physics step; renderers call mj_kinematics, which makes xpos agree with mocap_pos.
+        # NOTE: the pallet is visual only, so it is placed once per step() call from the chassis qpos rather
+        # than every physics step; renderers call mj_kinematics, which makes xpos agree with mocap_pos.
         d = self.data
         offset = np.empty(3)
         for i in np.flatnonzero(self._carrying).tolist():

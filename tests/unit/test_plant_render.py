@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from fabcore.errors import PlantError
-from fabcore.scenario import load_scenario
+from fabcore.scenario import Machine, Station, load_scenario
 from plant.render import Recorder, Renderer, render_main, render_snapshot
 from plant.scene import entity_rgba
 from plant.sim import PlantSim
@@ -27,9 +27,9 @@ def sim() -> PlantSim:
     return s
 
 
-def _try_renderer(sim: PlantSim, **kw: int) -> Renderer:
+def _try_renderer(sim: PlantSim, *, width: int, height: int) -> Renderer:
     try:
-        return Renderer(sim, **kw)
+        return Renderer(sim, width=width, height=height)
     except PlantError as err:  # pragma: no cover - only on hosts without any off-screen GL
         pytest.skip(f"no off-screen OpenGL here: {err}")
 
@@ -52,17 +52,20 @@ def test_top_view_shows_each_robot_and_machine_in_its_colour(sim: PlantSim) -> N
     scale = 400 / (r.params.top_margin * max(floor.height_m, floor.width_m / 1.5))  # px per metre
 
     def pixel(x_m: float, y_m: float) -> np.ndarray:
-        col = int(round(300 + (x_m - floor.width_m / 2) * scale))
-        row = int(round(200 - (y_m - floor.height_m / 2) * scale))
+        col = round(300 + (x_m - floor.width_m / 2) * scale)
+        row = round(200 - (y_m - floor.height_m / 2) * scale)
         return frame[row - 1 : row + 2, col - 1 : col + 2].reshape(-1, 3).mean(axis=0)
 
     def nearest_id(rgb: np.ndarray) -> str:
         chroma = rgb / rgb.sum()
-        return min(colours, key=lambda i: np.linalg.norm(chroma - np.array(colours[i][:3]) / sum(colours[i][:3])))
+        return min(
+            colours, key=lambda i: np.linalg.norm(chroma - np.array(colours[i][:3]) / sum(colours[i][:3]))
+        )
 
-    # Each machine / station top (just inside its footprint edge) and each robot's chassis rim is nearest, among
-    # all entity colours, to its own.
-    for box in [*sim.scenario.machines, *sim.scenario.stations]:
+    # Each machine / station top (just inside its footprint edge) and each robot's chassis rim is nearest,
+    # among all entity colours, to its own.
+    boxes: list[Machine | Station] = [*sim.scenario.machines, *sim.scenario.stations]
+    for box in boxes:
         assert nearest_id(pixel(box.x_m, box.y_max_m - 0.03)) == box.id
     for rid in sim.robot_ids:
         p = sim.posture(rid)
@@ -91,8 +94,23 @@ def test_snapshot_and_videos(sim: PlantSim, tmp_path: Path) -> None:
 
 def test_render_cli_writes_snapshots_and_video(tmp_path: Path) -> None:
     out = tmp_path / "out"
-    code = render_main([str(PAPER), "--out", str(out), "--seconds", "1.0", "--video", "gif",
-                        "--width", "160", "--height", "120", "--fps", "10"])
+    code = render_main(
+        [
+            str(PAPER),
+            "--out",
+            str(out),
+            "--seconds",
+            "1.0",
+            "--video",
+            "gif",
+            "--width",
+            "160",
+            "--height",
+            "120",
+            "--fps",
+            "10",
+        ]
+    )
     if code == 1:  # pragma: no cover - only on hosts without any off-screen GL
         pytest.skip("no off-screen OpenGL here")
     assert code == 0

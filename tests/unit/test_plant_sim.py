@@ -21,12 +21,14 @@ REPO = Path(__file__).resolve().parents[2]
 def open_floor(*robots: dict[str, Any], **extra: Any) -> Scenario:
     """A large empty floor with the given robots (defaults: one robot R1 in the middle, heading +x)."""
     robots = robots or ({"id": "R1", "start": {"x_m": 10.0, "y_m": 10.0}},)
-    return parse_scenario({"name": "open", "floor": {"width_m": 20.0, "height_m": 20.0},
-                           "robots": list(robots), **extra})
+    return parse_scenario(
+        {"name": "open", "floor": {"width_m": 20.0, "height_m": 20.0}, "robots": list(robots), **extra}
+    )
 
 
-def run(sim: PlantSim, robot_id: str, v: float, w: float, seconds: float, *, every_s: float = 0.01
-        ) -> list[RobotPosture]:
+def run(
+    sim: PlantSim, robot_id: str, v: float, w: float, seconds: float, *, every_s: float = 0.01
+) -> list[RobotPosture]:
     """Hold a command for ``seconds``; postures sampled every ``every_s``."""
     sim.set_command(robot_id, v, w)
     out = []
@@ -69,7 +71,8 @@ def test_commands_are_clipped_to_the_limits() -> None:
     p = run(sim, "R1", 0.5, 1.5, 3.0)[-1]
     body = sim.scenario.robot_body
     assert (abs(p.v_mps) + abs(p.omega_radps) * body.track_m / 2) / body.wheel_radius_m == pytest.approx(
-        w_max, rel=0.02)
+        w_max, rel=0.02
+    )
     assert p.v_mps / p.omega_radps == pytest.approx(0.5 / 1.5, rel=0.02)
 
 
@@ -90,7 +93,8 @@ def test_measured_velocity_is_the_chassis_body_velocity() -> None:
 # Castor stability ----------------------------------------------------------------------------------------
 
 # Stated bounds: tilt below 0.02 rad (1.1°) in every manoeuvre; on a straight run of 4 m lateral drift below
-# 5 mm and heading drift below 2 mrad; driving 2 m out and back returns within 2 cm; idle for 10 s moves < 0.1 mm.
+# 5 mm and heading drift below 2 mrad; driving 2 m out and back returns within 2 cm; idle for 10 s moves < 0.1
+# mm.
 TILT_MAX_RAD = 0.02
 
 
