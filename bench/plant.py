@@ -11,7 +11,7 @@ Run: ``/work/venv/bin/python bench/plant.py [--robots 2 10 50] [--sim-seconds 4]
 Every robot drives a circle (v = 0.3 m/s, ω = 0.6 rad/s, a new command every control period as a controller
 would send), so wheels, castors and contacts are all active. Timings are medians over repeats (the machine is
 shared). To add the with-I/O column, write another ``measure_*`` function with the same signature and append
-it to ``MEASUREMENTS`` in ``main``.
+it to ``measurements`` in ``main``.
 """
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ def open_floor(*robots: dict[str, Any], **extra: Any) -> Scenario:
 
 
 def run(
-    sim: PlantSim, robot_id: str, v: float, w: float, seconds: float, *, every_s: float = 0.01
+    sim: PlantSim, robot_id: str, v: float, w: float, seconds: float, *, every_s: float = 0.02
 ) -> list[RobotPosture]:
     """Hold a command for ``seconds``; postures sampled every ``every_s``."""
     sim.set_command(robot_id, v, w)
@@ -41,9 +41,10 @@ def run(
 # Tracking ----------------------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("timestep_s", [None, 0.004])
 @pytest.mark.parametrize(("v", "w"), [(0.3, 0.6), (0.5, 1.0), (0.2, -1.5), (-0.3, 0.5)])
-def test_circle_tracking_within_2_percent(v: float, w: float) -> None:
-    sim = PlantSim(open_floor())
+def test_circle_tracking_within_2_percent(v: float, w: float, timestep_s: float | None) -> None:
+    sim = PlantSim(open_floor(), timestep_s=timestep_s)
     run(sim, "R1", v, w, 3.0)  # settle (castor aligns, drive ramp done)
     samples = run(sim, "R1", v, w, 2.0)
     v_err = max(abs(p.v_mps - v) / abs(v) for p in samples)
@@ -98,14 +99,15 @@ def test_measured_velocity_is_the_chassis_body_velocity() -> None:
 TILT_MAX_RAD = 0.02
 
 
-def test_castor_straight_turn_reverse_no_tipping_no_drift() -> None:
-    sim = PlantSim(open_floor())
+@pytest.mark.parametrize("timestep_s", [None, 0.004])
+def test_castor_straight_turn_reverse_no_tipping_no_drift(timestep_s: float | None) -> None:
+    sim = PlantSim(open_floor(), timestep_s=timestep_s)
     tilt: list[float] = []
 
     def hold(v: float, w: float, seconds: float) -> RobotPosture:
         sim.set_command("R1", v, w)
-        for _ in range(round(seconds / 0.01)):
-            sim.step_for(0.01)
+        for _ in range(round(seconds / 0.02)):
+            sim.step_for(0.02)
             tilt.append(sim.tilt_rad("R1"))
         return sim.posture("R1")
 
