@@ -419,6 +419,10 @@ class _Reader:
             return None
 
 
+def _truthy(text: Any) -> bool:
+    return str(text).strip().lower() in ("1", "1.0", "true", "yes")
+
+
 def _tracks(rows: list[dict[str, Any]], tick_s: float) -> dict[str, Track]:
     """Group posture rows by robot; one sample per tick (the last row wins), sorted by time."""
     by_robot: dict[str, dict[int, dict[str, Any]]] = defaultdict(dict)
@@ -432,7 +436,7 @@ def _tracks(rows: list[dict[str, Any]], tick_s: float) -> dict[str, Track]:
             return np.array([r[c] for r in rs], dtype=float)
 
         out[rid] = Track(rid, col("t_s"), col("x_m"), col("y_m"), col("yaw_rad"), col("v_mps"),
-                         col("omega_radps"), np.array([r["carrying"] != 0.0 for r in rs], dtype=bool))
+                         col("omega_radps"), np.array([_truthy(r["carrying"]) for r in rs], dtype=bool))
     return out
 
 
@@ -678,11 +682,11 @@ def _distance(track: Track) -> float:
 # ---------------------------------------------------------------------------------------
 # Plots (matplotlib's object API on the Agg canvas: no pyplot state, no display)
 # ---------------------------------------------------------------------------------------
-def _figure(w_in: float, h_in: float) -> Any:
+def _figure(w_in: float, h_in: float, layout: str | None = None) -> Any:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(w_in, h_in))
+    fig = Figure(figsize=(w_in, h_in), layout=layout)
     FigureCanvasAgg(fig)
     return fig
 
@@ -776,7 +780,10 @@ def _plot_trajectories(path: Path, scenario: Any, tracks: dict[str, Track], dpi:
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title("driven paths (o start, ■ end, thick: carrying); boxes: machines, stations (x: dock)")
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    if tracks:
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    else:
+        ax.text(w_m / 2, h_m / 2, "no postures recorded", ha="center", va="center", color="red")
     _save(fig, path, dpi)
 
 
@@ -801,32 +808,34 @@ def _plot_separation(path: Path, seps: dict[str, tuple[np.ndarray, np.ndarray]],
 def _plot_inputs(path: Path, tracks: dict[str, Track], cmds: dict[str, dict[str, np.ndarray]], scenario: Any,
                  tol: Tolerance, dpi: int) -> None:
     ids = sorted(tracks)
-    fig = _figure(14.0, 1.0 + 2.2 * len(ids))
+    fig = _figure(14.0, 1.0 + 2.2 * len(ids), layout="constrained")
     axes = fig.subplots(len(ids), 4, squeeze=False, sharex=True)
     for row, rid in enumerate(ids):
         tr, lim = tracks[rid], _limits_of(scenario, rid)
         tax, axv = _accel(tr, tol.a_x_smooth_samples)
         panels = [
-            ("v [m/s]", tr.t_s, tr.v_mps, lim.v_max_mps, "v_mps"),
-            ("ω [rad/s]", tr.t_s, tr.omega_radps, lim.omega_max_radps, "omega_radps"),
-            ("a_x = dv/dt [m/s²]", tax, axv, lim.a_x_max_mps2, None),
-            ("a_y = vω [m/s²]", tr.t_s, tr.v_mps * tr.omega_radps, lim.a_y_max_mps2, None),
+            ("v [m/s]", tr.t_s, tr.v_mps, lim.v_max_mps, tol.v_abs_mps, "v_mps"),
+            ("ω [rad/s]", tr.t_s, tr.omega_radps, lim.omega_max_radps, tol.omega_abs_radps, "omega_radps"),
+            ("a_x = dv/dt [m/s²]", tax, axv, lim.a_x_max_mps2, tol.a_x_abs_mps2, None),
+            ("a_y = vω [m/s²]", tr.t_s, tr.v_mps * tr.omega_radps, lim.a_y_max_mps2, tol.a_y_abs_mps2, None),
         ]
-        for col, (name, t, vals, limit, cmd_col) in enumerate(panels):
+        for col, (name, t, vals, limit, abs_tol, cmd_col) in enumerate(panels):
             ax = axes[row][col]
             ax.plot(t, vals, linewidth=1.0, label="measured")
             if cmd_col and rid in cmds:
                 ax.plot(cmds[rid]["t_s"], cmds[rid][cmd_col], linewidth=0.8, linestyle="--", alpha=0.8,
                         label="commanded")
+            threshold = limit * (1 + tol.rel) + abs_tol
             for sgn in (1, -1):
                 ax.axhline(sgn * limit, color="red", linestyle="--", linewidth=0.8)
+                ax.axhline(sgn * threshold, color="grey", linestyle=":", linewidth=0.8)
             ax.set_title(f"{rid}: {name}", fontsize=9)
             ax.grid(alpha=0.3)
             if row == len(ids) - 1:
                 ax.set_xlabel("t [s]")
             if row == 0 and col < 2:
                 ax.legend(fontsize=7)
-    fig.suptitle("inputs against their limits (red: ±limit)")
+    fig.suptitle("measured inputs against their limits (red dashed: ±limit, grey dotted: violation threshold)")
     _save(fig, path, dpi)
 
 
@@ -855,7 +864,7 @@ def write_report(run_dir: Path | str, params: ReportParams | None = None) -> Met
         notes.append("no scenario: limits are RobotLimits defaults, tick 0.1 s, δ unknown, no floor layout")
 
     postures = rd.csv_rows(POSTURES_FILE, POSTURE_COLUMNS,
-                           ("t_s", "x_m", "y_m", "yaw_rad", "v_mps", "omega_radps", "carrying"))
+                           ("t_s", "x_m", "y_m", "yaw_rad", "v_mps", "omega_radps"))
     cmd_rows = rd.csv_rows(CMDS_FILE, CMD_COLUMNS, ("t_s", "v_mps", "omega_radps"))
     nmpc_rows = rd.csv_rows(NMPC_FILE, NMPC_COLUMNS, ("t_s", "solve_ms"))
     tasks_raw = rd.json_file(TASKS_FILE)
