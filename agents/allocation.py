@@ -291,7 +291,7 @@ def batch_auction(tasks: Sequence[TransportTask], robots: Sequence[RobotSpec], *
         flat = int(np.argmin(masked))  # row-major: ties -> lowest robot id, then first task
         i, j = divmod(flat, n)
         if not math.isfinite(masked[i, j]):
-            left = [tasks[k].task_id for k in np.flatnonzero(open_)]
+            left = [tasks[int(k)].task_id for k in np.flatnonzero(open_)]
             raise AuctionError(f"no robot bid on {left} (all at capacity or none can reach them)")
         routes[rids[i]].append(tasks[j])
         open_[j] = False

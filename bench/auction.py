@@ -206,7 +206,7 @@ async def round_bench(endpoint: str, rounds: int, n_tasks: int, warmup: int = 20
             if len(await auc.collect_bids(announce(0))) == N_BIDDERS:
                 break
             await asyncio.sleep(0.05)
-        auc.collect_bids = timed_collect  # type: ignore[method-assign]
+        auc.collect_bids = timed_collect  # type: ignore[method-assign,assignment]
         auc.offer = timed_offer  # type: ignore[method-assign]
         round_ms: list[float] = []
         bids_seen: list[int] = []
