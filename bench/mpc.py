@@ -53,8 +53,8 @@ PATH_R1 = np.array([[1.0, 3.3], [5.0, 1.0]])
 # Higher-priority movers: (start, goal, start time) at 0.4 m/s.
 MOVERS = (
     ((1.0, 0.7), (5.0, 3.0), 0.0),  # R2 of Figure 5
-    ((5.0, 2.2), (1.0, 2.2), 1.0),  # head-on-ish, crossing R1's route
-    ((2.0, 0.3), (4.5, 3.7), 3.0),  # crossing later
+    ((5.0, 2.6), (1.0, 2.6), 0.0),  # against R1, crossing its route behind it
+    ((4.0, 0.3), (4.0, 3.7), 0.0),  # crossing R1's route ahead of it
 )
 
 

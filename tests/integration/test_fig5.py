@@ -120,3 +120,14 @@ def test_fig5_on_the_mujoco_plant(scenario: Scenario) -> None:
         assert np.max(np.abs(om)) <= lim.omega_max_radps + MEASURED_OMEGA_TOL_RADPS
         assert np.max(np.abs(np.diff(v))) / log.dtau_s <= lim.a_x_max_mps2 + MEASURED_AX_TOL_MPS2
         assert np.max(np.abs(v * om)) <= lim.a_y_max_mps2 + MEASURED_AY_TOL_MPS2
+
+
+def test_fig5_plots_are_written(scenario: Scenario, tmp_path: Path) -> None:
+    from agents.robot.motion_plots import write_motion_plots
+
+    model = UnicycleModel()
+    log = run_fig5(scenario, kinematic(scenario, model, 1), model)
+    limits = {r.id: r.limits for r in scenario.robots}
+    files = write_motion_plots(log, tmp_path, delta_m=scenario.delta_m, limits=limits)
+    assert [f.name for f in files] == ["fig5_trajectories.png", "fig5_distance.png", "fig5_inputs.png"]
+    assert all(f.stat().st_size > 10_000 for f in files)

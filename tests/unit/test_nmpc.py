@@ -154,3 +154,17 @@ def test_non_finite_posture_brakes_instead_of_raising(model: UnicycleModel) -> N
     r = c.step(float("nan"), 0.0, 0.0)
     assert r.status is NmpcStatus.FAILED_BRAKING
     assert abs(r.v_mps - 0.25) < 1e-12
+
+
+def test_navigation_imports_no_bus_no_asyncio_no_pydantic() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import agents.robot.navigation.nmpc, agents.robot.navigation.trajopt, agents.robot.navigation.twobot\n"
+        "bad = [m for m in ('zenoh', 'asyncio', 'pydantic', 'fabcore.scenario', 'plant') if m in sys.modules]\n"
+        "print(','.join(bad))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""

@@ -110,3 +110,13 @@ def test_infeasible_boxes_raise_solver_failed() -> None:
     with pytest.raises(SolverFailed):
         opt.optimise(start_xy_m=(0, 0), goal_xy_m=(1, 0), path_xy_m=_line((0, 0), (1, 0)), steps=n,
                      boxes=(lo, hi))
+
+
+def test_timed_grid_path_with_a_wait_is_the_warm_start(opt: TrajectoryOptimizer) -> None:
+    """A grid path with one point per step (here waiting 4 steps) warm-starts the solver as it is."""
+    n = 10
+    pts = np.array([[0.0, 0.0]] * 5 + [[0.25 * k, 0.0] for k in range(1, 7)])
+    assert len(pts) == n + 1
+    t = opt.optimise(start_xy_m=(0.0, 0.0), goal_xy_m=(1.5, 0.0), path_xy_m=pts, steps=n)
+    assert np.linalg.norm(t.waypoints_xy_m[-1] - (1.5, 0.0)) < 0.05
+    assert np.max(np.linalg.norm(t.velocities_mps, axis=1)) <= opt.params.v_max_mps + TOL

@@ -75,8 +75,8 @@ class NmpcParams:
     w_slack_l2: float = 1.0e4
     goal_decel_fraction: float = 0.6
     max_iter: int = 50
-    tol: float = 1.0e-6
-    mu_init: float = 1.0e-5
+    tol: float = 1.0e-4
+    mu_init: float = 1.0e-6
     bound_push: float = 1.0e-6
     fatrop_options: tuple[tuple[str, Any], ...] = ()
 
@@ -372,7 +372,7 @@ class Nmpc:
                 "error_on_fail": False,
                 "fatrop": {
                     "print_level": 0,
-                    "max_iter": p.max_iter,
+                    "max_iter": p.max_iter if name == "fatrop_warm" else 4 * p.max_iter,
                     "tol": p.tol,
                     "mu_init": mu,
                     "bound_push": push,
@@ -462,14 +462,14 @@ class Nmpc:
         # The primary solver (fatrop: a warm-start variant with a small initial barrier); on failure
         # the cold variant from a cold guess, then ipopt (cold) if the fallback is enabled.
         first = name + "_warm" if (name == "fatrop" and warm) else name
-        sol, stats, msg = self._solve(first, self._initial_guess(x_init, nb_xy), par)
+        sol, stats, msg = self._solve(first, self._initial_guess(x_init, nb_xy, par), par)
         fallback = False
         if sol is None and first != name:
-            sol, stats, msg2 = self._solve(name, self._initial_guess(x_init, nb_xy, cold=True), par)
+            sol, stats, msg2 = self._solve(name, self._initial_guess(x_init, nb_xy, par, cold=True), par)
             msg = msg if sol is None else msg + "; cold retry ok"
             msg = msg + "; " + msg2 if msg2 else msg
         if sol is None and p.fallback_ipopt and name != "ipopt":
-            sol, stats, msg2 = self._solve("ipopt", self._initial_guess(x_init, nb_xy, cold=True), par)
+            sol, stats, msg2 = self._solve("ipopt", self._initial_guess(x_init, nb_xy, par, cold=True), par)
             fallback = sol is not None
             msg = msg + ("; ipopt: " + msg2 if sol is None else "")
             name = "ipopt"
@@ -599,8 +599,10 @@ class Nmpc:
         idx = np.arange(n)[:, None] * (NX + NU) + NX + np.arange(NU)[None, :]
         return self._x_warm[idx]
 
-    def _initial_guess(self, x_init: np.ndarray, nb_xy: np.ndarray, *, cold: bool = False) -> np.ndarray:
-        n = self._n
+    def _initial_guess(
+        self, x_init: np.ndarray, nb_xy: np.ndarray, par: np.ndarray, *, cold: bool = False
+    ) -> np.ndarray:
+        n, p = self._n, self.params
         w0 = np.zeros(self._nvar)
         if self._x_warm is not None and not cold:
             xs = self._x_warm_states()
@@ -609,9 +611,27 @@ class Nmpc:
             us = np.vstack([us[1:], us[-1:]])
             xs[0] = x_init
         else:
-            xs = np.repeat(x_init[None, :], n + 1, axis=0)
+            # Cold: roll the model out straight ahead, speeding up within a_x towards each stage's v_D.
+            stage = par[: (n + 1) * NSTAGE_P].reshape(n + 1, NSTAGE_P)
+            xs = np.empty((n + 1, NX))
             us = np.zeros((n, NU))
-            us[:, 0] = x_init[5]
+            xs[0] = x_init
+            v = float(x_init[5])
+            dv = 0.9 * p.a_x_max_mps2 * p.dtau_s
+            r_m = p.delta_m + p.safety_margin_m
+            for k in range(n):
+                v_try = float(np.clip(stage[k, 3], v - dv, v + dv))
+                q = self.model.step_np(xs[k, :5], np.array([v_try, 0.0]), float(stage[k, 2]), p.dtau_s)
+                if self._m > 0:
+                    d_now = float(np.min(np.linalg.norm(nb_xy[:, k] - xs[k, :2], axis=1)))
+                    d_next = float(np.min(np.linalg.norm(nb_xy[:, k] - q[:2], axis=1)))
+                    if d_next < r_m and d_next < d_now:  # do not guess a path into a neighbour: brake
+                        v_try = float(np.clip(0.0, v - dv, v + dv))
+                        q = self.model.step_np(xs[k, :5], np.array([v_try, 0.0]), float(stage[k, 2]), p.dtau_s)
+                v = v_try
+                us[k, 0] = v
+                sd = self.model.path_coords_np(q[0], q[1], stage[k + 1, :2], float(stage[k + 1, 2]))
+                xs[k + 1] = [q[0], q[1], q[2], sd[0], sd[1], v, 0.0]
         # Slack guess that makes every collision constraint hold at the guessed positions.
         if self._m > 0:
             r2 = (self.params.delta_m + self.params.safety_margin_m) ** 2

@@ -248,7 +248,8 @@ class TrajectoryOptimizer:
         boxes: tuple[np.ndarray, np.ndarray] | None = None,
         slots: int | None = None,
     ) -> Trajectory:
-        """Solve Eq. 4 for ``steps`` = K, warm-started from the grid path resampled to K+1 points.
+        """Solve Eq. 4 for ``steps`` = K, warm-started from the grid path: taken as timed if it has K+1
+        points (one per ΔT, waits included), else resampled evenly by arc length to K+1 points.
 
         ``higher``: R_j* of the higher-priority robots, each (n_j, 2), aligned in time with this plan.
         ``boxes``: per-step free-space bounds (lower, upper), each (K+1, 2); None = unbounded.
@@ -271,7 +272,9 @@ class TrajectoryOptimizer:
             else:
                 others[j] = start + FAR_M * (j + 1)
         par = np.concatenate([start, goal, others.ravel()])
-        warm = resample_path(np.vstack([start, np.asarray(path_xy_m, float).reshape(-1, 2)[1:]]), n)
+        route = np.vstack([start, np.asarray(path_xy_m, float).reshape(-1, 2)[1:]])
+        # A timed grid path (one point per step, waits included) is the warm start as it is.
+        warm = route.copy() if len(route) == n + 1 else resample_path(route, n)
         warm[1:] = _push_out(warm[1:], others[: len(higher)], self.params.delta_m)
         v0 = np.diff(warm, axis=0) / self.params.dt_long_s
         speed = np.linalg.norm(v0, axis=1, keepdims=True)
