@@ -40,7 +40,7 @@ from collections import Counter, defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Literal
 
 import numpy as np
 
@@ -682,7 +682,7 @@ def _distance(track: Track) -> float:
 # ---------------------------------------------------------------------------------------
 # Plots (matplotlib's object API on the Agg canvas: no pyplot state, no display)
 # ---------------------------------------------------------------------------------------
-def _figure(w_in: float, h_in: float, layout: str | None = None) -> Any:
+def _figure(w_in: float, h_in: float, layout: Literal["constrained"] | None = None) -> Any:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -845,7 +845,8 @@ def _plot_inputs(path: Path, tracks: dict[str, Track], cmds: dict[str, dict[str,
 def write_report(run_dir: Path | str, params: ReportParams | None = None) -> Metrics:
     """Read a run directory and write its plots and ``metrics.json``.
 
-    Requires: a directory (the files of the module docstring; any may be missing or empty).
+    Requires: a directory (the files of the module docstring; any may be missing or empty) whose
+    ``RunFiles`` has been closed (or flushed): buffered rows are not on disk before that.
     Provides: gantt.png, trajectories.png, separation.png, inputs.png (each only when there is
     something to draw; ``plots`` in metrics.json says which were written or why not) and
     metrics.json; returns the same data as ``Metrics``. Never raises on bad inputs, only when
@@ -948,12 +949,12 @@ def write_report(run_dir: Path | str, params: ReportParams | None = None) -> Met
     nmpc_by_robot: dict[str, list[float]] = defaultdict(list)
     status_counts: Counter[str] = Counter()
     failed_by_robot: Counter[str] = Counter()
-    for r in nmpc_rows:
-        nmpc_by_robot[r["robot_id"]].append(r["solve_ms"])
-        st = str(r["solver_status"])
+    for row in nmpc_rows:
+        nmpc_by_robot[row["robot_id"]].append(row["solve_ms"])
+        st = str(row["solver_status"])
         status_counts[st] += 1
         if st.strip().lower() not in SOLVER_OK_STATUSES:
-            failed_by_robot[r["robot_id"]] += 1
+            failed_by_robot[row["robot_id"]] += 1
 
     # processes ------------------------------------------------------------------------------
     codes: dict[str, int | None] = {}
