@@ -131,3 +131,28 @@ def test_fig5_plots_are_written(scenario: Scenario, tmp_path: Path) -> None:
     files = write_motion_plots(log, tmp_path, delta_m=scenario.delta_m, limits=limits)
     assert [f.name for f in files] == ["fig5_trajectories.png", "fig5_distance.png", "fig5_inputs.png"]
     assert all(f.stat().st_size > 10_000 for f in files)
+
+
+def test_fig5_with_grid_like_paths_and_corners(scenario: Scenario) -> None:
+    """The same crossing with grid-planner-like polylines (corners at 45°) and a sub-stepped plant."""
+    model = UnicycleModel()
+    routes = {
+        "R2": np.array([[1.0, 0.7], [2.0, 0.7], [3.0, 1.7], [4.2, 1.7], [5.0, 3.0]]),
+        "R1": np.array([[1.0, 3.3], [2.2, 3.3], [3.4, 2.0], [4.0, 1.0], [5.0, 1.0]]),
+    }
+    specs = {}
+    for rid, nnb in (("R2", 0), ("R1", 1)):
+        c = Nmpc(model, params=NmpcParams.from_scenario(scenario, rid, max_neighbours=nnb))
+        c.set_path(routes[rid])
+        specs[rid] = RobotSpec(robot_id=rid, nmpc=c, path_xy_m=routes[rid])
+    plant = kinematic(scenario, model, 10)
+    log = TwoRobotRoutine(plant, specs["R2"], specs["R1"], params=TwoRobotParams(max_steps=300)).run()
+    assert np.min(log.distance_m()) >= scenario.delta_m
+    assert log.reached == {"R2": True, "R1": True}
+    for rid in log.ids:
+        lim = scenario.robot(rid).limits
+        a_x, a_y = log.accelerations(rid)
+        assert np.max(np.abs(log.commands(rid)[:, 0])) <= lim.v_max_mps + EPS
+        assert np.max(np.abs(a_x)) <= lim.a_x_max_mps2 + EPS and np.max(np.abs(a_y)) <= lim.a_y_max_mps2 + EPS
+        assert np.max(np.abs(log.lateral_offsets(rid))) < 0.15
+        assert abs(log.lateral_offsets(rid)[-1]) < 0.02
