@@ -168,3 +168,15 @@ def test_navigation_imports_no_bus_no_asyncio_no_pydantic() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""
+
+
+def test_late_prediction_is_shifted(model: UnicycleModel) -> None:
+    """A prediction made 5 ticks ago: its 6th point is the neighbour's position now."""
+    c = Nmpc(model, params=NmpcParams(max_neighbours=1))
+    c.set_path([[0.0, 0.0], [3.0, 0.0]])
+    xy = np.array([[10.0 - 0.1 * k, 0.0] for k in range(31)])
+    xy[5:] = [[0.5, 0.0]]  # from now on it stands 0.5 m ahead
+    late = NeighbourPrediction(robot_id="R2", xy_m=xy, shift_steps=5)
+    r = c.step(0.0, 0.0, 0.0, neighbours=[late])
+    assert r.neighbours_used == ("R2",)
+    assert np.min(np.linalg.norm(r.predicted_states[1:, :2] - [0.5, 0.0], axis=1)) >= 0.45 - 1e-3

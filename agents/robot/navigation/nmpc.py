@@ -130,13 +130,16 @@ class NmpcStatus(enum.Enum):
 
 @dataclass(frozen=True, kw_only=True)
 class NeighbourPrediction:
-    """A higher-priority robot's predicted positions Q_j*(k), k = 0..len-1, aligned with this tick.
+    """A higher-priority robot's predicted positions Q_j*(k), k = 0..len-1.
 
-    Shorter predictions are held at their last point.
+    ``shift_steps``: how many ticks ago the prediction was made (0 = this tick, as in steps C-E; a
+    prediction read from the blackboard one tick late has 1) — its first ``shift_steps`` points are
+    skipped. Shorter predictions are held at their last point.
     """
 
     robot_id: str
     xy_m: np.ndarray  # shape (n, 2) (extra columns such as θ are ignored)
+    shift_steps: int = 0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -652,8 +655,9 @@ class Nmpc:
         cand = []
         for nb in neighbours:
             xy = np.asarray(nb.xy_m, dtype=float)
-            if xy.ndim != 2 or xy.shape[0] == 0:
+            if xy.ndim != 2 or xy.shape[0] == 0 or not np.all(np.isfinite(xy[:, :2])):
                 continue
+            xy = xy[min(max(int(nb.shift_steps), 0), len(xy) - 1) :]
             dist = float(np.linalg.norm(xy[0, :2] - xy0))
             if dist <= self.params.neighbour_radius_m:
                 cand.append((dist, nb.robot_id, xy[:, :2]))
