@@ -151,6 +151,13 @@ class Order(_Model):
     due_s: PosFloat
     input: Id = Field(description="station id where the parts enter")
     output: Id = Field(description="station id where finished parts leave")
+    part_inputs: list[Id] = Field(
+        default_factory=list,
+        description="input stations the parts are staged at, part i at part_inputs[i % n] (default: input)",
+    )
+
+    def input_of(self, part: int) -> str:
+        return self.part_inputs[part % len(self.part_inputs)] if self.part_inputs else self.input
 
 
 class PlanningParams(_Model):
@@ -172,7 +179,7 @@ class MotionParams(_Model):
 
 
 class PlantParams(_Model):
-    timestep_s: PosFloat = 0.002
+    timestep_s: PosFloat = 0.004  # 4 ms: 10 robots >= 50x real time (bench/plant.py); tracking tests pass at 2 and 4 ms
     control_period_s: PosFloat = 0.1
     lockstep_timeout_s: PosFloat = 5.0
     posture_rate_hz: PosFloat = 10.0
@@ -233,8 +240,8 @@ class Scenario(_Model):
         for o in self.orders:
             if o.product not in products:
                 raise ValueError(f"orders[{o.id}].product {o.product!r} is not a known product")
-            for field, kind in (("input", "input"), ("output", "output")):
-                sid = getattr(o, field)
+            for field, sid, kind in [("input", o.input, "input"), ("output", o.output, "output"),
+                                     *[("part_inputs", s, "input") for s in o.part_inputs]]:
                 if sid not in stations or stations[sid].kind != kind:
                     raise ValueError(f"orders[{o.id}].{field} {sid!r} is not an {kind} station")
             if o.due_s <= o.release_s:

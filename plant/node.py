@@ -216,8 +216,9 @@ class PlantNode:
                     except TimeoutError:
                         pass
                     for rid in self.gate.overdue(tick_start):
-                        self._drop(rid, f"no command for tick {self.k} within "
-                                        f"{self.gate.timeout_s} s")
+                        last = self.gate.latest.get(rid)
+                        self._drop(rid, f"no command for tick {self.k} within {self.gate.timeout_s} s "
+                                        f"(last command was for tick {last.k if last else 'none'})")
             self._step()
             if recorder is not None:
                 recorder.maybe_capture()  # type: ignore[attr-defined]

@@ -201,8 +201,9 @@ def test_robot_robot_contact_is_reported_once() -> None:
 
 def test_robot_machine_contact_edge_triggered() -> None:
     sim = PlantSim(load_scenario(REPO / "scenarios" / "paper.toml"))
-    # R2 starts at (1.0, 0.7) heading +x; turn it on the spot towards the station OUT (centre (3.0, 0.3)).
-    target = math.atan2(0.3 - 0.7, 3.0 - 1.0)
+    # R2 starts heading +x; turn it on the spot towards the station OUT (centre (3.0, 0.3)).
+    p0 = sim.posture("R2")
+    target = math.atan2(0.3 - p0.y_m, 3.0 - p0.x_m)
     sim.set_command("R2", 0.0, -0.5)
     contacts = []
     while sim.posture("R2").yaw_rad > target:
@@ -274,11 +275,12 @@ def test_unknown_robot_and_bad_commands_raise_plant_error() -> None:
 
 
 def test_timestep_and_step_for() -> None:
-    sim = PlantSim(open_floor(), timestep_s=0.004)
-    assert sim.timestep_s == pytest.approx(0.004)
+    sim = PlantSim(open_floor(), timestep_s=0.002)
+    assert sim.timestep_s == pytest.approx(0.002)
     sim.step_for(0.1)
     assert sim.time_s == pytest.approx(0.1)
-    assert PlantSim(open_floor()).timestep_s == pytest.approx(0.002)  # scenario.plant.timestep_s
+    scenario = open_floor()
+    assert PlantSim(scenario).timestep_s == pytest.approx(scenario.plant.timestep_s)
 
 
 def test_scene_structure_per_robot() -> None:
@@ -303,5 +305,5 @@ def test_scene_structure_per_robot() -> None:
     r1 = m.body(robot_part("R1", "chassis")).id
     com_x = sim.data.subtree_com[r1][0] - sim.data.xpos[r1][0]
     assert -body.castor_offset_m < com_x < 0.0
-    for mid in ("M1", "M2", "M3", "IN", "OUT"):
+    for mid in ("M1", "M2", "M3", "IN1", "IN2", "OUT"):
         assert m.body(mid).id > 0

@@ -1,0 +1,207 @@
+"""The order agent: drives each part of an order through its routing within the budget.
+
+Requires: an ``AgentContext`` for an order of the scenario, live machine and robot agents.
+Provides: for every part (concurrently, a small batch) and every process step: a contract net
+among the machines (lowest cost wins), then a transport task from where the part is to the
+winner's dock auctioned to the robots; at the end a transport to the output station. Every task
+record and its lifecycle goes through the blackboard's acknowledged put. A bid above the budget
+left is refused; an order that cannot be served says why (``order/<id>/state`` and the log)
+instead of waiting forever. When the robot holding an unfinished transport task disappears
+(liveliness), the task is re-auctioned.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from dataclasses import dataclass, field
+
+from agents.base import AgentContext
+from agents.protocol import Auctioneer, AuctionParams
+from bus.messages import Announce, BidReply, OrderState, TaskRecord
+from fabcore.errors import AuctionError, MicrofabError
+from fabcore.scenario import Order
+
+log = logging.getLogger("microfab.order")
+
+
+class OrderFailed(MicrofabError):
+    """The order cannot be completed; the message says why."""
+
+
+@dataclass
+class OrderAgent:
+    ctx: AgentContext
+    spec: Order
+    spent: float = 0.0
+    parts_done: int = 0
+    status: str = "waiting"
+    reason: str = ""
+    records: dict[str, TaskRecord] = field(default_factory=dict)
+    _changed: asyncio.Event = field(default_factory=asyncio.Event)
+    _alive_robots: set[str] = field(default_factory=set)
+    _auction_lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+
+    @property
+    def order_id(self) -> str:
+        return self.spec.id
+
+    def params(self) -> AuctionParams:
+        a = self.ctx.scenario.auction
+        return AuctionParams(bid_deadline_s=a.bid_deadline_s, award_timeout_s=a.award_timeout_s,
+                             max_rounds=a.max_rounds)
+
+    # --- records --------------------------------------------------------------------
+    async def write(self, rec: TaskRecord) -> TaskRecord:
+        self.records[rec.task_id] = rec
+        await self.ctx.bb.put_acked(self.ctx.bus.keys.task(rec.task_id), rec)
+        return rec
+
+    def transition(self, rec: TaskRecord, status: str, assignee: str | None, **update: object) -> TaskRecord:
+        return rec.model_copy(update={"status": status, "assignee": assignee,
+                                      "history": [*rec.history, (self.ctx.clock.now_s, status, assignee)],
+                                      **update})
+
+    def publish_state(self) -> None:
+        self.ctx.bb.put(self.ctx.bus.keys.state("order", self.order_id), OrderState(
+            order_id=self.order_id, status=self.status, parts_done=self.parts_done,  # type: ignore[arg-type]
+            quantity=self.spec.quantity, spent=round(self.spent, 6), budget=self.spec.budget,
+            t_s=self.ctx.clock.now_s, reason=self.reason))
+
+    async def watch_tasks(self) -> None:
+        async for r in self.ctx.bb.watch(self.ctx.bus.keys.all_tasks(), TaskRecord):
+            t = r.value
+            if t is None or t.order_id != self.order_id:
+                continue
+            cur = self.records.get(t.task_id)
+            if cur is None or len(t.history) >= len(cur.history):
+                self.records[t.task_id] = t
+                self._changed.set()
+
+    async def watch_robots(self) -> None:
+        async for key, alive in self.ctx.bus.watch_alive(self.ctx.bus.keys.all_alive("robot")):
+            rid = key.rsplit("/", 1)[-1]
+            if alive:
+                self._alive_robots.add(rid)
+            else:
+                self._alive_robots.discard(rid)
+            self._changed.set()
+
+    async def wait_record(self, task_id: str, statuses: set[str], *, lost_robot_check: bool = False) -> TaskRecord:
+        """Until the task reaches one of ``statuses``; raises _RobotLost if its robot vanished."""
+        while True:
+            rec = self.records[task_id]
+            if rec.status in statuses:
+                return rec
+            if rec.status == "failed":
+                raise OrderFailed(f"task {task_id} failed: {rec.reason}")
+            if lost_robot_check and rec.assignee is not None and rec.assignee not in self._alive_robots:
+                grace = self.ctx.scenario.auction.robot_lost_grace_s
+                await asyncio.sleep(grace)  # wall time: liveliness flaps are not losses
+                rec = self.records[task_id]
+                if rec.status not in statuses and rec.assignee not in self._alive_robots:
+                    raise _RobotLost(rec)
+            self._changed.clear()
+            try:
+                await asyncio.wait_for(self._changed.wait(), 0.5)
+            except TimeoutError:
+                pass
+
+    # --- auctions -------------------------------------------------------------------
+    async def auction(self, rec: TaskRecord, kind: str) -> TaskRecord:
+        left = self.spec.budget - self.spent
+        auctioneer = Auctioneer(self.ctx.bus, kind=kind, params=self.params())  # type: ignore[arg-type]
+        rnd = rec.round + 1
+        ann = Announce(auction_id=f"{rec.task_id}-r{rnd}", task=rec, deadline_s=self.params().bid_deadline_s,
+                       budget_left=left, t_s=self.ctx.clock.now_s)
+
+        async def before_award(bidder: str, bid: BidReply) -> None:
+            await self.write(self.transition(rec, "awarded", bidder, price=bid.cost, round=rnd))
+
+        async def after_decline(bidder: str, reason: str) -> None:
+            await self.write(self.transition(rec, "open", None, price=None, round=rnd,
+                                             reason=f"{bidder} {reason}"))
+
+        outcome = await auctioneer.run(ann, max_cost=left, before_award=before_award, after_decline=after_decline)
+        self.spent += outcome.cost
+        self.ctx.emit("auction", task_id=rec.task_id, kind=kind, winner=outcome.winner, cost=outcome.cost,
+                      bids=len(outcome.bids), rounds=outcome.rounds, wall_ms=outcome.wall_s * 1e3)
+        self.publish_state()
+        return self.records[rec.task_id]
+
+    async def transport(self, task_id: str, part: int, step: str | None, source: str, target: str) -> None:
+        rec = await self.write(TaskRecord(task_id=task_id, kind="transport", order_id=self.order_id, part=part,
+                                          step=step, status="open", source=source, target=target,
+                                          history=[(self.ctx.clock.now_s, "open", None)]))
+        while True:
+            async with self._auction_lock:
+                rec = await self.auction(rec, "robot")
+            try:
+                await self.wait_record(task_id, {"delivered"}, lost_robot_check=True)
+                return
+            except _RobotLost as lost:
+                log.warning("%s: robot %s lost holding %s; re-auctioning", self.order_id, lost.rec.assignee,
+                            task_id)
+                self.ctx.emit("task_reauctioned", task_id=task_id, lost=lost.rec.assignee or "")
+                self.spent -= lost.rec.price or 0.0  # the lost robot is not paid
+                rec = await self.write(self.transition(lost.rec, "open", None, price=None,
+                                                       reason=f"robot {lost.rec.assignee} lost"))
+
+    async def run_part(self, part: int) -> None:
+        routing = self.ctx.scenario.product(self.spec.product).routing
+        location = self.spec.input_of(part)
+        for i, step in enumerate(routing):
+            pid = f"{self.order_id}-p{part}-s{i}-{step}"
+            proc = await self.write(TaskRecord(task_id=pid, kind="process", order_id=self.order_id, part=part,
+                                               step=step, status="open", target=None,
+                                               history=[(self.ctx.clock.now_s, "open", None)]))
+            async with self._auction_lock:
+                proc = await self.auction(proc, "machine")
+            machine = proc.assignee
+            assert machine is not None
+            await self.transport(f"{self.order_id}-p{part}-s{i}-move", part, step, location, machine)
+            await self.wait_record(pid, {"done"})
+            location = machine
+        await self.transport(f"{self.order_id}-p{part}-out", part, None, location, self.spec.output)
+        self.parts_done += 1
+        self.publish_state()
+        self.ctx.emit("part_done", order_id=self.order_id, part=part)
+
+    async def run(self) -> int:
+        async with asyncio.TaskGroup() as tg:
+            watchers = [tg.create_task(self.watch_tasks()), tg.create_task(self.watch_robots())]
+            await self.ctx.clock.wait_started()
+            await self.ctx.clock.sleep_until(self.spec.release_s)
+            self.status = "running"
+            self.publish_state()
+            try:
+                async with asyncio.TaskGroup() as parts:
+                    for p in range(self.spec.quantity):
+                        parts.create_task(self.run_part(p))
+            except* (AuctionError, OrderFailed) as eg:
+                self.status = "failed"
+                self.reason = "; ".join(str(e) for e in eg.exceptions)
+                log.error("order %s failed: %s", self.order_id, self.reason)
+                self.ctx.emit("order_failed", order_id=self.order_id, reason=self.reason, spent=self.spent)
+            else:
+                self.status = "done"
+                late = self.ctx.clock.now_s > self.spec.due_s
+                self.reason = f"late by {self.ctx.clock.now_s - self.spec.due_s:.1f} s" if late else ""
+                log.info("order %s done at t=%.1f s, spent %.2f of %.2f", self.order_id, self.ctx.clock.now_s,
+                         self.spent, self.spec.budget)
+                self.ctx.emit("order_done", order_id=self.order_id, spent=self.spent, budget=self.spec.budget,
+                              t_s=self.ctx.clock.now_s)
+            # The final state is a record that matters: acknowledged.
+            await self.ctx.bb.put_acked(self.ctx.bus.keys.state("order", self.order_id), OrderState(
+                order_id=self.order_id, status=self.status, parts_done=self.parts_done,  # type: ignore[arg-type]
+                quantity=self.spec.quantity, spent=round(self.spent, 6), budget=self.spec.budget,
+                t_s=self.ctx.clock.now_s, reason=self.reason))
+            for w in watchers:
+                w.cancel()
+        return 0 if self.status == "done" else 1
+
+
+class _RobotLost(Exception):
+    def __init__(self, rec: TaskRecord) -> None:
+        super().__init__(rec.task_id)
+        self.rec = rec

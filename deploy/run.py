@@ -1,0 +1,248 @@
+"""``microfab run [SCENARIO] [--out DIR] [--realtime]``: the whole cell on one machine.
+
+Requires: a scenario file (default ``scenarios/paper.toml``). Provides: router, blackboard, plant
+and every machine, robot and order started as separate OS processes (each waited for by its
+liveliness token), the scenario published on the blackboard, a recording of the run (postures,
+commands, NMPC solve times, events, final task and order records), progress lines (orders and
+tasks done, simulated time, real-time factor), everything stopped at the end, and the report in
+DIR (deploy/report.py): the Gantt chart, trajectories, R_ij(t) against δ, inputs against their
+limits, metrics.json and the events log. Exit code 1 if any order failed or any process crashed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import socket
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from blackboard.client import Blackboard
+from bus.bridge import Bus
+from bus.messages import Clock, OrderState, Posture, PredictionMsg, RobotCmd, TaskRecord
+from bus.runtime import EXIT_FAILED, run_process
+from bus.session import BusSettings
+from deploy.launcher import Launcher, ProcSpec, python_module_argv
+from fabcore.errors import LaunchError
+from fabcore.scenario import Scenario, load_scenario
+
+log = logging.getLogger("microfab.run")
+
+DEFAULT_SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunSettings:
+    scenario_path: Path
+    out_dir: Path
+    realtime: bool = False
+    port: int | None = None
+    max_rtf: float = 20.0
+    max_sim_s: float | None = None
+    max_wall_s: float = 1800.0
+    seed: int = 0
+    progress_every_s: float = 5.0
+    record_video: Path | None = None
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Recorder:
+    """Subscribes to the streams the report needs and writes them into the run directory."""
+
+    def __init__(self, bus: Bus, files: object) -> None:
+        self.bus = bus
+        self.files = files
+        self.t_s = 0.0
+        self.k = 0
+        self.postures = 0
+
+    async def run(self) -> None:
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(self._postures())
+            tg.create_task(self._cmds())
+            tg.create_task(self._nmpc())
+            tg.create_task(self._events())
+            tg.create_task(self._clock())
+
+    async def _clock(self) -> None:
+        async for r in self.bus.subscribe(self.bus.keys.clock(), Clock, mode="latest"):
+            self.t_s, self.k = r.v.t_s, r.v.k
+
+    async def _postures(self) -> None:
+        f = self.files
+        async for r in self.bus.subscribe(self.bus.keys.all_robots("posture"), Posture, mode="fifo"):
+            p = r.v
+            self.postures += 1
+            f.posture(p.t_s, p.robot_id, p.x_m, p.y_m, p.yaw_rad, p.v_mps, p.omega_radps, p.carrying)  # type: ignore[attr-defined]
+
+    async def _cmds(self) -> None:
+        f = self.files
+        async for r in self.bus.subscribe(self.bus.keys.all_robots("cmd"), RobotCmd, mode="fifo"):
+            c = r.v
+            if c.active:
+                f.cmd(self.t_s, c.robot_id, c.v_mps, c.omega_radps)  # type: ignore[attr-defined]
+
+    async def _nmpc(self) -> None:
+        f = self.files
+        async for r in self.bus.subscribe(self.bus.keys.all_robots("prediction"), PredictionMsg, mode="fifo"):
+            p = r.v
+            f.nmpc(p.t0_s, p.robot_id, p.solve_ms, p.solver_status)  # type: ignore[attr-defined]
+
+    async def _events(self) -> None:
+        sub = self.bus.subscribe(self.bus.keys.all_events(), Posture, mode="fifo")  # raw: decoded below
+        while True:
+            raw = await sub.next_raw()
+            try:
+                ev = json.loads(raw.payload)
+            except ValueError:
+                continue
+            self.files.event(time.time(), raw.key, ev)  # type: ignore[attr-defined]
+
+
+async def run_cell(settings: RunSettings) -> int:
+    from deploy.report import RunFiles, write_report
+
+    scenario: Scenario = load_scenario(settings.scenario_path)
+    out = settings.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    port = settings.port or free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    site = scenario.site
+    scen = str(settings.scenario_path)
+    common = ["--connect", endpoint, "--site", site]
+    launcher = Launcher(None)
+    files = RunFiles(out)
+    files.write_scenario(scenario)
+    ok = True
+    t_wall0 = time.monotonic()
+    failure = ""
+    try:
+        await launcher.start(ProcSpec(name="router", argv=python_module_argv(
+            "router", "--listen", endpoint, "--site", site)))
+        async with Bus.open(BusSettings(site=site, mode="client", connect=(endpoint,))) as bus:
+            launcher.bus = bus
+            k = bus.keys
+            await bus.wait_alive([k.alive("router", "router")], timeout_s=30)
+            await launcher.start(ProcSpec(name="blackboard", ready_key=k.alive("blackboard", "bb"), argv=python_module_argv(
+                "blackboard", *common, "--db", str(out / "blackboard.sqlite3"))))
+            bb = Blackboard(bus)
+            await bb.put_acked(k.scenario(), scenario)
+            recorder = Recorder(bus, files)
+            rec_task = asyncio.create_task(recorder.run())
+            plant_args = ["plant", *common, "--scenario", scen, "--max-rtf", str(settings.max_rtf)]
+            if settings.realtime:
+                plant_args.append("--realtime")
+            if settings.record_video is not None:
+                plant_args += ["--record", str(settings.record_video)]
+            await launcher.start(ProcSpec(name="plant", ready_key=k.alive("plant", "plant"),
+                                          argv=python_module_argv(*plant_args)))
+            agents = ([("machine", m.id) for m in scenario.machines] + [("robot", r.id) for r in scenario.robots])
+            for kind, aid in agents:
+                await launcher.start(ProcSpec(
+                    name=f"{kind}-{aid}", ready_key=k.alive(kind, aid),  # type: ignore[arg-type]
+                    argv=python_module_argv(kind, "--id", aid, *common, "--scenario", scen,
+                                            "--seed", str(settings.seed))))
+            orders = [o.id for o in scenario.orders]
+            for oid in orders:
+                await launcher.start(ProcSpec(name=f"order-{oid}", ready_key=k.alive("order", oid), essential=False,
+                                              argv=python_module_argv("order", "--id", oid, *common,
+                                                                      "--scenario", scen)))
+            log.info("cell up: %d machines, %d robots, %d orders", len(scenario.machines), len(scenario.robots),
+                     len(orders))
+            failure = await _supervise(launcher, bus, bb, recorder, orders, settings, t_wall0)
+            tasks = await bb.get_many(k.all_tasks(), TaskRecord)
+            order_states = await bb.get_many(k.all_states("order"), OrderState)
+            files.write_tasks([r.v.model_dump(mode="json") for r in tasks.values()])
+            files.write_orders([r.v.model_dump(mode="json") for r in order_states.values()])
+            ok = not failure and all(r.v.status == "done" for r in order_states.values()) and \
+                len(order_states) == len(orders)
+            rec_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await rec_task
+    except LaunchError as err:
+        failure = str(err)
+        ok = False
+    finally:
+        await launcher.stop()
+        codes = {r.spec.name: r.proc.returncode for r in launcher.running}
+        files.write_processes(codes)
+        files.close()
+    if failure:
+        log.error("run failed: %s", failure)
+    metrics = write_report(out)
+    log.info("report written to %s (ok=%s)", out, metrics.ok)
+    return 0 if ok else EXIT_FAILED
+
+
+async def _supervise(launcher: Launcher, bus: Bus, bb: Blackboard, recorder: Recorder, orders: list[str],
+                     settings: RunSettings, t_wall0: float) -> str:
+    """Until every order process exited; returns a failure description or ''."""
+    order_procs = [r for r in launcher.running if r.spec.name.startswith("order-")]
+    essential = [r for r in launcher.running if r.spec.essential]
+    last_progress = 0.0
+    while True:
+        crashed = [r for r in essential if r.proc.returncode is not None]
+        if crashed:
+            return "; ".join(f"process {r.spec.name} exited with code {r.proc.returncode}" for r in crashed)
+        if all(r.proc.returncode is not None for r in order_procs):
+            failed = [r.spec.name for r in order_procs if r.proc.returncode != 0]
+            return f"orders failed: {', '.join(failed)}" if failed else ""
+        wall = time.monotonic() - t_wall0
+        if wall > settings.max_wall_s:
+            return f"wall-clock limit {settings.max_wall_s} s reached"
+        if settings.max_sim_s is not None and recorder.t_s > settings.max_sim_s:
+            return f"simulated-time limit {settings.max_sim_s} s reached"
+        if wall - last_progress >= settings.progress_every_s:
+            last_progress = wall
+            tasks = await bb.get_many(bus.keys.all_tasks(), TaskRecord)
+            done = sum(1 for t in tasks.values() if t.v.status in ("delivered", "done"))
+            orders_done = sum(1 for r in order_procs if r.proc.returncode == 0)
+            log.info("t=%.1f s sim, %.1f s wall (rtf %.1f): orders %d/%d done, tasks %d/%d done",
+                     recorder.t_s, wall, recorder.t_s / max(wall, 1e-9), orders_done, len(orders), done,
+                     len(tasks))
+        await asyncio.sleep(0.2)
+
+
+def _run(args: argparse.Namespace) -> int:
+    load_scenario(args.scenario)  # ScenarioError -> exit 2 naming the file and field
+    settings = RunSettings(
+        scenario_path=args.scenario, out_dir=args.out or Path("out") / args.scenario.stem,
+        realtime=args.realtime, port=args.port, max_rtf=args.max_rtf, max_sim_s=args.max_sim_s,
+        max_wall_s=args.max_wall_s, seed=args.seed, record_video=args.record,
+    )
+    return run_process(lambda: run_cell(settings), name="run")
+
+
+def _report(args: argparse.Namespace) -> int:
+    from deploy.report import report_main
+
+    return report_main([str(args.run_dir)])
+
+
+def build_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("run", help="run the whole cell (router, blackboard, plant, agents) and write a report")
+    p.add_argument("scenario", type=Path, nargs="?", default=DEFAULT_SCENARIO)
+    p.add_argument("--out", type=Path, default=None, help="report directory (default out/<scenario name>)")
+    p.add_argument("--realtime", action="store_true", help="pace the plant to the wall clock (default lock-step)")
+    p.add_argument("--port", type=int, default=None, help="router port (default: a free one)")
+    p.add_argument("--max-rtf", type=float, default=20.0, help="lock-step pace cap (0: unlimited)")
+    p.add_argument("--max-sim-s", type=float, default=None, help="stop after this much simulated time")
+    p.add_argument("--max-wall-s", type=float, default=1800.0, help="stop after this much wall time")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--record", type=Path, default=None, help="also write a video of the run (.mp4/.gif)")
+    p.add_argument("--log-level", default="INFO")
+    p.set_defaults(func=_run, proc="run")
+
+    p = sub.add_parser("report", help="rewrite the report of a run directory")
+    p.add_argument("run_dir", type=Path)
+    p.set_defaults(func=_report, proc="report")
+
