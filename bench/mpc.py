@@ -226,8 +226,11 @@ def bench_trajopt(scenario: Scenario, repeats: int) -> dict[str, float]:
 
 
 def run_plots(scenario: Scenario, out_dir: str, plant_kind: str) -> list[Path]:
+    """The Figure-5 scene: robot 2 from (1.0, 0.7) to M2's dock, robot 1 from (1.0, 3.3) to M3's dock."""
     model = UnicycleModel()
-    routes = {"R2": np.array([[1.0, 0.7], [5.0, 3.0]]), "R1": PATH_R1}
+    starts = {"R2": (1.0, 0.7), "R1": (1.0, 3.3)}
+    routes = {rid: np.array([starts[rid], (scenario.dock(g).x_m, scenario.dock(g).y_m)])
+              for rid, g in (("R2", "M2"), ("R1", "M3"))}
     specs = {}
     for rid, m in (("R2", 0), ("R1", 1)):
         c = Nmpc(model, params=NmpcParams.from_scenario(scenario, rid, max_neighbours=m))
@@ -236,14 +239,14 @@ def run_plots(scenario: Scenario, out_dir: str, plant_kind: str) -> list[Path]:
     plant: Plant
     if plant_kind == "mujoco":
         from agents.robot.mujoco_plant import MujocoPlant
+        from fabcore.scenario import Pose2D
         from plant.sim import PlantSim
 
-        plant = MujocoPlant(PlantSim(scenario))
+        robots = [r.model_copy(update={"start": Pose2D(x_m=starts[r.id][0], y_m=starts[r.id][1])})
+                  for r in scenario.robots]
+        plant = MujocoPlant(PlantSim(scenario.model_copy(update={"robots": robots})))
     else:
-        init = {
-            r.id: Posture(x_m=r.start.x_m, y_m=r.start.y_m, yaw_rad=r.start.yaw_rad) for r in scenario.robots
-        }
-        plant = KinematicPlant(model, init)
+        plant = KinematicPlant(model, {rid: Posture(x_m=x, y_m=y, yaw_rad=0.0) for rid, (x, y) in starts.items()})
     log = TwoRobotRoutine(plant, specs["R2"], specs["R1"], params=TwoRobotParams()).run()
     limits = {rid: specs[rid].nmpc.params for rid in specs}
     title = f"Figure 5 scene on the {plant_kind} plant, min R12 {log.distance_m().min():.3f} m"

@@ -24,7 +24,7 @@ from agents.robot.navigation.twobot import (
     TwoRobotRoutine,
 )
 from agents.robot.navigation.unicycle import UnicycleModel
-from fabcore.scenario import Scenario, load_scenario
+from fabcore.scenario import Pose2D, Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 EPS = 1e-6
@@ -40,14 +40,27 @@ def scenario() -> Scenario:
     return load_scenario(ROOT / "scenarios" / "paper.toml")
 
 
+# The Figure-5 crossing: robot 2 from (1.0, 0.7) to M2's dock, robot 1 from (1.0, 3.3) to M3's dock.
+FIG5_STARTS = {"R2": (1.0, 0.7), "R1": (1.0, 3.3)}
+FIG5_GOALS = {"R2": "M2", "R1": "M3"}
+
+
 def paths(scenario: Scenario) -> dict[str, np.ndarray]:
-    """Straight routes (the grid planner's are nearly straight here): R2 to M2's dock, R1 to M3's."""
+    """Straight routes (the grid planner's are nearly straight here)."""
     out = {}
-    for rid, place in (("R2", "M2"), ("R1", "M3")):
-        s = scenario.robot(rid).start
-        d = scenario.dock(place)
-        out[rid] = np.array([[s.x_m, s.y_m], [d.x_m, d.y_m]])
+    for rid, start in FIG5_STARTS.items():
+        d = scenario.dock(FIG5_GOALS[rid])
+        out[rid] = np.array([start, (d.x_m, d.y_m)])
     return out
+
+
+def fig5_scenario(scenario: Scenario) -> Scenario:
+    """The scenario with the robots parked at the Figure-5 starts (for the MuJoCo plant)."""
+    robots = [
+        r.model_copy(update={"start": Pose2D(x_m=FIG5_STARTS[r.id][0], y_m=FIG5_STARTS[r.id][1], yaw_rad=0.0)})
+        for r in scenario.robots
+    ]
+    return scenario.model_copy(update={"robots": robots})
 
 
 def run_fig5(scenario: Scenario, plant: Plant, model: UnicycleModel) -> TwoRobotLog:
@@ -62,7 +75,7 @@ def run_fig5(scenario: Scenario, plant: Plant, model: UnicycleModel) -> TwoRobot
 
 
 def kinematic(scenario: Scenario, model: UnicycleModel, substeps: int) -> KinematicPlant:
-    init = {r.id: Posture(x_m=r.start.x_m, y_m=r.start.y_m, yaw_rad=r.start.yaw_rad) for r in scenario.robots}
+    init = {rid: Posture(x_m=x, y_m=y, yaw_rad=0.0) for rid, (x, y) in FIG5_STARTS.items()}
     return KinematicPlant(model, init, substeps=substeps)
 
 
@@ -108,7 +121,7 @@ def test_fig5_on_the_mujoco_plant(scenario: Scenario) -> None:
     from plant.sim import PlantSim
 
     model = UnicycleModel()
-    plant = MujocoPlant(PlantSim(scenario))
+    plant = MujocoPlant(PlantSim(fig5_scenario(scenario)))
     log = run_fig5(scenario, plant, model)
     check_paper_result(log, scenario)
     assert plant.contacts == []
