@@ -30,6 +30,7 @@ import json  # noqa: E402
 import math  # noqa: E402
 import time  # noqa: E402
 from dataclasses import asdict, dataclass  # noqa: E402
+from typing import Any  # noqa: E402
 
 import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
@@ -114,7 +115,7 @@ class OptiBaseline:
         nb0 = (n + 1) * NSTAGE_P
         x_init = P[nb0 + 2 * m * n :]
         r2 = (p.delta_m + p.safety_margin_m) ** 2
-        cost = 0
+        cost: ca.MX = ca.MX(0)
         opti.subject_to(X[:, 0] == x_init)
         for k in range(n):
             x, u, sp, spn = X[:, k], U[:, k], stage[k], stage[k + 1]
@@ -154,13 +155,14 @@ class OptiBaseline:
             xs = np.hstack([self._xs[:, 1:], self._xs[:, -1:]])
             xs[:, 0] = pr.x_init
             self.opti.set_initial(self.X, xs)
+            assert self._us is not None
             self.opti.set_initial(self.U, np.hstack([self._us[:, 1:], self._us[:, -1:]]))
         t0 = time.perf_counter()
         try:
             sol = self.opti.solve()
             ok = True
         except RuntimeError:
-            sol = self.opti.debug
+            sol = self.opti.debug  # type: ignore[assignment]
             ok = False
         dt = time.perf_counter() - t0
         xs = np.asarray(sol.value(self.X)).reshape(NX, n + 1)
@@ -278,7 +280,8 @@ def main(settings: BenchSettings) -> int:
     print(f"{'K':>3} {'nb':>3} | {'p50':>6} {'p95':>6} {'max':>6} {'step50':>6} {'dmin':>6} {'fail':>4} |"
           f" {'p50':>7} {'p95':>7} {'max':>7} {'dmin':>6} {'fail':>4} | {'ratio':>6}")
     for r in rows:
-        o, b = r["ours"], r["baseline"]
+        o: dict[str, Any] = r["ours"]  # type: ignore[assignment]
+        b: dict[str, Any] = r["baseline"]  # type: ignore[assignment]
         print(f"{r['K']:>3} {r['neighbours']:>3} | {o['p50_ms']:6.2f} {o['p95_ms']:6.2f} {o['max_ms']:6.2f}"
               f" {o['step_p50_ms']:6.2f} {o['min_distance_m']:6.3f} {o['failures']:>4} |"
               f" {b['p50_ms']:7.2f} {b['p95_ms']:7.2f} {b['max_ms']:7.2f} {b['min_distance_m']:6.3f}"

@@ -290,7 +290,7 @@ class Nmpc:
         lbg: list[float] = []
         ubg: list[float] = []
         eq: list[bool] = []
-        cost = 0
+        cost: ca.SX = ca.SX(0)
         for k in range(n + 1):
             x = xk(k)
             sp = stage_p(k)
@@ -333,7 +333,7 @@ class Nmpc:
                 ubg.append(ca.inf)
                 eq.append(False)
         gg = ca.vertcat(*g)
-        nlp = {"x": w, "p": par, "f": cost, "g": gg}
+        nlp: dict[str, Any] = {"x": w, "p": par, "f": cost, "g": gg}
         self._lbg = np.array(lbg)
         self._ubg = np.array(ubg)
         v_min = -p.v_max_mps if p.allow_reverse else 0.0
@@ -363,7 +363,7 @@ class Nmpc:
             per = 3 + self._m
             for k in range(n + 1):
                 ng.append((NX if k == 0 else 0) + (per if k < n else 0))
-            opts = {
+            opts: dict[str, Any] = {
                 "structure_detection": "manual",
                 "nx": [NX] * (n + 1),
                 "nu": [NU] * n + [0],
@@ -383,7 +383,7 @@ class Nmpc:
                 },
             }
             return ca.nlpsol(f"nmpc_{name}", "fatrop", self._nlp, opts)
-        opts = {
+        opts_ipopt: dict[str, Any] = {
             "expand": True,
             "print_time": False,
             "error_on_fail": False,
@@ -400,7 +400,7 @@ class Nmpc:
                 "hessian_approximation": "exact",
             },
         }
-        return ca.nlpsol("nmpc_ipopt", "ipopt", self._nlp, opts)
+        return ca.nlpsol("nmpc_ipopt", "ipopt", self._nlp, opts_ipopt)
 
     # ------------------------------------------------------------------ path and state
     def set_path(self, waypoints_xy_m: np.ndarray | Sequence[Sequence[float]]) -> None:

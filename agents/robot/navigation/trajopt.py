@@ -225,8 +225,8 @@ class TrajectoryOptimizer:
                 g.append(ca.sumsqr(r[:, k + 1] - par[o : o + 2]))
                 lbg.append(p.delta_m**2)
                 ubg.append(ca.inf)
-        nlp = {"x": ca.vertcat(ca.vec(r), ca.vec(v)), "p": par, "f": cost, "g": ca.vertcat(*g)}
-        opts = {
+        nlp: dict[str, Any] = {"x": ca.vertcat(ca.vec(r), ca.vec(v)), "p": par, "f": cost, "g": ca.vertcat(*g)}
+        opts: dict[str, Any] = {
             "expand": True,
             "print_time": False,
             "error_on_fail": False,
