@@ -47,6 +47,7 @@ class RunSettings:
     seed: int = 0
     progress_every_s: float = 5.0
     record_video: Path | None = None
+    agent_log_level: str = "INFO"
 
 
 def free_port() -> int:
@@ -58,9 +59,10 @@ def free_port() -> int:
 class Recorder:
     """Subscribes to the streams the report needs and writes them into the run directory."""
 
-    def __init__(self, bus: Bus, files: object) -> None:
+    def __init__(self, bus: Bus, files: object, *, tick_s: float) -> None:
         self.bus = bus
         self.files = files
+        self.tick_s = tick_s
         self.t_s = 0.0
         self.k = 0
         self.postures = 0
@@ -89,7 +91,7 @@ class Recorder:
         async for r in self.bus.subscribe(self.bus.keys.all_robots("cmd"), RobotCmd, mode="fifo"):
             c = r.v
             if c.active:
-                f.cmd(self.t_s, c.robot_id, c.v_mps, c.omega_radps)  # type: ignore[attr-defined]
+                f.cmd(c.k * self.tick_s, c.robot_id, c.v_mps, c.omega_radps)  # type: ignore[attr-defined]
 
     async def _nmpc(self) -> None:
         f = self.files
@@ -132,13 +134,15 @@ async def run_cell(settings: RunSettings) -> int:
             launcher.bus = bus
             k = bus.keys
             await bus.wait_alive([k.alive("router", "router")], timeout_s=30)
-            await launcher.start(ProcSpec(name="blackboard", ready_key=k.alive("blackboard", "bb"), argv=python_module_argv(
-                "blackboard", *common, "--db", str(out / "blackboard.sqlite3"))))
+            await launcher.start(ProcSpec(
+                name="blackboard", ready_key=k.alive("blackboard", "bb"),
+                argv=python_module_argv("blackboard", *common, "--db", str(out / "blackboard.sqlite3"))))
             bb = Blackboard(bus)
             await bb.put_acked(k.scenario(), scenario)
-            recorder = Recorder(bus, files)
+            recorder = Recorder(bus, files, tick_s=scenario.plant.control_period_s)
             rec_task = asyncio.create_task(recorder.run())
-            plant_args = ["plant", *common, "--scenario", scen, "--max-rtf", str(settings.max_rtf)]
+            plant_args = ["plant", *common, "--scenario", scen, "--max-rtf", str(settings.max_rtf),
+                          "--wait-for-robots"]
             if settings.realtime:
                 plant_args.append("--realtime")
             if settings.record_video is not None:
@@ -150,7 +154,7 @@ async def run_cell(settings: RunSettings) -> int:
                 await launcher.start(ProcSpec(
                     name=f"{kind}-{aid}", ready_key=k.alive(kind, aid),  # type: ignore[arg-type]
                     argv=python_module_argv(kind, "--id", aid, *common, "--scenario", scen,
-                                            "--seed", str(settings.seed))))
+                                            "--seed", str(settings.seed), "--log-level", settings.agent_log_level)))
             orders = [o.id for o in scenario.orders]
             for oid in orders:
                 await launcher.start(ProcSpec(name=f"order-{oid}", ready_key=k.alive("order", oid), essential=False,
@@ -218,6 +222,7 @@ def _run(args: argparse.Namespace) -> int:
         scenario_path=args.scenario, out_dir=args.out or Path("out") / args.scenario.stem,
         realtime=args.realtime, port=args.port, max_rtf=args.max_rtf, max_sim_s=args.max_sim_s,
         max_wall_s=args.max_wall_s, seed=args.seed, record_video=args.record,
+        agent_log_level=args.agent_log_level,
     )
     return run_process(lambda: run_cell(settings), name="run")
 
@@ -240,6 +245,7 @@ def build_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--record", type=Path, default=None, help="also write a video of the run (.mp4/.gif)")
     p.add_argument("--log-level", default="INFO")
+    p.add_argument("--agent-log-level", default="INFO", help="log level of the machine and robot processes")
     p.set_defaults(func=_run, proc="run")
 
     p = sub.add_parser("report", help="rewrite the report of a run directory")

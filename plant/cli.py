@@ -26,6 +26,7 @@ def _plant(args: argparse.Namespace) -> int:
         max_rtf=None if args.max_rtf <= 0 else args.max_rtf,
         max_sim_s=args.max_sim_s,
         record=args.record,
+        wait_for_robots_s=args.wait_for_robots_s if args.wait_for_robots else None,
     )
     return run_process(lambda: serve_plant(settings), name="plant")
 
@@ -44,6 +45,9 @@ def build_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[
                    help="lock-step: cap on simulated/wall speed (0: as fast as possible)")
     p.add_argument("--max-sim-s", type=float, default=None, help="stop after this much simulated time")
     p.add_argument("--record", type=Path, default=None, help="write a video of the run (.mp4 or .gif)")
+    p.add_argument("--wait-for-robots", action="store_true",
+                   help="start the clock only once every robot of the scenario is alive")
+    p.add_argument("--wait-for-robots-s", type=float, default=120.0, help="how long to wait for them")
     p.set_defaults(func=_plant, proc="plant")
 
     # `microfab render ...` is dispatched before this parser (deploy/cli.py): listed here for --help.

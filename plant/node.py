@@ -50,6 +50,7 @@ class PlantNodeSettings:
     record: Path | None = None
     record_fps: float = 10.0
     plant_id: str = "plant"
+    wait_for_robots_s: float | None = None
 
 
 @dataclass
@@ -203,6 +204,11 @@ class PlantNode:
                 recorder.close()
 
     async def _clock_loop(self, dt: float, recorder: object | None) -> None:
+        if self.settings.wait_for_robots_s is not None:
+            # Simulated time starts when every robot of the scenario is up (their liveliness tokens).
+            await self.bus.wait_alive([self.keys.alive("robot", r) for r in sorted(self._robot_ids)],
+                                      timeout_s=self.settings.wait_for_robots_s)
+            log.info("all %d robots are up: the clock starts", len(self._robot_ids))
         wall0 = time.monotonic()
         t0 = self.sim.time_s
         self.publish()

@@ -185,8 +185,9 @@ class RobotAgent:
             higher.append(OtherPath(robot_id=rid, t0_s=p.t0_s, dt_s=p.dt_s, cells=tuple(p.cells),
                                     trajectory_xy_m=np.asarray(tr.points_m) if tr else None,
                                     trajectory_t0_s=tr.t0_s if tr else None))
-        static = [(q.x_m, q.y_m) for rid, q in self._postures.items()
-                  if not self._is_moving(rid) and math.hypot(q.x_m - goal_xy[0], q.y_m - goal_xy[1]) > 1e-6]
+        # Robots standing still (idle, handling a part, or dead) are obstacles — also on my goal: then the
+        # plan fails and is retried until the dock is free.
+        static = [(q.x_m, q.y_m) for rid, q in self._postures.items() if not self._is_moving(rid)]
         start = (self.posture.x_m, self.posture.y_m)
         return await asyncio.to_thread(self.nav.plan_leg, start_xy_m=start, goal_xy_m=goal_xy,
                                        t0_s=self.ctx.clock.now_s, higher=higher, static_robots_xy_m=static)
@@ -230,7 +231,7 @@ class RobotAgent:
             self.ctx.emit("trajopt_fallback", robot_id=self.rid, note=plan.note)
         self._publish_plan(plan, prio, task_id)
         self.nmpc.set_path(plan.waypoints_xy_m)
-        self.nmpc.reset(v_mps=self.posture.v_mps if self.posture else 0.0)
+        self.nmpc.reset(v_mps=0.0)  # the leg's first tick commands a stand-still (joining the lock-step)
         done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self.leg = Leg(goal_xy_m=goal_xy, purpose=purpose, task_id=task_id, priority=prio, plan=plan, done=done)
         self.ctx.emit("leg_start", robot_id=self.rid, purpose=purpose, task_id=task_id or "",
@@ -243,10 +244,11 @@ class RobotAgent:
     # --- the control loop: one NMPC step per plant tick ---------------------------------
     def _on_tick(self, p: Posture) -> None:
         if self._tick_task is not None and not self._tick_task.done():
-            # Still computing the previous tick (real-time mode, or the plant ran on without us):
-            # the plant keeps the last command; this posture is answered by the next tick.
+            # Still computing the previous tick (real-time mode, or the plant ran on while this robot was
+            # not in its wait set): keep the newest posture and answer it as soon as the tick is done, so
+            # that no tick the plant waits for is left unanswered.
             self._skipped_ticks += 1
-            log.debug("%s: posture k=%d arrived while tick is still running; skipped", self.rid, p.k)
+            self._pending = p
             return
         self._tick_task = asyncio.get_running_loop().create_task(self._tick(p))
         self._tick_task.add_done_callback(self._tick_done)
@@ -254,9 +256,13 @@ class RobotAgent:
     def _tick_done(self, t: asyncio.Task[None]) -> None:
         if not t.cancelled() and t.exception() is not None:
             log.error("%s: control tick failed: %r", self.rid, t.exception())
+        pending, self._pending = self._pending, None
+        if pending is not None and not t.cancelled():
+            self._on_tick(pending)
 
     _tick_task: asyncio.Task[None] | None = None
     _skipped_ticks: int = 0
+    _pending: Posture | None = None
 
     def _neighbours(self, k: int, me: Priority) -> list[NeighbourPrediction]:
         assert self.posture is not None
@@ -314,7 +320,19 @@ class RobotAgent:
                                                                    omega_radps=0.0, pallet=pallet, active=False))
                 self._active_sent = False
             return
+        if not self._active_sent:
+            # Join the lock-step wait set first, standing still for this tick: from the next tick on the
+            # plant waits for every command of this leg, so each command lasts exactly one tick.
+            self.ctx.bus.put(self.keys.cmd(self.rid), RobotCmd(robot_id=self.rid, k=p.k, v_mps=0.0, omega_radps=0.0,
+                                                               pallet=pallet, active=True))
+            self._active_sent = True
+            return
+        t_wait = asyncio.get_running_loop().time()
         await self._await_higher_predictions(p.k, leg.priority)
+        waited = asyncio.get_running_loop().time() - t_wait
+        if waited > 0.5:
+            log.warning("%s: waited %.2f s at k=%d for the predictions of %s", self.rid, waited, p.k,
+                        self._higher(leg.priority))
         nbs = self._neighbours(p.k, leg.priority)
         res: NmpcResult = await asyncio.to_thread(self.nmpc.step, p.x_m, p.y_m, p.yaw_rad, neighbours=nbs)
         self.solve_ms.append(res.solve_time_s * 1e3)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -25,7 +25,7 @@ from agents.robot.navigation.astar import AStarParams, GridPlanner
 from agents.robot.navigation.grid import Cell, GridMap, InflationParams, TimedPath, boxes_from_obstacles
 from agents.robot.navigation.mapf import SpaceTimeParams, SpaceTimePlanner
 from agents.robot.navigation.trajopt import TrajectoryOptimizer, TrajOptParams, corridor_boxes
-from fabcore.errors import ControlError, PlanningError
+from fabcore.errors import ControlError, GoalBlocked, NoPathFound, PlanningError
 from fabcore.scenario import Scenario
 
 
@@ -142,12 +142,19 @@ class Navigator:
         t_a = time.perf_counter()
         goal_cell = self.grid.world_to_cell(*goal_xy_m)
         start_cell = self.cell_of(*start_xy_m)
-        grid = self._grid_with(static_robots_xy_m, keep=[goal_cell, start_cell])
-        planner = SpaceTimePlanner(grid, params=self.st_params)
+        grid = self._grid_with(static_robots_xy_m, keep=[start_cell])
+        if not grid.is_free(goal_cell):
+            raise GoalBlocked(f"goal {goal_xy_m} is occupied by a robot standing there")
         paths = [TimedPath(cells=o.cells, dt_s=o.dt_s) for o in higher]
         offsets = [round((o.t0_s - t0_s) / self.dt_s) for o in higher]
-        res = planner.reservations(paths, start_steps=offsets)
-        path = planner.plan_against(res, start_cell, goal_cell)
+        try:
+            planner = SpaceTimePlanner(grid, params=self.st_params)
+            path = planner.plan_against(planner.reservations(paths, start_steps=offsets), start_cell, goal_cell)
+        except NoPathFound:
+            # Standing within δ of a higher-priority path already (its clearance covers my start), the
+            # δ-clearance plan cannot leave; plan against the cells themselves and let the NMPC keep δ.
+            planner = SpaceTimePlanner(grid, params=replace(self.st_params, clearance_m=0.0))
+            path = planner.plan_against(planner.reservations(paths, start_steps=offsets), start_cell, goal_cell)
         t_b = time.perf_counter()
         pts = np.array([grid.cell_to_world(c) for c in path.cells], dtype=float)
         pts[0] = start_xy_m
