@@ -151,8 +151,10 @@ async def run_cell(settings: RunSettings) -> int:
                                           argv=python_module_argv(*plant_args)))
             agents = ([("machine", m.id) for m in scenario.machines] + [("robot", r.id) for r in scenario.robots])
             for kind, aid in agents:
+                # A robot may die: its tasks are re-auctioned and the cell goes on (the run still exits
+                # non-zero at the end). Infrastructure and machines are essential.
                 await launcher.start(ProcSpec(
-                    name=f"{kind}-{aid}", ready_key=k.alive(kind, aid),  # type: ignore[arg-type]
+                    name=f"{kind}-{aid}", ready_key=k.alive(kind, aid), essential=kind != "robot",  # type: ignore[arg-type]
                     argv=python_module_argv(kind, "--id", aid, *common, "--scenario", scen,
                                             "--seed", str(settings.seed), "--log-level", settings.agent_log_level)))
             orders = [o.id for o in scenario.orders]
@@ -198,8 +200,11 @@ async def _supervise(launcher: Launcher, bus: Bus, bb: Blackboard, recorder: Rec
         if crashed:
             return "; ".join(f"process {r.spec.name} exited with code {r.proc.returncode}" for r in crashed)
         if all(r.proc.returncode is not None for r in order_procs):
-            failed = [r.spec.name for r in order_procs if r.proc.returncode != 0]
-            return f"orders failed: {', '.join(failed)}" if failed else ""
+            failed = [f"orders failed: {r.spec.name}" for r in order_procs if r.proc.returncode != 0]
+            failed += [f"process {r.spec.name} exited with code {r.proc.returncode}" for r in launcher.running
+                       if not r.spec.essential and not r.spec.name.startswith("order-")
+                       and r.proc.returncode is not None]
+            return "; ".join(failed)
         wall = time.monotonic() - t_wall0
         if wall > settings.max_wall_s:
             return f"wall-clock limit {settings.max_wall_s} s reached"

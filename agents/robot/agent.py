@@ -49,7 +49,7 @@ from bus.messages import (
     TaskRecord,
     TrajectoryMsg,
 )
-from fabcore.errors import PlanningError
+from fabcore.errors import GoalBlocked, PlanningError
 from fabcore.scenario import Robot
 
 log = logging.getLogger("microfab.robot")
@@ -57,7 +57,9 @@ log = logging.getLogger("microfab.robot")
 ARRIVE_TOL_M = 0.08
 HANDLING_S = 1.0
 REPLAN_PAUSE_S = 1.0
-MAX_PLAN_ATTEMPTS = 120
+MAX_PLAN_ATTEMPTS = 600
+QUEUE_PRICE_PER_S = 0.1
+GIVE_WAY_AFTER = 5
 SLOW_V_MPS = 0.02
 
 
@@ -75,7 +77,7 @@ class Leg:
 class RobotAgent:
     ctx: AgentContext
     spec: Robot
-    max_queue: int = 3
+    max_queue: int = 2
     queue: list[TaskRecord] = field(default_factory=list)
     current: TaskRecord | None = None
     status: str = "idle"
@@ -113,6 +115,19 @@ class RobotAgent:
             return (self.posture.x_m, self.posture.y_m)
         return self.park_xy_m
 
+    def _busy_s(self, v_mps: float) -> float:
+        """A rough estimate of the time until this robot's queue is done (straight-line legs)."""
+        tasks = ([self.current] if self.current else []) + self.queue
+        if not tasks:
+            return 0.0
+        here = (self.posture.x_m, self.posture.y_m) if self.posture else self.park_xy_m
+        total = 0.0
+        for t in tasks:
+            a, b = self.ctx.scenario.dock(t.source or ""), self.ctx.scenario.dock(t.target or "")
+            total += math.hypot(a.x_m - here[0], a.y_m - here[1]) + math.hypot(b.x_m - a.x_m, b.y_m - a.y_m)
+            here = (b.x_m, b.y_m)
+        return total / v_mps + 2 * HANDLING_S * len(tasks)
+
     async def on_bid(self, ann: Announce) -> BidReply:
         t = ann.task
         if t.kind != "transport" or t.source is None or t.target is None:
@@ -124,10 +139,13 @@ class RobotAgent:
         d1 = await asyncio.to_thread(self.nav.grid_distance_m, start, (src.x_m, src.y_m))
         d2 = await asyncio.to_thread(self.nav.grid_distance_m, (src.x_m, src.y_m), (dst.x_m, dst.y_m))
         v = self.ctx.scenario.motion.v_desired_mps
-        cost = (d1 + d2) * self.spec.cost_per_m
+        busy_s = self._busy_s(v)
+        # The paper's robot cost (distance × cost per metre) plus a small price for the time the part
+        # waits behind this robot's queue, so that work spreads over idle robots.
+        cost = (d1 + d2) * self.spec.cost_per_m + QUEUE_PRICE_PER_S * busy_s
         return BidReply(auction_id=ann.auction_id, bidder=self.rid, cost=cost,
-                        completion_s=self.ctx.clock.now_s + (d1 + d2) / v + 2 * HANDLING_S,
-                        detail={"to_pickup_m": d1, "carry_m": d2})
+                        completion_s=self.ctx.clock.now_s + busy_s + (d1 + d2) / v + 2 * HANDLING_S,
+                        detail={"to_pickup_m": d1, "carry_m": d2, "queue_s": busy_s})
 
     async def on_award(self, award: AwardMsg) -> AwardReply:
         if len(self.queue) + (1 if self.current else 0) >= self.max_queue:
@@ -213,6 +231,11 @@ class RobotAgent:
             robot_id=self.rid, priority=self._priority(), task_id="idle", t0_s=self.ctx.clock.now_s,
             dt_s=self.nav.dt_s, resolution_m=g.resolution_m, cells=[c], waypoints_m=[g.cell_to_world(c)]))
 
+    def _on_a_dock(self) -> bool:
+        assert self.posture is not None
+        return any(math.hypot(d.dock.x_m - self.posture.x_m, d.dock.y_m - self.posture.y_m) < 2 * ARRIVE_TOL_M
+                   for d in [*self.ctx.scenario.machines, *self.ctx.scenario.stations])
+
     async def drive_to(self, goal_xy: tuple[float, float], purpose: str, task_id: str | None) -> None:
         prio = self._priority()
         self.status = purpose
@@ -224,10 +247,17 @@ class RobotAgent:
             except PlanningError as err:
                 if attempt == 1 or attempt % 10 == 0:
                     log.warning("%s: no path to %s yet (%s); retrying", self.rid, goal_xy, err)
+                if (isinstance(err, GoalBlocked) and attempt == GIVE_WAY_AFTER and purpose != "parking"
+                        and self._on_a_dock()):
+                    # The dock I want is taken and I stand on a dock someone may want: clear it (go
+                    # to my parking spot), then try again — this breaks dock-swap deadlocks.
+                    log.info("%s: giving way: leaving the dock for my parking spot", self.rid)
+                    await self.drive_to(self.park_xy_m, "parking", task_id)
+                    self.status = purpose
                 await self.ctx.clock.sleep(REPLAN_PAUSE_S)
         else:
             raise PlanningError(f"{self.rid}: no path to {goal_xy} after {MAX_PLAN_ATTEMPTS} attempts")
-        if plan.note != "trajectory optimised":
+        if not plan.note.startswith("trajectory optimised"):
             self.ctx.emit("trajopt_fallback", robot_id=self.rid, note=plan.note)
         self._publish_plan(plan, prio, task_id)
         self.nmpc.set_path(plan.waypoints_xy_m)
@@ -367,9 +397,12 @@ class RobotAgent:
         await self.ctx.bb.put_acked(self.keys.task(task.task_id), rec)
         return rec
 
-    async def _still_mine(self, task: TaskRecord) -> bool:
+    async def _still_mine(self, task: TaskRecord) -> TaskRecord | None:
+        """The stored record if it still names this robot (exactly-once), else None."""
         got = await self.ctx.bb.get(self.keys.task(task.task_id), TaskRecord)
-        return got is not None and got.v.assignee == self.rid and got.v.status in ("awarded", "picked_up")
+        if got is not None and got.v.assignee == self.rid and got.v.status in ("awarded", "picked_up"):
+            return got.v
+        return None
 
     async def execute(self) -> None:
         await self.ctx.clock.wait_started()
@@ -400,10 +433,12 @@ class RobotAgent:
             src = self.ctx.scenario.dock(task.source or "")
             dst = self.ctx.scenario.dock(task.target or "")
             await self.drive_to((src.x_m, src.y_m), "to_pickup", task.task_id)
-            if not await self._still_mine(task):
+            stored = await self._still_mine(task)
+            if stored is None:
                 log.warning("%s: %s was reassigned while I drove to it; dropping it", self.rid, task.task_id)
                 self.current = None
                 continue
+            task = stored
             self.status = "loading"
             self.publish_state()
             await self._hold(HANDLING_S, "attach")

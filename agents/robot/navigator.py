@@ -25,7 +25,7 @@ from agents.robot.navigation.astar import AStarParams, GridPlanner
 from agents.robot.navigation.grid import Cell, GridMap, InflationParams, TimedPath, boxes_from_obstacles
 from agents.robot.navigation.mapf import SpaceTimeParams, SpaceTimePlanner
 from agents.robot.navigation.trajopt import TrajectoryOptimizer, TrajOptParams, corridor_boxes
-from fabcore.errors import ControlError, GoalBlocked, NoPathFound, PlanningError
+from fabcore.errors import ControlError, GoalBlocked, NoPathFound, PlanningError, StartBlocked
 from fabcore.scenario import Scenario
 
 
@@ -127,6 +127,22 @@ class Navigator:
                         occ[c[1], c[0]] = True
         return GridMap(occ, resolution_m=self.grid.resolution_m, origin_m=self.grid.origin_m)
 
+    def _grid_path(self, grid: GridMap, paths: list[TimedPath], offsets: list[int], start: Cell,
+                   goal: Cell) -> tuple[TimedPath, str]:
+        """Space-time path with δ clearance; else against the bare cells (standing within δ of a
+        higher-priority path already, the δ plan cannot leave its start); else — a higher-priority
+        robot planned through where this one stands, or parks on its way for good — the static
+        shortest path, and the NMPC keeps δ from the moving robots."""
+        for clearance in (self.st_params.clearance_m, 0.0):
+            planner = SpaceTimePlanner(grid, params=replace(self.st_params, clearance_m=clearance))
+            try:
+                res = planner.reservations(paths, start_steps=offsets)
+                return planner.plan_against(res, start, goal), f"space-time, clearance {clearance:.2f} m"
+            except (NoPathFound, StartBlocked):  # StartBlocked: my start is reserved at step 0
+                continue
+        static = GridPlanner(grid, params=AStarParams(connectivity=4, dt_s=self.dt_s))
+        return static.plan(start, goal), "static shortest path"
+
     # --- one leg --------------------------------------------------------------------
     def plan_leg(
         self,
@@ -147,20 +163,13 @@ class Navigator:
             raise GoalBlocked(f"goal {goal_xy_m} is occupied by a robot standing there")
         paths = [TimedPath(cells=o.cells, dt_s=o.dt_s) for o in higher]
         offsets = [round((o.t0_s - t0_s) / self.dt_s) for o in higher]
-        try:
-            planner = SpaceTimePlanner(grid, params=self.st_params)
-            path = planner.plan_against(planner.reservations(paths, start_steps=offsets), start_cell, goal_cell)
-        except NoPathFound:
-            # Standing within δ of a higher-priority path already (its clearance covers my start), the
-            # δ-clearance plan cannot leave; plan against the cells themselves and let the NMPC keep δ.
-            planner = SpaceTimePlanner(grid, params=replace(self.st_params, clearance_m=0.0))
-            path = planner.plan_against(planner.reservations(paths, start_steps=offsets), start_cell, goal_cell)
+        path, how = self._grid_path(grid, paths, offsets, start_cell, goal_cell)
         t_b = time.perf_counter()
         pts = np.array([grid.cell_to_world(c) for c in path.cells], dtype=float)
         pts[0] = start_xy_m
         pts[-1] = goal_xy_m
         steps = len(path.cells) - 1
-        note = "trajectory optimised"
+        note = f"trajectory optimised ({how})"
         traj_xy: np.ndarray | None = None
         traj_v: np.ndarray | None = None
         follow = pts
@@ -184,6 +193,8 @@ class Navigator:
             except ControlError as err:
                 note = f"trajectory optimisation failed ({err}); following the grid path"
         t_c = time.perf_counter()
+        if np.linalg.norm(follow[-1] - np.asarray(goal_xy_m)) > 1e-3:
+            follow = np.vstack([follow, np.asarray(goal_xy_m, dtype=float)])  # the NMPC's path ends at the dock
         follow = _dedupe(follow)
         return LegPlan(path=path, t0_s=t0_s, waypoints_xy_m=follow, trajectory_xy_m=traj_xy,
                        trajectory_v_mps=traj_v, note=note, plan_s=t_b - t_a, trajopt_s=t_c - t_b)

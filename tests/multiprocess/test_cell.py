@@ -1,0 +1,158 @@
+"""The whole cell as real processes (`microfab run`): router, blackboard, lock-step plant, agents."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from bus.bridge import Bus
+from bus.messages import TaskRecord
+from bus.session import BusSettings
+from fabcore.scenario import load_scenario
+from tests.conftest import REPO, free_port, run
+
+pytestmark = [pytest.mark.multiprocess, pytest.mark.slow]
+
+
+def microfab_run(scenario: Path, out: Path, *extra: str, timeout_s: float = 900) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "deploy.cli", "run", str(scenario), "--out", str(out), *extra],
+                          cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
+
+
+def load(out: Path, name: str) -> Any:
+    return json.loads((out / name).read_text())
+
+
+def check_capabilities(scenario_path: Path, tasks: list[dict[str, Any]]) -> None:
+    """A machine that cannot do a step is never awarded it."""
+    scen = load_scenario(scenario_path)
+    for t in tasks:
+        if t["kind"] == "process":
+            assert t["assignee"] is not None
+            assert t["step"] in scen.machine(t["assignee"]).capabilities, t
+
+
+def test_paper_scenario_completes_safely(tmp_path: Path) -> None:
+    scen = REPO / "scenarios" / "paper.toml"
+    out = tmp_path / "paper"
+    res = microfab_run(scen, out)
+    assert res.returncode == 0, res.stderr[-4000:]
+    m = load(out, "metrics.json")
+    assert m["ok"] and m["all_orders_done"]
+    assert m["tasks"]["awarded_once"]
+    assert m["min_separation_m"] >= 0.4, m["separation"]
+    assert m["contacts"]["count"] == 0
+    tasks = load(out, "tasks.json")
+    assert {t["status"] for t in tasks} <= {"delivered", "done"}
+    # Every transport was carried by exactly one robot (the one that picked it up also delivered it).
+    for t in tasks:
+        if t["kind"] == "transport":
+            carriers = {a for _, s, a in t["history"] if s in ("picked_up", "delivered")}
+            assert len(carriers) == 1, t["history"]
+    check_capabilities(scen, tasks)
+    for png in ("gantt.png", "trajectories.png", "separation.png", "inputs.png"):
+        assert (out / png).stat().st_size > 10_000
+
+
+def test_cell_scenario_completes(tmp_path: Path) -> None:
+    scen = REPO / "scenarios" / "cell.toml"
+    out = tmp_path / "cell"
+    res = microfab_run(scen, out, timeout_s=1500)
+    assert res.returncode == 0, res.stderr[-4000:]
+    m = load(out, "metrics.json")
+    assert m["ok"] and m["all_orders_done"] and m["tasks"]["awarded_once"]
+    assert m["contacts"]["robot_robot"] == 0
+    check_capabilities(scen, load(out, "tasks.json"))
+
+
+def test_over_budget_order_fails_with_a_clear_reason(tmp_path: Path) -> None:
+    text = (REPO / "scenarios" / "paper.toml").read_text().replace("budget = 200.0", "budget = 15.0")
+    scen = tmp_path / "poor.toml"
+    scen.write_text(text)
+    out = tmp_path / "poor"
+    res = microfab_run(scen, out)
+    assert res.returncode == 1
+    orders = load(out, "orders.json")
+    assert orders[0]["status"] == "failed"
+    assert "exceeds the budget left" in orders[0]["reason"], orders[0]
+    assert orders[0]["spent"] <= 15.0
+
+
+def _children(pid: int) -> dict[str, int]:
+    """Launched processes of a `microfab run` by their CLI role (e.g. 'robot R2')."""
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout.split()
+    roles = {}
+    for c in out:
+        try:
+            argv = Path(f"/proc/{c}/cmdline").read_bytes().split(b"\0")
+        except FileNotFoundError:
+            continue
+        args = [a.decode() for a in argv if a]
+        if "--id" in args:
+            roles[f"{args[args.index('deploy.cli') + 1]} {args[args.index('--id') + 1]}"] = int(c)
+    return roles
+
+
+def test_killed_robot_task_is_reauctioned_and_the_order_completes(tmp_path: Path) -> None:
+    scen = REPO / "scenarios" / "paper.toml"
+    out = tmp_path / "kill"
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", str(scen), "--out", str(out),
+                             "--port", str(port), "--max-rtf", "2"],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    victim: dict[str, Any] = {}
+
+    async def kill_one_mid_task() -> None:
+        settings = BusSettings(site="demo", mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+        async with Bus.open(settings) as bus:
+            sub = bus.subscribe(bus.keys.all_tasks(), TaskRecord, mode="fifo")
+            while True:
+                rec = (await sub.next(300)).v
+                if rec.kind == "transport" and rec.status == "picked_up" and rec.assignee:
+                    victim.update(robot=rec.assignee, task=rec.task_id)
+                    break
+            pid = _children(proc.pid)[f"robot {victim['robot']}"]
+            os.kill(pid, signal.SIGKILL)
+            victim["killed_wall_s"] = time.time()
+            await asyncio.sleep(1.5)
+            # Bring it back: it must bid again.
+            victim["restarted_wall_s"] = time.time()
+            subprocess.Popen([sys.executable, "-m", "deploy.cli", "robot", "--id", victim["robot"], "--connect",
+                              f"tcp/127.0.0.1:{port}", "--scenario", str(scen)], cwd=REPO,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+
+    try:
+        run(kill_one_mid_task(), 300)
+        _, err = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        subprocess.run(["pkill", "-f", f"tcp/127.0.0.1:{port}"], check=False)
+    assert proc.returncode == 1, "a crashed robot makes the run exit non-zero"
+    orders = load(out, "orders.json")
+    assert orders[0]["status"] == "done", (orders, err[-3000:])
+    tasks = {t["task_id"]: t for t in load(out, "tasks.json")}
+    task = tasks[victim["task"]]
+    statuses = [s for _, s, _ in task["history"]]
+    assert task["status"] == "delivered"
+    # Picked up by the victim, re-opened after its loss, then awarded again and delivered.
+    i_pick = statuses.index("picked_up")
+    assert "open" in statuses[i_pick:] and statuses[-1] == "delivered", task["history"]
+    records = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    lost = [r for r in records if r["event"].get("what") == "task_reauctioned"]
+    assert lost and lost[0]["event"]["detail"]["lost"] == victim["robot"]
+    assert lost[0]["wall_s"] - victim["killed_wall_s"] <= 2.0, "re-auctioned more than 2 s after the kill"
+    assert load(out, "processes.json")[f"robot-{victim['robot']}"] == -9
+    # The robot that came back bid again.
+    later = [r["event"] for r in records if r["event"].get("what") == "auction"
+             and r["wall_s"] > victim["restarted_wall_s"] + 3.0 and r["event"]["detail"]["kind"] == "robot"]
+    assert later and max(e["detail"]["bids"] for e in later) == 2, later
