@@ -8,6 +8,9 @@ baseline measured in the same run and against the target (10 robots >= 50x real 
 
 Run: ``/work/venv/bin/python bench/plant.py [--robots 2 10 50] [--sim-seconds 4] [--repeats 3]``
 
+The with-I/O column runs a real router and plant process in lock-step at 20 Hz control (0.05 s ticks)
+while this process answers every tick for every robot over zenoh (target: 10 robots >= 10x real time).
+
 Every robot drives a circle (v = 0.3 m/s, ω = 0.6 rad/s, a new command every control period as a controller
 would send), so wheels, castors and contacts are all active. Timings are medians over repeats (the machine is
 shared). To add the with-I/O column, write another ``measure_*`` function with the same signature and append
@@ -105,6 +108,85 @@ def measure_physics(n_robots: int, params: BenchParams) -> Measurement:
     )
 
 
+def measure_with_io(n_robots: int, params: BenchParams) -> Measurement:
+    """The plant process in lock-step with zenoh I/O at 20 Hz control: a real router and plant process;
+    this process answers every tick for all robots (one command per robot per tick) over the bus.
+    The real-time factor is simulated seconds per wall second of the whole loop."""
+    import json
+    import os
+    import signal
+    import socket
+    import subprocess
+    import tempfile
+
+    from bus.bridge import Bus
+    from bus.messages import Posture, RobotCmd
+    from bus.runtime import run_loop
+    from bus.session import BusSettings
+
+    scenario = grid_scenario(n_robots, spacing_m=params.spacing_m)
+    data = json.loads(scenario.model_dump_json())
+    data["plant"] = {**data["plant"], "control_period_s": 0.05, "lockstep_timeout_s": 30.0}
+    if params.timestep_s is not None:
+        data["plant"]["timestep_s"] = params.timestep_s
+    tmp = tempfile.mkdtemp(prefix="microfab-plant-bench-")
+    scen_path = os.path.join(tmp, "scenario.json")
+    with open(scen_path, "w") as f:
+        json.dump(data, f)
+    with socket.socket() as s_:
+        s_.bind(("127.0.0.1", 0))
+        port = s_.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    cli = [sys.executable, "-m", "deploy.cli"]
+    repo = str(Path(__file__).resolve().parents[1])
+    procs = [subprocess.Popen([*cli, "router", "--listen", endpoint, "--site", "bench"], cwd=repo,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)]
+    ids = [r.id for r in scenario.robots]
+    ticks = round(params.sim_seconds / 0.05)
+
+    async def drive() -> float:
+        async with Bus.open(BusSettings(site="bench", mode="client", connect=(endpoint,))) as bus:
+            k = bus.keys
+            for rid in ids:
+                bus.declare_token(k.alive("robot", rid))
+            sub = bus.subscribe(k.all_robots("posture"), Posture, mode="fifo")
+            procs.append(subprocess.Popen(
+                [*cli, "plant", "--connect", endpoint, "--site", "bench", "--scenario", scen_path, "--max-rtf", "0",
+                 "--wait-for-robots"], cwd=repo, stdout=subprocess.DEVNULL, stderr=open(os.path.join(tmp, "plant.log"), "w"),
+                start_new_session=True))
+            await bus.wait_alive([k.alive("plant", "plant")], timeout_s=60)
+            seen: dict[int, int] = {}
+            t0 = None
+            k_first = None
+            while True:
+                p = (await sub.next(60)).v
+                seen[p.k] = seen.get(p.k, 0) + 1
+                if seen[p.k] == n_robots:  # every robot's posture of tick k: answer them all
+                    if t0 is None:
+                        t0, k_first = time.perf_counter(), p.k
+                    for rid in ids:
+                        bus.put(k.cmd(rid), RobotCmd(robot_id=rid, k=p.k, v_mps=params.v_mps,
+                                                     omega_radps=params.omega_radps))
+                    del seen[p.k]
+                    if p.k - (k_first or 0) >= ticks:
+                        return time.perf_counter() - t0
+
+    try:
+        wall_s = run_loop(drive())
+    finally:
+        for pr in reversed(procs):
+            os.killpg(pr.pid, signal.SIGTERM)
+            try:
+                pr.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(pr.pid, signal.SIGKILL)
+                pr.wait(10)
+    timestep_s = params.timestep_s or scenario.plant.timestep_s
+    sim_s = ticks * 0.05
+    return Measurement(name="with zenoh I/O", n_robots=n_robots, steps_per_s=sim_s / timestep_s / wall_s,
+                       realtime_factor=sim_s / wall_s)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--robots", type=int, nargs="+", default=[2, 10, 50])
@@ -116,10 +198,14 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="override the plant's timestep (default: the scenario's plant.timestep_s)",
     )
+    ap.add_argument("--no-io", action="store_true", help="physics alone (skip the zenoh I/O measurement)")
     args = ap.parse_args(argv)
     params = BenchParams(sim_seconds=args.sim_seconds, repeats=args.repeats, timestep_s=args.timestep_s)
     measurements: list[Callable[[int, BenchParams], Measurement]] = [measure_physics]
+    if not args.no_io:
+        measurements.append(measure_with_io)
     target_rtf = {10: 50.0}
+    target_io_rtf = {10: 10.0}
 
     rows: dict[int, list[Measurement]] = {n: [f(n, params) for f in measurements] for n in args.robots}
     base_n = min(args.robots)
@@ -141,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     for n, ms in rows.items():
         line = f"{n:>6}"
         for m, base in zip(ms, rows[base_n], strict=True):
-            target = target_rtf.get(n)
+            target = (target_rtf if m.name == "physics" else target_io_rtf).get(n)
             verdict = (
                 "" if target is None else (f">={target:g}x {'ok' if m.realtime_factor >= target else 'MISS'}")
             )

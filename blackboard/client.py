@@ -53,8 +53,10 @@ class Blackboard:
                 out[r.key] = r
         return out
 
-    def put(self, key: str, msg: BaseModel) -> str:
-        return self.bus.put(key, msg)
+    def put(self, key: str, msg: BaseModel, *, block: bool = True) -> str:
+        """A plain put (no acknowledgement). ``block`` (default) waits for room in zenoh's queue instead of
+        dropping under congestion; pass False for state streams where only the latest value matters."""
+        return self.bus.put(key, msg, block=block)
 
     def delete(self, key: str) -> None:
         self.bus.delete(key)

@@ -41,6 +41,7 @@ log = logging.getLogger("microfab.bus")
 
 M = TypeVar("M", bound=BaseModel)
 JSON = zenoh.Encoding.APPLICATION_JSON
+SESSION_CLOSE_TIMEOUT_S = 3.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -294,7 +295,10 @@ class Bus:
         for tok in self._tokens:
             with contextlib.suppress(Exception):
                 tok.undeclare()
-        await asyncio.to_thread(self.session.close)
+        try:
+            await asyncio.wait_for(asyncio.to_thread(self.session.close), SESSION_CLOSE_TIMEOUT_S)
+        except TimeoutError:
+            log.error("zenoh session did not close within %.0f s; leaving it", SESSION_CLOSE_TIMEOUT_S)
 
     # --- errors ---------------------------------------------------------------------
     def count_invalid(self, err: PayloadError) -> None:

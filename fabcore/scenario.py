@@ -311,12 +311,20 @@ def parse_scenario(data: dict[str, object], *, source: str = "<dict>") -> Scenar
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a TOML scenario file. Raises ScenarioError naming the file and the field."""
+    """Read and validate a TOML (or, by suffix, JSON) scenario file. Raises ScenarioError naming the file
+    and the field."""
     p = Path(path)
     try:
         raw = p.read_bytes()
     except OSError as err:
         raise ScenarioError(f"cannot read scenario {p}: {err.strerror}") from None
+    if p.suffix.lower() == ".json":
+        import json
+
+        try:
+            return parse_scenario(json.loads(raw), source=str(p))
+        except (ValueError, UnicodeDecodeError) as err:
+            raise ScenarioError(f"scenario {p} is not valid JSON: {err}") from None
     try:
         data = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:

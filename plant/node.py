@@ -150,13 +150,16 @@ class PlantNode:
 
     # --- outputs --------------------------------------------------------------------
     def publish(self) -> None:
+        # Lock-step: every posture is a tick a robot must answer, so none may be dropped under congestion.
+        # Real-time: the latest value wins.
+        block = self.settings.mode == "lockstep"
         t = self.sim.time_s
         for rid, p in self.sim.postures().items():
             self.bus.put(self.keys.posture(rid), Posture(
                 robot_id=rid, k=self.k, t_s=t, x_m=p.x_m, y_m=p.y_m, yaw_rad=p.yaw_rad, v_mps=p.v_mps,
-                omega_radps=p.omega_radps, carrying=self.sim.carrying(rid)))
+                omega_radps=p.omega_radps, carrying=self.sim.carrying(rid)), block=block)
         self.bus.put(self.keys.clock(), Clock(k=self.k, t_s=t, mode=self.settings.mode,
-                                              waiting_for=sorted(self.gate.participants)))
+                                              waiting_for=sorted(self.gate.participants)), block=block)
 
     def _apply_commands(self) -> None:
         for rid, cmd in self.gate.latest.items():

@@ -59,6 +59,7 @@ HANDLING_S = 1.0
 REPLAN_PAUSE_S = 1.0
 MAX_PLAN_ATTEMPTS = 600
 QUEUE_PRICE_PER_S = 0.1
+BACK_OUT_M = 0.35
 GIVE_WAY_AFTER = 5
 SLOW_V_MPS = 0.02
 
@@ -236,6 +237,22 @@ class RobotAgent:
         return any(math.hypot(d.dock.x_m - self.posture.x_m, d.dock.y_m - self.posture.y_m) < 2 * ARRIVE_TOL_M
                    for d in [*self.ctx.scenario.machines, *self.ctx.scenario.stations])
 
+    def _backing_out(self, waypoints: np.ndarray) -> np.ndarray:
+        """Leaving a dock (facing its machine) the robot first backs out straight, as a real one would: the
+        NMPC knows robots, not machines, and a forward arc out of a dock would graze the machine."""
+        assert self.posture is not None
+        p = self.posture
+        if not self._on_a_dock():
+            return waypoints
+        here = np.array([p.x_m, p.y_m])
+        back = here - BACK_OUT_M * np.array([math.cos(p.yaw_rad), math.sin(p.yaw_rad)])
+        if not self.nav.is_free_xy(float(back[0]), float(back[1])):
+            return waypoints
+        rest = np.asarray(waypoints, dtype=float)
+        j = int(np.argmin(np.linalg.norm(rest - back, axis=1)))
+        tail = rest[j + 1:] if j + 1 < len(rest) else rest[-1:]
+        return np.vstack([here, back, tail])
+
     async def drive_to(self, goal_xy: tuple[float, float], purpose: str, task_id: str | None) -> None:
         prio = self._priority()
         self.status = purpose
@@ -260,7 +277,7 @@ class RobotAgent:
         if not plan.note.startswith("trajectory optimised"):
             self.ctx.emit("trajopt_fallback", robot_id=self.rid, note=plan.note)
         self._publish_plan(plan, prio, task_id)
-        self.nmpc.set_path(plan.waypoints_xy_m)
+        self.nmpc.set_path(self._backing_out(plan.waypoints_xy_m))
         self.nmpc.reset(v_mps=0.0)  # the leg's first tick commands a stand-still (joining the lock-step)
         done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self.leg = Leg(goal_xy_m=goal_xy, purpose=purpose, task_id=task_id, priority=prio, plan=plan, done=done)
@@ -303,8 +320,10 @@ class RobotAgent:
             if math.hypot(q.x_m - self.posture.x_m, q.y_m - self.posture.y_m) > radius:
                 continue
             pred = self._predictions.get(rid)
-            if rid in higher and pred is not None and pred.k <= k:
-                xy = np.asarray([s[:2] for s in pred.states], dtype=float)[k - pred.k:]
+            if rid in higher and pred is not None:
+                # Aligned with this tick: skip what is already past; a prediction made for a later tick
+                # (this robot is catching up after joining) is used from its start.
+                xy = np.asarray([s[:2] for s in pred.states], dtype=float)[max(k - pred.k, 0):]
                 if len(xy) == 0:
                     xy = np.asarray([[q.x_m, q.y_m]])
                 out.append(NeighbourPrediction(robot_id=rid, xy_m=xy))
@@ -347,14 +366,15 @@ class RobotAgent:
         if leg is None:
             if self._active_sent or pallet != "keep":
                 self.ctx.bus.put(self.keys.cmd(self.rid), RobotCmd(robot_id=self.rid, k=p.k, v_mps=0.0,
-                                                                   omega_radps=0.0, pallet=pallet, active=False))
+                                                                   omega_radps=0.0, pallet=pallet, active=False),
+                                 block=True)
                 self._active_sent = False
             return
         if not self._active_sent:
             # Join the lock-step wait set first, standing still for this tick: from the next tick on the
             # plant waits for every command of this leg, so each command lasts exactly one tick.
             self.ctx.bus.put(self.keys.cmd(self.rid), RobotCmd(robot_id=self.rid, k=p.k, v_mps=0.0, omega_radps=0.0,
-                                                               pallet=pallet, active=True))
+                                                               pallet=pallet, active=True), block=True)
             self._active_sent = True
             return
         t_wait = asyncio.get_running_loop().time()
@@ -368,7 +388,7 @@ class RobotAgent:
         self.solve_ms.append(res.solve_time_s * 1e3)
         if res.status is NmpcStatus.FAILED_BRAKING:
             self.ctx.emit("solver_failure", robot_id=self.rid, status=res.solver_status, message=res.message)
-        self.ctx.bus.put(self.keys.prediction(self.rid), PredictionMsg(
+        self.ctx.bus.put(self.keys.prediction(self.rid), block=True, msg=PredictionMsg(
             robot_id=self.rid, priority=leg.priority, k=p.k, t0_s=p.t_s, dtau_s=self.nmpc.params.dtau_s,
             states=[(float(s[0]), float(s[1]), float(s[2])) for s in res.predicted_states],
             solve_ms=res.solve_time_s * 1e3, solver_status=res.status.value))
@@ -380,7 +400,7 @@ class RobotAgent:
         else:
             self.nmpc.note_applied(v, om)
         self.ctx.bus.put(self.keys.cmd(self.rid), RobotCmd(robot_id=self.rid, k=p.k, v_mps=v, omega_radps=om,
-                                                           pallet=pallet, active=True))
+                                                           pallet=pallet, active=True), block=True)
         self._active_sent = True
         if arrived and not leg.done.done():
             leg.done.set_result(None)
