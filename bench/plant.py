@@ -150,10 +150,11 @@ def measure_with_io(n_robots: int, params: BenchParams) -> Measurement:
             for rid in ids:
                 bus.declare_token(k.alive("robot", rid))
             sub = bus.subscribe(k.all_robots("posture"), Posture, mode="fifo")
-            procs.append(subprocess.Popen(
-                [*cli, "plant", "--connect", endpoint, "--site", "bench", "--scenario", scen_path, "--max-rtf", "0",
-                 "--wait-for-robots"], cwd=repo, stdout=subprocess.DEVNULL, stderr=open(os.path.join(tmp, "plant.log"), "w"),
-                start_new_session=True))
+            with open(os.path.join(tmp, "plant.log"), "w") as plant_log:
+                procs.append(subprocess.Popen(
+                    [*cli, "plant", "--connect", endpoint, "--site", "bench", "--scenario", scen_path,
+                     "--max-rtf", "0", "--wait-for-robots"], cwd=repo, stdout=subprocess.DEVNULL, stderr=plant_log,
+                    start_new_session=True))
             await bus.wait_alive([k.alive("plant", "plant")], timeout_s=60)
             seen: dict[int, int] = {}
             t0 = None
