@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import signal
 import sys
+import threading
 from collections.abc import Awaitable, Callable, Coroutine
 from typing import Any, TypeVar
 
@@ -21,9 +23,17 @@ from fabcore.errors import MicrofabError
 
 T = TypeVar("T")
 
+STOP_WATCHDOG_S = 4.0
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_USAGE = 2
+
+
+def _hard_exit() -> None:
+    logging.getLogger("microfab.process").error("still running %.0f s after a stop signal: exiting hard",
+                                                 STOP_WATCHDOG_S)
+    sys.stderr.flush()
+    os._exit(EXIT_FAILED)
 
 
 def setup_logging(name: str, *, level: str = "INFO") -> None:
@@ -54,8 +64,15 @@ def run_process(main: Callable[[], Awaitable[int | None]], *, name: str) -> int:
         task = asyncio.current_task()
         loop = asyncio.get_running_loop()
         assert task is not None
+        def on_signal() -> None:
+            task.cancel()
+            # A process must stop when told to, even if a zenoh call in its shutdown path hangs.
+            watchdog = threading.Timer(STOP_WATCHDOG_S, _hard_exit)
+            watchdog.daemon = True
+            watchdog.start()
+
         for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, task.cancel)
+            loop.add_signal_handler(sig, on_signal)
         try:
             code = await main()
             return EXIT_OK if code is None else code

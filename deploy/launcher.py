@@ -141,10 +141,12 @@ class Launcher:
             if run.proc.returncode is None:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(run.proc.pid, signal.SIGTERM)
+        # One shared deadline: every process got its SIGTERM at once and stops concurrently.
+        waits = [asyncio.ensure_future(r.proc.wait()) for r in self.running]
+        if waits:
+            await asyncio.wait(waits, timeout=grace_s)
         for run in reversed(self.running):
-            try:
-                await asyncio.wait_for(run.proc.wait(), grace_s)
-            except TimeoutError:
+            if run.proc.returncode is None:
                 log.warning("%s ignored SIGTERM for %.1f s; killing it", run.spec.name, grace_s)
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(run.proc.pid, signal.SIGKILL)
