@@ -187,7 +187,7 @@ class PlantParams(_Model):
 
 class AuctionParams(_Model):
     bid_deadline_s: PosFloat = 0.5
-    award_timeout_s: PosFloat = 1.0
+    award_timeout_s: PosFloat = 3.0
     max_rounds: Annotated[int, Field(ge=1)] = 20
     robot_lost_grace_s: NonNegFloat = 0.5
 

@@ -60,8 +60,18 @@ REPLAN_PAUSE_S = 1.0
 MAX_PLAN_ATTEMPTS = 600
 QUEUE_PRICE_PER_S = 0.1
 BACK_OUT_M = 0.35
+STUCK_S = 15.0
+PROGRESS_M = 0.1
 GIVE_WAY_AFTER = 5
 SLOW_V_MPS = 0.02
+
+
+class LegStuck(Exception):
+    """The robot made no progress on its leg for STUCK_S simulated seconds."""
+
+
+class LegAborted(Exception):
+    """The leg's task is no longer this robot's (re-awarded elsewhere)."""
 
 
 @dataclass
@@ -178,6 +188,24 @@ class RobotAgent:
                 if leaf == "prediction":
                     self._prediction_event.set()
 
+    async def _follow_tasks(self) -> None:
+        """Exactly-once: drop a queued task, or abort the way to a pick-up, once its record names another."""
+        async for r in self.ctx.bus.subscribe(self.keys.all_tasks(), TaskRecord, mode="fifo"):
+            rec = r.v
+            if rec.assignee == self.rid or rec.kind != "transport":
+                continue
+            before = len(self.queue)
+            self.queue = [t for t in self.queue if t.task_id != rec.task_id]
+            if len(self.queue) != before:
+                log.warning("%s: %s was re-awarded (%s); dropped from my queue", self.rid, rec.task_id, rec.assignee)
+                self.publish_state()
+            leg = self.leg
+            if (self.current is not None and self.current.task_id == rec.task_id and leg is not None
+                    and leg.purpose == "to_pickup" and not leg.done.done()):
+                log.warning("%s: %s was re-awarded (%s); aborting the way to its pick-up", self.rid, rec.task_id,
+                            rec.assignee)
+                leg.done.set_exception(LegAborted())
+
     async def _follow_alive(self) -> None:
         async for key, alive in self.ctx.bus.watch_alive(self.keys.all_alive("robot")):
             rid = key.rsplit("/", 1)[-1]
@@ -253,8 +281,9 @@ class RobotAgent:
         tail = rest[j + 1:] if j + 1 < len(rest) else rest[-1:]
         return np.vstack([here, back, tail])
 
-    async def drive_to(self, goal_xy: tuple[float, float], purpose: str, task_id: str | None) -> None:
-        prio = self._priority()
+    async def drive_to(self, goal_xy: tuple[float, float], purpose: str, task_id: str | None, *,
+                       priority: Priority | None = None) -> None:
+        prio = priority or self._priority()
         self.status = purpose
         self.publish_state()
         for attempt in range(1, MAX_PLAN_ATTEMPTS + 1):
@@ -281,9 +310,25 @@ class RobotAgent:
         self.nmpc.reset(v_mps=0.0)  # the leg's first tick commands a stand-still (joining the lock-step)
         done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self.leg = Leg(goal_xy_m=goal_xy, purpose=purpose, task_id=task_id, priority=prio, plan=plan, done=done)
+        self._progress = (self.ctx.clock.now_s, self.posture.x_m if self.posture else 0.0,
+                          self.posture.y_m if self.posture else 0.0)
         self.ctx.emit("leg_start", robot_id=self.rid, purpose=purpose, task_id=task_id or "",
                       plan_ms=plan.plan_s * 1e3, trajopt_ms=plan.trajopt_s * 1e3, steps=len(plan.path.cells))
-        await done
+        try:
+            await done
+        except LegStuck:
+            # No progress for a while (blocked by others, or wedged): replan from here, keeping the priority.
+            self.leg = None
+            self._publish_idle_path()
+            self.ctx.emit("leg_stuck", robot_id=self.rid, purpose=purpose, task_id=task_id or "")
+            log.warning("%s: no progress on the way to %s for %.0f s; replanning", self.rid, goal_xy, STUCK_S)
+            await self.ctx.clock.sleep(REPLAN_PAUSE_S)
+            await self.drive_to(goal_xy, purpose, task_id, priority=prio)
+            return
+        except LegAborted:
+            self.leg = None
+            self._publish_idle_path()
+            raise
         self.leg = None
         self._publish_idle_path()  # standing still until the next leg: an obstacle for the others
         self.ctx.emit("leg_end", robot_id=self.rid, purpose=purpose, task_id=task_id or "")
@@ -309,6 +354,7 @@ class RobotAgent:
 
     _tick_task: asyncio.Task[None] | None = None
     _skipped_ticks: int = 0
+    _progress: tuple[float, float, float] = (0.0, 0.0, 0.0)
     _pending: Posture | None = None
 
     def _neighbours(self, k: int, me: Priority) -> list[NeighbourPrediction]:
@@ -392,6 +438,11 @@ class RobotAgent:
             robot_id=self.rid, priority=leg.priority, k=p.k, t0_s=p.t_s, dtau_s=self.nmpc.params.dtau_s,
             states=[(float(s[0]), float(s[1]), float(s[2])) for s in res.predicted_states],
             solve_ms=res.solve_time_s * 1e3, solver_status=res.status.value))
+        t_prog, x_prog, y_prog = self._progress
+        if math.hypot(p.x_m - x_prog, p.y_m - y_prog) > PROGRESS_M:
+            self._progress = (p.t_s, p.x_m, p.y_m)
+        elif p.t_s - t_prog > STUCK_S and not leg.done.done():
+            leg.done.set_exception(LegStuck())
         dist_goal = math.hypot(p.x_m - leg.goal_xy_m[0], p.y_m - leg.goal_xy_m[1])
         arrived = dist_goal < ARRIVE_TOL_M and abs(p.v_mps) < 0.05 and abs(res.v_mps) < 0.05
         v, om = (0.0, 0.0) if arrived else (res.v_mps, res.omega_radps)
@@ -452,7 +503,11 @@ class RobotAgent:
                 continue
             src = self.ctx.scenario.dock(task.source or "")
             dst = self.ctx.scenario.dock(task.target or "")
-            await self.drive_to((src.x_m, src.y_m), "to_pickup", task.task_id)
+            try:
+                await self.drive_to((src.x_m, src.y_m), "to_pickup", task.task_id)
+            except LegAborted:
+                self.current = None
+                continue
             stored = await self._still_mine(task)
             if stored is None:
                 log.warning("%s: %s was reassigned while I drove to it; dropping it", self.rid, task.task_id)
@@ -485,5 +540,6 @@ class RobotAgent:
             tg.create_task(self._follow("trajectory", TrajectoryMsg, self._trajectories))
             tg.create_task(self._follow("prediction", PredictionMsg, self._predictions))
             tg.create_task(self._follow_alive())
+            tg.create_task(self._follow_tasks())
             tg.create_task(self.execute())
 
