@@ -54,15 +54,17 @@ from fabcore.scenario import Robot
 
 log = logging.getLogger("microfab.robot")
 
-ARRIVE_TOL_M = 0.08
+ARRIVE_TOL_M = 0.12
 HANDLING_S = 1.0
 REPLAN_PAUSE_S = 1.0
 MAX_PLAN_ATTEMPTS = 600
 QUEUE_PRICE_PER_S = 0.1
 BACK_OUT_M = 0.35
 STUCK_S = 15.0
+SAFETY_RING_M = 0.8
 PROGRESS_M = 0.1
-GIVE_WAY_AFTER = 5
+GIVE_WAY_AFTER = 2
+WAIT_AWAY_M = 1.2
 SLOW_V_MPS = 0.02
 
 
@@ -260,6 +262,10 @@ class RobotAgent:
             robot_id=self.rid, priority=self._priority(), task_id="idle", t0_s=self.ctx.clock.now_s,
             dt_s=self.nav.dt_s, resolution_m=g.resolution_m, cells=[c], waypoints_m=[g.cell_to_world(c)]))
 
+    def _near(self, xy: tuple[float, float], radius_m: float) -> bool:
+        assert self.posture is not None
+        return math.hypot(xy[0] - self.posture.x_m, xy[1] - self.posture.y_m) < radius_m
+
     def _on_a_dock(self) -> bool:
         assert self.posture is not None
         return any(math.hypot(d.dock.x_m - self.posture.x_m, d.dock.y_m - self.posture.y_m) < 2 * ARRIVE_TOL_M
@@ -294,9 +300,10 @@ class RobotAgent:
                 if attempt == 1 or attempt % 10 == 0:
                     log.warning("%s: no path to %s yet (%s); retrying", self.rid, goal_xy, err)
                 if (isinstance(err, GoalBlocked) and attempt == GIVE_WAY_AFTER and purpose != "parking"
-                        and self._on_a_dock()):
-                    # The dock I want is taken and I stand on a dock someone may want: clear it (go
-                    # to my parking spot), then try again — this breaks dock-swap deadlocks.
+                        and (self._on_a_dock() or self._near(goal_xy, WAIT_AWAY_M))):
+                    # The dock I want is taken and I stand on a dock someone may want, or close to the one I
+                    # want (in the way of whoever leaves it): clear the area (go to my parking spot), then
+                    # try again — this breaks dock-swap and dock-approach deadlocks.
                     log.info("%s: giving way: leaving the dock for my parking spot", self.rid)
                     await self.drive_to(self.park_xy_m, "parking", task_id)
                     self.status = purpose
@@ -374,6 +381,11 @@ class RobotAgent:
                     xy = np.asarray([[q.x_m, q.y_m]])
                 out.append(NeighbourPrediction(robot_id=rid, xy_m=xy))
             elif not self._is_moving(rid):
+                out.append(NeighbourPrediction(robot_id=rid, xy_m=np.asarray([[q.x_m, q.y_m]])))
+            elif math.hypot(q.x_m - self.posture.x_m, q.y_m - self.posture.y_m) < SAFETY_RING_M:
+                # Beyond the paper: a lower-priority robot this close may not be able to get out of my way
+                # within its acceleration limits (e.g. when I back out of a dock towards it), so I do not
+                # drive into where it stands either.
                 out.append(NeighbourPrediction(robot_id=rid, xy_m=np.asarray([[q.x_m, q.y_m]])))
         return out
 
