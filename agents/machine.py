@@ -113,14 +113,15 @@ class MachineAgent:
             self.current = task_id
             self.busy_until_s = now + job.processing_s
             rec = job.record.model_copy(update={
-                "status": "processing",
+                "status": "processing", "assignee": self.machine_id,
                 "history": [*job.record.history, (now, "processing", self.machine_id)]})
             await self.ctx.bb.put_acked(self.ctx.bus.keys.task(task_id), rec)
             self.publish_state()
             self.ctx.emit("process_start", task_id=task_id, order_id=rec.order_id, part=rec.part, step=rec.step)
             await self.ctx.clock.sleep_until(self.busy_until_s)
             end = self.ctx.clock.now_s
-            rec = rec.model_copy(update={"status": "done", "history": [*rec.history, (end, "done", self.machine_id)]})
+            rec = rec.model_copy(update={"status": "done", "assignee": self.machine_id,
+                                         "history": [*rec.history, (end, "done", self.machine_id)]})
             await self.ctx.bb.put_acked(self.ctx.bus.keys.task(task_id), rec)
             job.record, job.done = rec, True
             self.current = None

@@ -115,8 +115,8 @@ class OrderAgent:
         ann = Announce(auction_id=f"{rec.task_id}-r{rnd}", task=rec, deadline_s=self.params().bid_deadline_s,
                        budget_left=left, t_s=self.ctx.clock.now_s)
 
-        async def before_award(bidder: str, bid: BidReply) -> None:
-            await self.write(self.transition(rec, "awarded", bidder, price=bid.cost, round=rnd))
+        async def before_award(bidder: str, bid: BidReply) -> TaskRecord:
+            return await self.write(self.transition(rec, "awarded", bidder, price=bid.cost, round=rnd))
 
         async def after_decline(bidder: str, reason: str) -> None:
             await self.write(self.transition(rec, "open", None, price=None, round=rnd,

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from bus.bridge import Bus, Request
-from bus.messages import Announce, AwardMsg, AwardReply, BidReply
+from bus.messages import Announce, AwardMsg, AwardReply, BidReply, TaskRecord
 from fabcore.errors import AuctionError
 
 log = logging.getLogger("microfab.auction")
@@ -94,11 +94,12 @@ class Auctioneer:
         announce: Announce,
         *,
         max_cost: float,
-        before_award: Callable[[str, BidReply], Awaitable[None]] | None = None,
+        before_award: Callable[[str, BidReply], Awaitable[TaskRecord | None]] | None = None,
         after_decline: Callable[[str, str], Awaitable[None]] | None = None,
         sleep: Callable[[float], Awaitable[None]] | None = None,
     ) -> AuctionOutcome:
-        """Run rounds until a bidder accepts. ``before_award(bidder, bid)`` records the award
+        """Run rounds until a bidder accepts. ``before_award(bidder, bid)`` records the award and may return
+        the recorded task (sent in the award)
         (acknowledged) before it is sent; ``after_decline(bidder, reason)`` undoes that record."""
         pause = sleep or asyncio.sleep
         t0 = time.monotonic()
@@ -117,9 +118,9 @@ class Auctioneer:
             failures: list[str] = []
             for bid in affordable:
                 assert bid.cost is not None
-                if before_award is not None:
-                    await before_award(bid.bidder, bid)
-                award = AwardMsg(auction_id=announce.auction_id, task=announce.task, cost=bid.cost)
+                recorded = await before_award(bid.bidder, bid) if before_award is not None else None
+                # The award carries the task as recorded (status "awarded", with its history) if given.
+                award = AwardMsg(auction_id=announce.auction_id, task=recorded or announce.task, cost=bid.cost)
                 reply = await self.offer(bid.bidder, award)
                 if reply is not None and reply.accepted:
                     return AuctionOutcome(winner=bid.bidder, cost=bid.cost, completion_s=bid.completion_s,
