@@ -40,6 +40,16 @@ class ProcSpec:
     env: dict[str, str] = field(default_factory=dict)
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: get SIGTERM if the launcher dies (Linux), so that a launcher killed with
+    SIGKILL leaves no orphans behind."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+
+
 def python_module_argv(*args: str) -> list[str]:
     """argv that runs the microfab CLI with this interpreter (works without the console script)."""
     return [sys.executable, "-m", "deploy.cli", *args]
@@ -75,6 +85,7 @@ class Launcher:
             stderr=asyncio.subprocess.PIPE,
             start_new_session=True,
             env=env,
+            preexec_fn=_die_with_parent,
         )
         assert proc.stdout is not None and proc.stderr is not None
         pumps = [

@@ -492,7 +492,8 @@ class RobotAgent:
         while self.posture is None:
             await self.ctx.clock.wait_tick()
         self._publish_idle_path()
-        parked = True
+        # A robot (re)starting on a dock — e.g. restarted after a crash — clears it first.
+        parked = not self._on_a_dock()
         while True:
             if not self.queue:
                 if not parked and math.hypot(self.posture.x_m - self.park_xy_m[0],

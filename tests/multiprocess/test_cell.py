@@ -126,9 +126,10 @@ def test_killed_robot_task_is_reauctioned_and_the_order_completes(tmp_path: Path
             await asyncio.sleep(1.5)
             # Bring it back: it must bid again.
             victim["restarted_wall_s"] = time.time()
-            subprocess.Popen([sys.executable, "-m", "deploy.cli", "robot", "--id", victim["robot"], "--connect",
-                              f"tcp/127.0.0.1:{port}", "--scenario", str(scen)], cwd=REPO,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+            victim["restarted"] = subprocess.Popen(
+                [sys.executable, "-m", "deploy.cli", "robot", "--id", victim["robot"], "--connect",
+                 f"tcp/127.0.0.1:{port}", "--scenario", str(scen)], cwd=REPO,
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
 
     try:
         run(kill_one_mid_task(), 300)
@@ -136,6 +137,15 @@ def test_killed_robot_task_is_reauctioned_and_the_order_completes(tmp_path: Path
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.wait(30)
+        restarted = victim.get("restarted")
+        if restarted is not None:
+            restarted.terminate()
+            try:
+                restarted.wait(30)
+            except subprocess.TimeoutExpired:
+                restarted.kill()
+                restarted.wait(30)
         subprocess.run(["pkill", "-f", f"tcp/127.0.0.1:{port}"], check=False)
     assert proc.returncode == 1, "a crashed robot makes the run exit non-zero"
     orders = load(out, "orders.json")
