@@ -75,9 +75,16 @@ def test_silent_robot_is_dropped_and_reported(cell: Cell) -> None:
 
             events = bus.subscribe(k.events("plant"), BaseModel, mode="fifo")
             clock = bus.subscribe(k.clock(), Clock, mode="latest")
-            c = (await clock.next(10)).v
-            bus.put(k.cmd("R2"), RobotCmd(robot_id="R2", k=c.k, v_mps=0.1, omega_radps=0.0), block=True)
-            raw = await asyncio.wait_for(events.next_raw(), 10)
+            raw = None
+            for _ in range(5):  # the events subscription may take a moment to reach the plant: retry the join
+                c = (await clock.next(10)).v
+                bus.put(k.cmd("R2"), RobotCmd(robot_id="R2", k=c.k, v_mps=0.1, omega_radps=0.0), block=True)
+                try:
+                    raw = await asyncio.wait_for(events.next_raw(), 4)
+                    break
+                except TimeoutError:
+                    continue
+            assert raw is not None, "the silent robot was never reported as dropped"
             ev = EVENT_ADAPTER.validate_json(raw.payload)
             assert isinstance(ev, RobotDropped) and ev.robot_id == "R2"
             c2 = (await clock.next(5)).v
