@@ -109,7 +109,7 @@ async def ours_put_sub(settings: BusSettings, n: int) -> list[float]:
         for k in range(n + 50):
             t0 = time.perf_counter()
             pub.put(key, posture(k))
-            r = await sub.next(2.0)
+            r = await anext(sub)  # the `async for` path of the subscription
             t1 = time.perf_counter()
             assert r.v.k == k
             if k >= 50:
