@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import signal
 import socket
 import subprocess
 import sys
 import time
-from collections.abc import Awaitable, Callable, Iterator
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -36,6 +37,18 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+@contextlib.asynccontextmanager
+async def peer_pair() -> AsyncIterator[tuple[Bus, Bus]]:
+    """Two real zenoh peer sessions over loopback TCP (no router); returns once they see each other."""
+    port = free_port()
+    a_set = BusSettings(site="t", mode="peer", listen=(f"tcp/127.0.0.1:{port}",))
+    b_set = BusSettings(site="t", mode="peer", connect=(f"tcp/127.0.0.1:{port}",))
+    async with Bus.open(a_set) as a, Bus.open(b_set) as b:
+        a.declare_token(a.keys.alive("plant", "probe"))
+        await b.wait_alive([b.keys.alive("plant", "probe")], timeout_s=10)
+        yield a, b
 
 
 def cli_argv(*args: str) -> list[str]:

@@ -4,13 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
 
-from bus.bridge import Bus, Request
+from bus.bridge import Request
 from bus.messages import Posture, RobotCmd
-from bus.session import BusSettings
-from tests.conftest import free_port, run
+from tests.conftest import peer_pair, run
 
 
 def posture(k: int, robot: str = "R1") -> Posture:
@@ -18,16 +15,7 @@ def posture(k: int, robot: str = "R1") -> Posture:
                    omega_radps=0.0)
 
 
-@asynccontextmanager
-async def pair() -> AsyncIterator[tuple[Bus, Bus]]:
-    port = free_port()
-    a_set = BusSettings(site="t", mode="peer", listen=(f"tcp/127.0.0.1:{port}",))
-    b_set = BusSettings(site="t", mode="peer", connect=(f"tcp/127.0.0.1:{port}",))
-    async with Bus.open(a_set) as a, Bus.open(b_set) as b:
-        # Wait until b's subscriptions can reach a: probe with liveliness.
-        a.declare_token(a.keys.alive("plant", "probe"))
-        await b.wait_alive([b.keys.alive("plant", "probe")], timeout_s=10)
-        yield a, b
+pair = peer_pair
 
 
 async def settle(sub_ready: float = 0.2) -> None:

@@ -7,8 +7,6 @@ test_bridge.py); no router is needed.
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 
 import pytest
@@ -16,20 +14,10 @@ import pytest
 from agents.protocol import Auctioneer, AuctionParams, Bidder
 from bus.bridge import Bus
 from bus.messages import Announce, AwardMsg, AwardReply, BidReply, TaskRecord
-from bus.session import BusSettings
 from fabcore.errors import AuctionError
-from tests.conftest import free_port, run
+from tests.conftest import peer_pair, run
 
-
-@asynccontextmanager
-async def pair() -> AsyncIterator[tuple[Bus, Bus]]:
-    port = free_port()
-    a_set = BusSettings(site="t", mode="peer", listen=(f"tcp/127.0.0.1:{port}",))
-    b_set = BusSettings(site="t", mode="peer", connect=(f"tcp/127.0.0.1:{port}",))
-    async with Bus.open(a_set) as a, Bus.open(b_set) as b:
-        a.declare_token(a.keys.alive("plant", "probe"))
-        await b.wait_alive([b.keys.alive("plant", "probe")], timeout_s=10)
-        yield a, b
+pair = peer_pair
 
 
 def announce(auction_id: str = "A1", *, deadline_s: float = 2.0, budget_left: float = 100.0) -> Announce:
