@@ -56,13 +56,13 @@ def _up(args: argparse.Namespace) -> int:
         launcher = Launcher(None)
         keys_site = BusSettings(site=site, mode="client", connect=(endpoint,))
         try:
-            await launcher.start(ProcSpec(name="router", argv=python_module_argv(
+            await launcher.start(ProcSpec(name="router", infrastructure=True, argv=python_module_argv(
                 "router", "--listen", endpoint, "--site", site)))
             async with Bus.open(keys_site) as bus:
                 launcher.bus = bus
                 await bus.wait_alive([bus.keys.alive("router", "router")], timeout_s=30)
                 await launcher.start(ProcSpec(
-                    name="blackboard",
+                    name="blackboard", infrastructure=True,
                     argv=python_module_argv("blackboard", "--connect", endpoint, "--site", site,
                                             "--db", str(args.db)),
                     ready_key=bus.keys.alive("blackboard", "bb"),

@@ -37,6 +37,7 @@ class ProcSpec:
     ready_key: str | None = None
     ready_timeout_s: float = 60.0
     essential: bool = True
+    infrastructure: bool = False  # router, blackboard: stopped last, after everything that uses them
     env: dict[str, str] = field(default_factory=dict)
 
 
@@ -147,22 +148,31 @@ class Launcher:
                 if r.proc.returncode not in (None, 0, -signal.SIGTERM)]
 
     async def stop(self, *, grace_s: float = 5.0) -> None:
+        """SIGTERM everything but the infrastructure at once (one shared deadline), then the infrastructure
+        in reverse start order: a process stopping still has its router and blackboard (a blocking put to a
+        router that is already gone would hang it). SIGKILL whatever outlives its grace period."""
         self._stopping = True
-        for run in reversed(self.running):
+        users = [r for r in self.running if not r.spec.infrastructure]
+        infra = [r for r in reversed(self.running) if r.spec.infrastructure]
+        await self._stop_group(users, grace_s)
+        for r in infra:
+            await self._stop_group([r], grace_s)
+        for run in self.running:
+            for p in run.pumps:
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(p, 2.0)
+
+    async def _stop_group(self, group: list[Running], grace_s: float) -> None:
+        for run in group:
             if run.proc.returncode is None:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(run.proc.pid, signal.SIGTERM)
-        # One shared deadline: every process got its SIGTERM at once and stops concurrently.
-        waits = [asyncio.ensure_future(r.proc.wait()) for r in self.running]
+        waits = [asyncio.ensure_future(r.proc.wait()) for r in group]
         if waits:
             await asyncio.wait(waits, timeout=grace_s)
-        for run in reversed(self.running):
+        for run in group:
             if run.proc.returncode is None:
                 log.warning("%s ignored SIGTERM for %.1f s; killing it", run.spec.name, grace_s)
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(run.proc.pid, signal.SIGKILL)
                 await run.proc.wait()
-        for run in self.running:
-            for p in run.pumps:
-                with contextlib.suppress(Exception):
-                    await asyncio.wait_for(p, 2.0)

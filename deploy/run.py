@@ -130,14 +130,14 @@ async def run_cell(settings: RunSettings) -> int:
     t_wall0 = time.monotonic()
     failure = ""
     try:
-        await launcher.start(ProcSpec(name="router", argv=python_module_argv(
+        await launcher.start(ProcSpec(name="router", infrastructure=True, argv=python_module_argv(
             "router", "--listen", endpoint, "--site", site)))
         async with Bus.open(BusSettings(site=site, mode="client", connect=(endpoint,))) as bus:
             launcher.bus = bus
             k = bus.keys
             await bus.wait_alive([k.alive("router", "router")], timeout_s=30)
             await launcher.start(ProcSpec(
-                name="blackboard", ready_key=k.alive("blackboard", "bb"),
+                name="blackboard", ready_key=k.alive("blackboard", "bb"), infrastructure=True,
                 argv=python_module_argv("blackboard", *common, "--db", str(out / "blackboard.sqlite3"))))
             bb = Blackboard(bus)
             await bb.put_acked(k.scenario(), scenario)
@@ -188,7 +188,9 @@ async def run_cell(settings: RunSettings) -> int:
         log.error("run failed: %s", failure)
     metrics = write_report(out)
     log.info("report written to %s (ok=%s)", out, metrics.ok)
-    return 0 if ok else EXIT_FAILED
+    if ok and not metrics.ok:
+        log.error("the report is not ok (a process did not stop cleanly?): %s", "; ".join(metrics.notes))
+    return 0 if ok and metrics.ok else EXIT_FAILED
 
 
 async def _supervise(launcher: Launcher, bus: Bus, bb: Blackboard, recorder: Recorder, orders: list[str],
