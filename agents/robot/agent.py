@@ -62,6 +62,9 @@ QUEUE_PRICE_PER_S = 0.1
 BACK_OUT_M = 0.35
 STUCK_S = 15.0
 SAFETY_RING_M = 0.8
+DOCK_CLEAR_M = 0.8
+OBSTACLE_CLEARANCE_M = 0.04
+OBSTACLE_RADIUS_M = 0.6
 PROGRESS_M = 0.1
 GIVE_WAY_AFTER = 2
 WAIT_AWAY_M = 1.2
@@ -114,8 +117,8 @@ class RobotAgent:
         self.keys = self.ctx.bus.keys
         self.rng = random.Random(f"{self.ctx.settings.seed}-{self.rid}")
         self.tiebreak = self.rng.random()
-        self.nmpc = Nmpc(UnicycleModel(), params=NmpcParams.from_scenario(
-            self.ctx.scenario, self.rid, max_neighbours=min(3, max(1, len(self.ctx.scenario.robots) - 1))))
+        self.nmpc = Nmpc(UnicycleModel(), params=NmpcParams.from_scenario(self.ctx.scenario, self.rid,
+                                                                          max_neighbours=3))
         self.park_xy_m = (self.spec.start.x_m, self.spec.start.y_m)
 
     # --- bidding --------------------------------------------------------------------
@@ -227,6 +230,11 @@ class RobotAgent:
 
     async def _plan(self, goal_xy: tuple[float, float], prio: Priority) -> LegPlan:
         assert self.posture is not None
+        for rid, q in self._postures.items():
+            # A dock someone stands at or is just leaving is busy: heading for it would corner the robot
+            # that leaves (the NMPC avoids robots, not machines). Wait until it is clear.
+            if rid in self._alive and math.hypot(q.x_m - goal_xy[0], q.y_m - goal_xy[1]) < DOCK_CLEAR_M:
+                raise GoalBlocked(f"goal {goal_xy} is busy: robot {rid} is within {DOCK_CLEAR_M} m of it")
         higher = []
         for rid in self._higher(prio):
             p = self._paths[rid]
@@ -387,6 +395,27 @@ class RobotAgent:
                 # within its acceleration limits (e.g. when I back out of a dock towards it), so I do not
                 # drive into where it stands either.
                 out.append(NeighbourPrediction(robot_id=rid, xy_m=np.asarray([[q.x_m, q.y_m]])))
+        out.extend(self._obstacle_points())
+        return out
+
+    def _obstacle_points(self) -> list[NeighbourPrediction]:
+        """Machines, stations and walls near the robot as static 'neighbours' for the NMPC: the point of each
+        box nearest to the robot, moved into the box so that keeping δ + margin from it keeps the chassis
+        OBSTACLE_CLEARANCE_M off the box's edge (docks stay reachable). Beyond the paper: its NMPC only
+        knew the other robot; without this a robot giving way can be pushed into a machine."""
+        assert self.posture is not None
+        x, y = self.posture.x_m, self.posture.y_m
+        keep = self.nmpc.params.delta_m + self.nmpc.params.safety_margin_m
+        inset = keep - self.ctx.scenario.robot_body.chassis_radius_m - OBSTACLE_CLEARANCE_M
+        out = []
+        for b in self.ctx.scenario.obstacles():
+            px, py = min(max(x, b.x_min_m), b.x_max_m), min(max(y, b.y_min_m), b.y_max_m)
+            d = math.hypot(px - x, py - y)
+            if d > OBSTACLE_RADIUS_M or d < 1e-9:
+                continue
+            ux, uy = (px - x) / d, (py - y) / d
+            out.append(NeighbourPrediction(robot_id=f"box:{b.id}",  # type: ignore[attr-defined]
+                                           xy_m=np.asarray([[px + inset * ux, py + inset * uy]])))
         return out
 
     async def _await_higher_predictions(self, k: int, me: Priority) -> None:
