@@ -22,7 +22,6 @@ import asyncio
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -41,12 +40,7 @@ from bus.bridge import Bus  # noqa: E402
 from bus.messages import OrderState, Posture, encode  # noqa: E402
 from bus.runtime import run_loop  # noqa: E402
 from bus.session import BusSettings, zenoh_config  # noqa: E402
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from deploy.run import free_port  # noqa: E402
 
 
 def pct(xs: list[float]) -> dict[str, float]:

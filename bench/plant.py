@@ -115,7 +115,6 @@ def measure_with_io(n_robots: int, params: BenchParams) -> Measurement:
     import json
     import os
     import signal
-    import socket
     import subprocess
     import tempfile
 
@@ -123,6 +122,7 @@ def measure_with_io(n_robots: int, params: BenchParams) -> Measurement:
     from bus.messages import Posture, RobotCmd
     from bus.runtime import run_loop
     from bus.session import BusSettings
+    from deploy.run import free_port
 
     scenario = grid_scenario(n_robots, spacing_m=params.spacing_m)
     data = json.loads(scenario.model_dump_json())
@@ -133,9 +133,7 @@ def measure_with_io(n_robots: int, params: BenchParams) -> Measurement:
     scen_path = os.path.join(tmp, "scenario.json")
     with open(scen_path, "w") as f:
         json.dump(data, f)
-    with socket.socket() as s_:
-        s_.bind(("127.0.0.1", 0))
-        port = s_.getsockname()[1]
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     cli = [sys.executable, "-m", "deploy.cli"]
     repo = str(Path(__file__).resolve().parents[1])

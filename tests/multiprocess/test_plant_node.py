@@ -23,10 +23,15 @@ def paper_with(tmp: Path, **plant: float) -> Path:
     return p
 
 
-def test_scripted_client_drives_a_robot_lockstep_and_reads_postures(cell: Cell) -> None:
-    scen = paper_with(cell.tmp, lockstep_timeout_s=30.0)
+def start_plant(cell: Cell, **plant: float) -> None:
+    """The plant as a real process on the cell's router, free-running lock-step, with [plant] overrides."""
+    scen = paper_with(cell.tmp, **plant)
     cell.spawn("plant", "plant", "--connect", cell.endpoint, "--site", cell.site, "--scenario", str(scen),
                "--max-rtf", "0")
+
+
+def test_scripted_client_drives_a_robot_lockstep_and_reads_postures(cell: Cell) -> None:
+    start_plant(cell, lockstep_timeout_s=30.0)
 
     async def main() -> None:
         async with Bus.open(cell.settings()) as bus:
@@ -63,9 +68,7 @@ def test_scripted_client_drives_a_robot_lockstep_and_reads_postures(cell: Cell) 
 
 
 def test_silent_robot_is_dropped_and_reported(cell: Cell) -> None:
-    scen = paper_with(cell.tmp, lockstep_timeout_s=0.5)
-    cell.spawn("plant", "plant", "--connect", cell.endpoint, "--site", cell.site, "--scenario", str(scen),
-               "--max-rtf", "0")
+    start_plant(cell, lockstep_timeout_s=0.5)
 
     async def main() -> None:
         async with Bus.open(cell.settings()) as bus:
