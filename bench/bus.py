@@ -36,7 +36,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from blackboard.client import Blackboard  # noqa: E402
-from bus.bridge import Bus  # noqa: E402
+from bus.bridge import Bus, Subscription  # noqa: E402
+from bus.keys import Keys  # noqa: E402
 from bus.messages import OrderState, Posture, encode  # noqa: E402
 from bus.runtime import run_loop  # noqa: E402
 from bus.session import BusSettings, zenoh_config  # noqa: E402
@@ -54,44 +55,89 @@ def posture(k: int) -> Posture:
                    omega_radps=0.1)
 
 
-def raw_put_sub(settings: BusSettings, n: int, *, handler: str) -> list[float]:
-    """Raw zenoh: bytes in, bytes out. ``handler``: "callback" (zenoh's network thread hands
-    the sample to the waiting thread) or "recv" (zenoh's default FIFO handler, ``recv()``)."""
-    pub = zenoh.open(zenoh_config(settings))
-    sub_s = zenoh.open(zenoh_config(settings))
-    key = "fab/bench/robot/R1/cmd"
-    got = threading.Event()
-    t_recv: list[float] = [0.0]
+class RawPutSub:
+    """Raw zenoh: bytes in, bytes out, on two client sessions. ``handler``: "callback" (zenoh's
+    network thread hands the sample to the waiting thread: the clock stops in the callback) or
+    "recv" (zenoh's default FIFO handler; the clock stops when ``recv()`` returns)."""
 
-    def cb(sample: zenoh.Sample) -> None:
-        sample.payload.to_bytes()
-        t_recv[0] = time.perf_counter()
-        got.set()
-
-    if handler == "callback":
-        sub = sub_s.declare_subscriber(key, zenoh.handlers.Callback(cb, indirect=False))
-    else:
-        sub = sub_s.declare_subscriber(key)
-    publisher = pub.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
-    time.sleep(0.5)
-    lat: list[float] = []
-    for k in range(n + 50):
-        payload = encode(posture(k))
-        got.clear()
-        t0 = time.perf_counter()
-        publisher.put(payload, timestamp=pub.new_timestamp())
+    def __init__(self, settings: BusSettings, key: str, *, handler: str) -> None:
+        self.pub = zenoh.open(zenoh_config(settings))
+        self.sub_s = zenoh.open(zenoh_config(settings))
+        self.handler = handler
+        self.got = threading.Event()
+        self.t_recv = 0.0
         if handler == "callback":
-            if not got.wait(2.0):
-                continue
+            self.sub = self.sub_s.declare_subscriber(key, zenoh.handlers.Callback(self._cb, indirect=False))
         else:
-            sub.handler.recv().payload.to_bytes()
-            t_recv[0] = time.perf_counter()
-        if k >= 50:
-            lat.append(t_recv[0] - t0)
-    sub.undeclare()
-    pub.close()
-    sub_s.close()
-    return lat
+            self.sub = self.sub_s.declare_subscriber(key)
+        self.publisher = self.pub.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
+
+    def _cb(self, sample: zenoh.Sample) -> None:
+        sample.payload.to_bytes()
+        self.t_recv = time.perf_counter()
+        self.got.set()
+
+    def once(self, k: int) -> float | None:
+        payload = encode(posture(k))
+        self.got.clear()
+        t0 = time.perf_counter()
+        self.publisher.put(payload, timestamp=self.pub.new_timestamp())
+        if self.handler == "callback":
+            if not self.got.wait(2.0):
+                return None
+        else:
+            self.sub.handler.recv().payload.to_bytes()
+            self.t_recv = time.perf_counter()
+        return self.t_recv - t0
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.pub.close()
+        self.sub_s.close()
+
+
+async def ours_once(pub: Bus, key: str, sub: Subscription[Posture], k: int) -> float:
+    msg = posture(k)  # built before the clock starts, as the raw variant's payload is
+    t0 = time.perf_counter()
+    pub.put(key, msg)  # encode + timestamp + put
+    r = await anext(sub)  # the `async for` path of the subscription
+    t1 = time.perf_counter()
+    assert r.v.k == k
+    return t1 - t0
+
+
+async def put_sub_interleaved(settings: BusSettings, n: int, *, block: int) -> dict[str, list[float]]:
+    """Raw (callback), raw (recv) and ours, all open at once, measured in alternating blocks of
+    ``block`` samples (the first variant rotates), so that load from other processes hits every
+    variant alike. The first block of each is warm-up."""
+    # Keys of the same kind for every variant: the blackboard (subscribed to fab/bench/**) sees
+    # each sample, parses its key and drops it as not stored, alike for raw and ours.
+    keys = Keys(settings.site)
+    raw_cb = RawPutSub(settings, keys.robot("R2", "cmd"), handler="callback")
+    raw_recv = RawPutSub(settings, keys.robot("R3", "cmd"), handler="recv")
+    out: dict[str, list[float]] = {"raw": [], "raw_recv": [], "ours": []}
+    try:
+        async with Bus.open(settings) as pub, Bus.open(settings) as subbus:
+            key = pub.keys.robot("R1", "cmd")
+            sub = subbus.subscribe(key, Posture, mode="fifo")
+            await asyncio.sleep(0.5)
+            k = 0
+            names = list(out)
+            for b in range(n // block + 1):
+                for j in range(len(names)):
+                    name = names[(b + j) % len(names)]
+                    for _ in range(block):
+                        k += 1
+                        if name == "ours":
+                            lat: float | None = await ours_once(pub, key, sub, k)
+                        else:
+                            lat = (raw_cb if name == "raw" else raw_recv).once(k)
+                        if b > 0 and lat is not None:
+                            out[name].append(lat)
+    finally:
+        raw_cb.close()
+        raw_recv.close()
+    return out
 
 
 async def ours_put_sub(settings: BusSettings, n: int) -> list[float]:
@@ -101,13 +147,9 @@ async def ours_put_sub(settings: BusSettings, n: int) -> list[float]:
         await asyncio.sleep(0.5)
         lat: list[float] = []
         for k in range(n + 50):
-            t0 = time.perf_counter()
-            pub.put(key, posture(k))
-            r = await anext(sub)  # the `async for` path of the subscription
-            t1 = time.perf_counter()
-            assert r.v.k == k
+            x = await ours_once(pub, key, sub, k)
             if k >= 50:
-                lat.append(t1 - t0)
+                lat.append(x)
         return lat
 
 
@@ -161,6 +203,7 @@ async def ours_bb(settings: BusSettings, n: int) -> dict[str, list[float]]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--samples", type=int, default=1000)
+    ap.add_argument("--block", type=int, default=20, help="samples per variant before switching")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     port = free_port()
@@ -182,18 +225,10 @@ def main() -> int:
 
         asyncio.run(ready())
         n = args.samples
-        # Interleave the variants over several rounds and pool the samples, so that load from
-        # other processes on this machine hits every variant alike.
-        rounds = 5
-        per = max(n // rounds, 50)
-        pooled: dict[str, list[float]] = {"raw": [], "raw_recv": [], "ours": [], "ours_std": []}
-        for _ in range(rounds):
-            pooled["raw"] += raw_put_sub(settings, per, handler="callback")
-            pooled["ours"] += run_loop(ours_put_sub(settings, per))  # the loop microfab processes run
-            pooled["raw_recv"] += raw_put_sub(settings, per, handler="recv")
-            pooled["ours_std"] += asyncio.run(ours_put_sub(settings, per))  # plain asyncio loop
-        raw_ps, raw_recv = pct(pooled["raw"]), pct(pooled["raw_recv"])
-        ours_ps, ours_std = pct(pooled["ours"]), pct(pooled["ours_std"])
+        # On the loop microfab processes run (uvloop): raw and ours interleaved in small blocks.
+        pooled = run_loop(put_sub_interleaved(settings, n, block=args.block))
+        raw_ps, raw_recv, ours_ps = pct(pooled["raw"]), pct(pooled["raw_recv"]), pct(pooled["ours"])
+        ours_std = pct(asyncio.run(ours_put_sub(settings, n)))  # for comparison: the plain asyncio loop
         bb = run_loop(ours_bb(settings, n))
         raw_g = pct(raw_get(settings, "fab/bench/order/bench/state", n))
         ours_g = pct(bb["get"])

@@ -24,8 +24,6 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-from pydantic import BaseModel
-
 from blackboard.store import Store
 from bus.bridge import Bus, RawSample, Request
 from bus.messages import BlackboardAck, BlackboardPut, BlackboardStats, decode, model_for
@@ -153,7 +151,7 @@ class BlackboardServer:
 
     # --- lifecycle ------------------------------------------------------------------
     async def run(self) -> None:
-        sub = self.bus.subscribe(self.keys.everything(), BaseModel, mode="fifo", include_deletes=True)
+        sub = self.bus.subscribe_raw(self.keys.everything(), mode="fifo")
         self.bus.serve(self.keys.everything(), self.on_get, complete=True)
         self.bus.serve(self.keys.blackboard_put(), self.on_acked_put)
         self.bus.serve(self.keys.blackboard_stats(), self.on_stats)

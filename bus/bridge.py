@@ -5,6 +5,7 @@ Requires: an open ``zenoh.Session`` and a running event loop. Provides ``Bus``:
 - ``put`` / ``delete``: timestamped writes of pydantic models (JSON);
 - ``subscribe(key, Model, mode="latest"|"fifo")``: ``async for msg in sub`` — "latest" keeps
   only the newest sample *per key* (state streams), "fifo" keeps every sample (events);
+  ``subscribe_raw(key)``: the same with undecoded samples (deletes included);
 - ``query(selector, Model, timeout_s=…)``: replies gathered until every queryable answered
   or the timeout passed;
 - ``serve(key, handler)``: a queryable whose handler is a coroutine; the handler's
@@ -12,14 +13,16 @@ Requires: an open ``zenoh.Session`` and a running event loop. Provides ``Bus``:
 - liveliness: ``declare_token``, ``alive(selector)``, ``watch_alive(selector)``,
   ``wait_alive(keys)``.
 
-zenoh callbacks run on zenoh's threads; each one only copies the sample's bytes and hands
-them to the loop with ``loop.call_soon_threadsafe``. Decoding and validation happen on the
-loop. A payload that fails validation is counted (``Bus.invalid``), logged with its key and
-the reason, and dropped — the subscription keeps going.
+zenoh callbacks run on zenoh's threads. A subscriber's callback wakes the loop first and
+then copies and validates the sample while the loop thread wakes up (see ``_Stream``);
+query replies are collected on zenoh's thread and handed over once, when the query is
+finalised. A payload that fails validation is counted (``Bus.invalid``), logged with its key
+and the reason, and dropped — the subscription keeps going.
 """
 
 from __future__ import annotations
 
+import abc
 import asyncio
 import collections
 import contextlib
@@ -35,6 +38,7 @@ from pydantic import BaseModel
 from bus.keys import Keys
 from bus.messages import decode, encode
 from bus.session import BusSettings, open_session
+from bus.waker import LoopWaker
 from fabcore.errors import BusError, BusTimeout, PayloadError
 
 log = logging.getLogger("microfab.bus")
@@ -44,22 +48,69 @@ JSON = zenoh.Encoding.APPLICATION_JSON
 SESSION_CLOSE_TIMEOUT_S = 3.0
 
 
-@dataclass(frozen=True, slots=True)
 class RawSample:
-    key: str
-    payload: bytes
-    timestamp: str | None
-    deleted: bool
+    """What a subscriber or a query keeps of a zenoh sample: key, payload bytes, timestamp, kind.
+
+    Built on zenoh's thread with as little Python as possible (every microsecond there holds
+    the GIL the event loop is about to need); the timestamp's string form is made on first
+    use. A stored value's timestamp travels as an attachment ``ts=<ntp64>/<id>`` in blackboard
+    replies (zenoh-python cannot rebuild a Timestamp from its string losslessly); otherwise the
+    sample's own zenoh timestamp is used.
+    """
+
+    __slots__ = ("_ts", "_zenoh_ts", "deleted", "key", "payload")
+
+    def __init__(
+        self,
+        key: str,
+        payload: bytes,
+        timestamp: str | None = None,
+        deleted: bool = False,
+        *,
+        zenoh_ts: zenoh.Timestamp | None = None,
+    ) -> None:
+        self.key = key
+        self.payload = payload
+        self.deleted = deleted
+        self._ts = timestamp
+        self._zenoh_ts = zenoh_ts
+
+    @property
+    def timestamp(self) -> str | None:
+        if self._ts is None and self._zenoh_ts is not None:
+            self._ts = str(self._zenoh_ts)
+        return self._ts
+
+    def __repr__(self) -> str:
+        return f"RawSample(key={self.key!r}, {len(self.payload)} B, ts={self.timestamp}, deleted={self.deleted})"
 
 
-@dataclass(frozen=True, slots=True)
 class Received(Generic[M]):
-    """A decoded sample or reply. ``value`` is None for a delete."""
+    """A decoded sample or reply. ``value`` is None for a delete. ``timestamp``: the stored
+    write's (blackboard replies and re-publishes) or the sample's own, as ``<ntp64>/<id>``."""
 
-    key: str
-    value: M | None
-    timestamp: str | None
-    deleted: bool = False
+    __slots__ = ("_ts", "_zenoh_ts", "deleted", "key", "value")
+
+    def __init__(
+        self,
+        key: str,
+        value: M | None,
+        timestamp: str | None,
+        deleted: bool = False,
+        *,
+        zenoh_ts: zenoh.Timestamp | None = None,
+    ) -> None:
+        self.key = key
+        self.value = value
+        self.deleted = deleted
+        self._ts = timestamp
+        self._zenoh_ts = zenoh_ts
+
+    @property
+    def timestamp(self) -> str | None:
+        if self._ts is None and self._zenoh_ts is not None:
+            self._ts = str(self._zenoh_ts)
+        return self._ts
 
     @property
     def v(self) -> M:
@@ -68,31 +119,33 @@ class Received(Generic[M]):
             raise BusError(f"{self.key}: sample is a delete, it has no value")
         return self.value
 
+    def __repr__(self) -> str:
+        return f"Received(key={self.key!r}, value={self.value!r}, ts={self.timestamp}, deleted={self.deleted})"
+
 
 TS_ATTACHMENT_PREFIX = b"ts="
+_TS_PREFIX_LEN = len(TS_ATTACHMENT_PREFIX)
+_DELETE = zenoh.SampleKind.DELETE
 
 
-def _raw(sample: zenoh.Sample) -> RawSample:
-    """Copy what we need out of a zenoh sample (on zenoh's thread).
-
-    A stored value's timestamp travels as an attachment ``ts=<ntp64>/<id>`` in blackboard
-    replies (zenoh-python cannot rebuild a Timestamp from its string losslessly); otherwise
-    the sample's own zenoh timestamp is used.
-    """
+def _stored_ts(sample: zenoh.Sample) -> str | None:
+    """The ``ts=`` attachment of a blackboard reply or re-publish, else None."""
     att = sample.attachment
-    ts: str | None = None
     if att is not None:
         a = att.to_bytes()
         if a.startswith(TS_ATTACHMENT_PREFIX):
-            ts = a[len(TS_ATTACHMENT_PREFIX) :].decode()
-    if ts is None and sample.timestamp is not None:
-        ts = str(sample.timestamp)
-    return RawSample(
-        key=str(sample.key_expr),
-        payload=sample.payload.to_bytes(),
-        timestamp=ts,
-        deleted=sample.kind == zenoh.SampleKind.DELETE,
-    )
+            return a[_TS_PREFIX_LEN:].decode()
+    return None
+
+
+def _raw(sample: zenoh.Sample, key: str | None = None) -> RawSample:
+    """Copy what we need out of a zenoh sample (on zenoh's thread). ``key``: the sample's key
+    when the caller already knows it (a subscriber on a concrete key)."""
+    if key is None:
+        key = str(sample.key_expr)
+    ts = _stored_ts(sample)
+    return RawSample(key, sample.payload.to_bytes(), ts, sample.kind == _DELETE,
+                     zenoh_ts=sample.timestamp if ts is None else None)
 
 
 def ts_order(ts: str) -> tuple[int, str]:
@@ -101,8 +154,162 @@ def ts_order(ts: str) -> tuple[int, str]:
     return (int(time_part), id_part.rjust(32, "0"))
 
 
-class Subscription(Generic[M]):
-    """An async iterator over one zenoh subscriber. Close it (or the bus) to end it."""
+_Item = TypeVar("_Item")
+
+
+class _Stream(abc.ABC, Generic[_Item]):
+    """The queue between one zenoh subscriber and its asyncio consumers.
+
+    zenoh's thread prepares the item (copies, and for a decoded subscription validates, the
+    payload), appends it to the inbox and, unless a drain is already pending, hands a drain to
+    the loop through the bus's ``LoopWaker`` (which wakes the loop with the GIL released). A
+    burst of samples costs one wake-up, not one per sample.
+
+    "fifo" keeps every item in order; "latest" keeps only the newest item per key (a state
+    stream whose consumer is slow sees the newest value of each key, oldest key first).
+    """
+
+    def __init__(self, bus: Bus, key_expr: str, *, mode: Literal["latest", "fifo"]) -> None:
+        if mode not in ("latest", "fifo"):
+            raise BusError(f"subscription mode must be 'latest' or 'fifo', not {mode!r}")
+        self._bus = bus
+        self._latest_mode = mode == "latest"
+        self._inbox: collections.deque[_Item] = collections.deque()  # appended on zenoh's thread
+        self._latest: dict[str, _Item] = {}  # insertion-ordered: the oldest key first
+        self._fifo: collections.deque[_Item] = collections.deque()
+        self._waiters: list[asyncio.Future[None]] = []
+        self._drain_pending = False
+        self._closed = False
+        self.key_expr = key_expr
+        self.received = 0
+        self.superseded = 0
+        # A subscriber on a concrete key only ever sees that key: skip converting it per sample.
+        concrete_key = None if any(c in key_expr for c in "*$") else key_expr
+        call_soon = bus.waker.call_soon
+        inbox = self._inbox
+        drain = self._drain
+        prepare = self._prepare
+
+        def on_sample(sample: zenoh.Sample) -> None:  # zenoh's thread
+            if self._closed:
+                return
+            inbox.append(prepare(sample, concrete_key))
+            if not self._drain_pending:
+                self._drain_pending = True
+                call_soon(drain)  # the last act: wakes the loop with the GIL released
+
+        self._sub = bus.session.declare_subscriber(
+            key_expr, zenoh.handlers.Callback(on_sample, indirect=False)
+        )
+
+    @abc.abstractmethod
+    def _prepare(self, sample: zenoh.Sample, key: str | None) -> _Item:
+        """Turn a zenoh sample into a queue item (on zenoh's thread)."""
+
+    @staticmethod
+    @abc.abstractmethod
+    def _key_of(item: _Item) -> str:
+        """The key an item belongs to ("latest" mode keeps one item per key)."""
+
+    def _drain(self) -> None:  # the loop
+        self._drain_pending = False  # first: an item appended from now on schedules a new drain
+        inbox = self._inbox
+        if self._closed:
+            inbox.clear()
+            return
+        if not inbox:
+            return
+        n = 0
+        if self._latest_mode:
+            latest, key_of = self._latest, self._key_of
+            while inbox:
+                item = inbox.popleft()
+                key = key_of(item)
+                if latest.pop(key, None) is not None:
+                    self.superseded += 1
+                latest[key] = item
+                n += 1
+        else:
+            fifo = self._fifo
+            while inbox:
+                fifo.append(inbox.popleft())
+                n += 1
+        self.received += n
+        self._wake()
+
+    def _wake(self) -> None:
+        if self._waiters:
+            waiters, self._waiters = self._waiters, []
+            for w in waiters:
+                if not w.done():
+                    w.set_result(None)
+
+    def _pop(self) -> _Item | None:
+        if self._latest_mode:
+            if self._latest:
+                return self._latest.pop(next(iter(self._latest)))
+        elif self._fifo:
+            return self._fifo.popleft()
+        return None
+
+    async def _next_item(self) -> _Item:
+        while True:
+            item = self._pop()
+            if item is not None:
+                return item
+            if self._closed:
+                raise StopAsyncIteration
+            w: asyncio.Future[None] = self._bus.loop.create_future()
+            self._waiters.append(w)
+            try:
+                await w
+            finally:
+                if w.cancelled():  # a timeout or a cancelled consumer: forget its future
+                    with contextlib.suppress(ValueError):
+                        self._waiters.remove(w)
+
+    def pending(self) -> int:
+        """Items ready for the consumer."""
+        return len(self._latest) if self._latest_mode else len(self._fifo)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._wake()
+            with contextlib.suppress(Exception):
+                self._sub.undeclare()
+
+
+class RawSubscription(_Stream[RawSample]):
+    """``await sub.next_raw()`` / ``async for raw in sub``: samples as bytes, deletes included,
+    nothing decoded (the blackboard validates by key; recorders take any payload)."""
+
+    def _prepare(self, sample: zenoh.Sample, key: str | None) -> RawSample:
+        return _raw(sample, key)
+
+    @staticmethod
+    def _key_of(item: RawSample) -> str:
+        return item.key
+
+    def pop_raw(self) -> RawSample | None:
+        """Take the next sample without waiting (None when nothing is pending)."""
+        return self._pop()
+
+    async def next_raw(self) -> RawSample:
+        """Wait for the next sample; StopAsyncIteration when closed."""
+        return await self._next_item()
+
+    def __aiter__(self) -> AsyncIterator[RawSample]:
+        return self
+
+    async def __anext__(self) -> RawSample:
+        return await self._next_item()
+
+
+class Subscription(_Stream["Received[M] | PayloadError"], Generic[M]):
+    """``async for msg in sub``: validated ``Received[M]`` values. A payload that fails
+    validation is counted on the bus (``Bus.invalid``), logged with its key and the reason, and
+    skipped; deletes are skipped unless ``include_deletes``."""
 
     def __init__(
         self,
@@ -113,104 +320,47 @@ class Subscription(Generic[M]):
         mode: Literal["latest", "fifo"],
         include_deletes: bool,
     ) -> None:
-        self._bus = bus
         self._model = model
-        self._mode = mode
         self._include_deletes = include_deletes
-        self._latest: collections.OrderedDict[str, RawSample] = collections.OrderedDict()
-        self._fifo: collections.deque[RawSample] = collections.deque()
-        self._event = asyncio.Event()
-        self._closed = False
-        self.key_expr = key_expr
-        self.received = 0
-        self.superseded = 0
-        loop = bus.loop
+        super().__init__(bus, key_expr, mode=mode)
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            raw = _raw(sample)
-            with contextlib.suppress(RuntimeError):  # loop already closed at shutdown
-                loop.call_soon_threadsafe(self._push, raw)
+    def _prepare(self, sample: zenoh.Sample, key: str | None) -> Received[M] | PayloadError:
+        if key is None:
+            key = str(sample.key_expr)
+        ts = _stored_ts(sample)
+        zenoh_ts = sample.timestamp if ts is None else None
+        if sample.kind == _DELETE:
+            return Received(key, None, ts, True, zenoh_ts=zenoh_ts)
+        try:
+            value = decode(key, sample.payload.to_bytes(), self._model)
+        except PayloadError as err:
+            return err
+        return Received(key, value, ts, False, zenoh_ts=zenoh_ts)
 
-        self._sub = bus.session.declare_subscriber(
-            key_expr, zenoh.handlers.Callback(on_sample, indirect=False)
-        )
-
-    def _push(self, raw: RawSample) -> None:
-        if self._closed:
-            return
-        self.received += 1
-        if self._mode == "latest":
-            if raw.key in self._latest:
-                self.superseded += 1
-                del self._latest[raw.key]
-            self._latest[raw.key] = raw
-        else:
-            self._fifo.append(raw)
-        self._event.set()
-
-    def _pop(self) -> RawSample | None:
-        if self._mode == "latest":
-            if self._latest:
-                return self._latest.popitem(last=False)[1]
-        elif self._fifo:
-            return self._fifo.popleft()
-        return None
-
-    def pop_raw(self) -> RawSample | None:
-        """Take the next raw sample without decoding (None when nothing is pending)."""
-        return self._pop()
-
-    async def next_raw(self) -> RawSample:
-        """Wait for the next raw sample (deletes included); StopAsyncIteration when closed."""
-        while True:
-            raw = self._pop()
-            if raw is not None:
-                return raw
-            if self._closed:
-                raise StopAsyncIteration
-            self._event.clear()
-            await self._event.wait()
-
-    def pending(self) -> int:
-        return len(self._latest) if self._mode == "latest" else len(self._fifo)
+    @staticmethod
+    def _key_of(item: Received[M] | PayloadError) -> str:
+        return item.key
 
     def __aiter__(self) -> AsyncIterator[Received[M]]:
         return self
 
     async def __anext__(self) -> Received[M]:
         while True:
-            raw = self._pop()
-            if raw is None:
-                if self._closed:
-                    raise StopAsyncIteration
-                self._event.clear()
-                await self._event.wait()
+            item = await self._next_item()
+            if isinstance(item, PayloadError):
+                self._bus.count_invalid(item)
                 continue
-            if raw.deleted:
-                if self._include_deletes:
-                    return Received(raw.key, None, raw.timestamp, deleted=True)
+            if item.deleted and not self._include_deletes:
                 continue
-            try:
-                value = decode(raw.key, raw.payload, self._model)
-            except PayloadError as err:
-                self._bus.count_invalid(err)
-                continue
-            return Received(raw.key, value, raw.timestamp)
+            return item
 
     async def next(self, timeout_s: float | None = None) -> Received[M]:
-        """The next sample, or BusTimeout after ``timeout_s``."""
+        """The next value, or BusTimeout after ``timeout_s``."""
         try:
             async with asyncio.timeout(timeout_s):  # no extra task, unlike wait_for
                 return await self.__anext__()
         except TimeoutError:
             raise BusTimeout(f"no sample on {self.key_expr} within {timeout_s} s") from None
-
-    def close(self) -> None:
-        if not self._closed:
-            self._closed = True
-            self._event.set()
-            with contextlib.suppress(Exception):
-                self._sub.undeclare()
 
 
 @dataclass
@@ -263,8 +413,9 @@ class Bus:
         self.session = session
         self.keys = Keys(site)
         self.loop = loop
+        self.waker = LoopWaker(loop)
         self.invalid: collections.Counter[str] = collections.Counter()
-        self._subs: list[Subscription[Any]] = []
+        self._subs: list[_Stream[Any] | AliveWatch] = []
         self._queryables: list[Any] = []
         self._tokens: list[zenoh.LivelinessToken] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -299,6 +450,8 @@ class Bus:
             await asyncio.wait_for(asyncio.to_thread(self.session.close), SESSION_CLOSE_TIMEOUT_S)
         except TimeoutError:
             log.error("zenoh session did not close within %.0f s; leaving it", SESSION_CLOSE_TIMEOUT_S)
+            return  # zenoh may still call back: keep the waker's fd open (the process is ending)
+        self.waker.close()
 
     # --- errors ---------------------------------------------------------------------
     def count_invalid(self, err: PayloadError) -> None:
@@ -370,6 +523,12 @@ class Bus:
         self._subs.append(sub)
         return sub
 
+    def subscribe_raw(self, key_expr: str, *, mode: Literal["latest", "fifo"] = "fifo") -> RawSubscription:
+        """Samples as bytes (deletes included), for consumers that validate by key themselves."""
+        sub = RawSubscription(self, key_expr, mode=mode)
+        self._subs.append(sub)
+        return sub
+
     async def query_raw(
         self,
         selector: str,
@@ -383,24 +542,23 @@ class Bus:
         done: asyncio.Future[None] = loop.create_future()
         replies: list[RawSample | str] = []
 
+        # Replies are appended on zenoh's thread (list.append is atomic) and read only after the
+        # query is finalised: one wake-up of the loop per query, not one per reply (a get of
+        # 1,000 keys would otherwise hand the GIL back and forth 1,000 times).
         def on_reply(reply: zenoh.Reply) -> None:
             ok = reply.ok
-            item: RawSample | str
             if ok is not None:
-                item = _raw(ok)
+                replies.append(_raw(ok))
             else:
                 err = reply.err
-                item = err.payload.to_string() if err is not None else "unknown error"
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(replies.append, item)
+                replies.append(err.payload.to_string() if err is not None else "unknown error")
+
+        def finish() -> None:
+            if not done.done():
+                done.set_result(None)
 
         def on_done() -> None:
-            def finish() -> None:
-                if not done.done():
-                    done.set_result(None)
-
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(finish)
+            self.waker.call_soon(finish)
 
         body = None if payload is None else (payload if isinstance(payload, bytes) else encode(payload))
         self.session.get(
@@ -416,8 +574,7 @@ class Bus:
             await asyncio.wait_for(asyncio.shield(done), timeout_s + 1.0)
         except TimeoutError:
             log.warning("query %s: zenoh did not finalise within %.1f s", selector, timeout_s + 1.0)
-        # Let callbacks queued before `finish` run (they were scheduled first, so they have).
-        return replies
+        return list(replies)  # a copy: a late reply after a timeout must not change what we return
 
     async def query(
         self,
@@ -444,7 +601,6 @@ class Bus:
     # --- queryables -----------------------------------------------------------------
     def serve(self, key_expr: str, handler: Handler, *, complete: bool = False) -> None:
         """Answer queries on ``key_expr`` with the coroutine ``handler`` (one task per query)."""
-        loop = self.loop
 
         def on_query(query: zenoh.Query) -> None:
             payload = query.payload
@@ -455,8 +611,7 @@ class Bus:
                 _query=query,
                 _bus=self,
             )
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(self._start_handler, handler, req)
+            self.waker.call_soon(self._start_handler, handler, req)
 
         q = self.session.declare_queryable(
             key_expr, zenoh.handlers.Callback(on_query, indirect=False), complete=complete
@@ -499,27 +654,28 @@ class Bus:
         done: asyncio.Future[None] = loop.create_future()
         keys: set[str] = set()
 
-        def on_reply(reply: zenoh.Reply) -> None:
+        def on_reply(reply: zenoh.Reply) -> None:  # on zenoh's thread; read after on_done
             ok = reply.ok
             if ok is not None:
-                k = str(ok.key_expr)
-                with contextlib.suppress(RuntimeError):
-                    loop.call_soon_threadsafe(keys.add, k)
+                keys.add(str(ok.key_expr))
+
+        def finish() -> None:
+            if not done.done():
+                done.set_result(None)
 
         def on_done() -> None:
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
+            self.waker.call_soon(finish)
 
         self.session.liveliness().get(
             selector, zenoh.handlers.Callback(on_reply, on_done, indirect=False), timeout=timeout_s
         )
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(asyncio.shield(done), timeout_s + 1.0)
-        return keys
+        return set(keys)
 
     def watch_alive(self, selector: str, *, history: bool = True) -> AliveWatch:
         w = AliveWatch(self, selector, history=history)
-        self._subs.append(w)  # type: ignore[arg-type]
+        self._subs.append(w)
         return w
 
     async def wait_alive(self, keys: Iterable[str], *, timeout_s: float) -> None:
@@ -552,12 +708,10 @@ class AliveWatch:
         self._queue: collections.deque[tuple[str, bool]] = collections.deque()
         self._event = asyncio.Event()
         self._closed = False
-        loop = bus.loop
 
         def on_sample(sample: zenoh.Sample) -> None:
             item = (str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(self._push, item)
+            bus.waker.call_soon(self._push, item)
 
         self._sub = bus.session.liveliness().declare_subscriber(
             selector, zenoh.handlers.Callback(on_sample, indirect=False), history=history

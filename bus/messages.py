@@ -260,7 +260,8 @@ class BlackboardStats(Message):
 
 # --- encoding ----------------------------------------------------------------------------
 def encode(msg: BaseModel) -> bytes:
-    return msg.model_dump_json().encode()
+    """JSON bytes of ``msg`` (the same bytes as ``model_dump_json``, without the str round trip)."""
+    return msg.__pydantic_serializer__.to_json(msg)
 
 
 def decode(key: str, payload: bytes, model: type[M]) -> M:

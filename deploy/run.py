@@ -21,8 +21,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from pydantic import BaseModel
-
 from blackboard.client import Blackboard
 from bus.bridge import Bus
 from bus.messages import Clock, OrderState, Posture, PredictionMsg, RobotCmd, TaskRecord
@@ -102,7 +100,7 @@ class Recorder:
             f.nmpc(p.t0_s, p.robot_id, p.solve_ms, p.solver_status)  # type: ignore[attr-defined]
 
     async def _events(self) -> None:
-        sub = self.bus.subscribe(self.bus.keys.all_events(), BaseModel, mode="fifo")  # raw samples: any event kind
+        sub = self.bus.subscribe_raw(self.bus.keys.all_events())  # raw samples: any event kind
         while True:
             raw = await sub.next_raw()
             try:

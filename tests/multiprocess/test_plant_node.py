@@ -74,9 +74,7 @@ def test_silent_robot_is_dropped_and_reported(cell: Cell) -> None:
         async with Bus.open(cell.settings()) as bus:
             k = bus.keys
             await cell.wait_alive(bus, ("plant", "plant"))
-            from pydantic import BaseModel
-
-            events = bus.subscribe(k.events("plant"), BaseModel, mode="fifo")
+            events = bus.subscribe_raw(k.events("plant"))
             clock = bus.subscribe(k.clock(), Clock, mode="latest")
             raw = None
             for _ in range(5):  # the events subscription may take a moment to reach the plant: retry the join
