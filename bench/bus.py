@@ -3,8 +3,13 @@
 Starts a router and a blackboard as real processes on loopback TCP, then measures with two
 client sessions in this process (one writer, one reader, both through the router):
 
-- put -> subscriber latency (one sample in flight at a time), raw zenoh (bytes, callback)
-  vs our layer (pydantic model -> JSON -> put -> asyncio bridge -> validated model);
+- put -> subscriber latency (one sample in flight at a time), raw zenoh (bytes; the clock
+  stops in zenoh's callback, or when the default FIFO handler's ``recv()`` returns) vs our
+  layer (pydantic model -> JSON -> put -> asyncio bridge -> validated model), measured in
+  alternating blocks of ``--block`` samples on one event loop (uvloop, as microfab's
+  processes run; then again on the standard asyncio loop) so that load from other processes
+  hits every variant alike. The blackboard sees every sample (it subscribes to fab/bench/**)
+  as it does in a cell;
 - get latency of one stored key, raw ``session.get`` vs ``Blackboard.get``;
 - acknowledged put latency (reply only after the SQLite commit);
 - a get of 1,000 stored keys through ``Blackboard.get_many``.
@@ -12,7 +17,7 @@ client sessions in this process (one writer, one reader, both through the router
 Prints p50 / p99 and the ratio ours / raw. Targets (issue 2): put->sub p50 within 1.5x raw,
 acknowledged put p99 <= 10 ms, get of 1,000 keys <= 50 ms.
 
-    python bench/bus.py [--samples 1000] [--json]
+    python bench/bus.py [--samples 2000] [--block 20] [--json]
 """
 
 from __future__ import annotations
@@ -140,19 +145,6 @@ async def put_sub_interleaved(settings: BusSettings, n: int, *, block: int) -> d
     return out
 
 
-async def ours_put_sub(settings: BusSettings, n: int) -> list[float]:
-    async with Bus.open(settings) as pub, Bus.open(settings) as subbus:
-        key = pub.keys.robot("R1", "cmd")
-        sub = subbus.subscribe(key, Posture, mode="fifo")
-        await asyncio.sleep(0.5)
-        lat: list[float] = []
-        for k in range(n + 50):
-            x = await ours_once(pub, key, sub, k)
-            if k >= 50:
-                lat.append(x)
-        return lat
-
-
 def raw_get(settings: BusSettings, key: str, n: int) -> list[float]:
     s = zenoh.open(zenoh_config(settings))
     lat: list[float] = []
@@ -202,7 +194,7 @@ async def ours_bb(settings: BusSettings, n: int) -> dict[str, list[float]]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--samples", type=int, default=1000)
+    ap.add_argument("--samples", type=int, default=2000)
     ap.add_argument("--block", type=int, default=20, help="samples per variant before switching")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -228,7 +220,9 @@ def main() -> int:
         # On the loop microfab processes run (uvloop): raw and ours interleaved in small blocks.
         pooled = run_loop(put_sub_interleaved(settings, n, block=args.block))
         raw_ps, raw_recv, ours_ps = pct(pooled["raw"]), pct(pooled["raw_recv"]), pct(pooled["ours"])
-        ours_std = pct(asyncio.run(ours_put_sub(settings, n)))  # for comparison: the plain asyncio loop
+        # For comparison, the same interleaved measurement on the standard asyncio loop.
+        pooled_std = asyncio.run(put_sub_interleaved(settings, n, block=args.block))
+        raw_std, ours_std = pct(pooled_std["raw"]), pct(pooled_std["ours"])
         bb = run_loop(ours_bb(settings, n))
         raw_g = pct(raw_get(settings, "fab/bench/order/bench/state", n))
         ours_g = pct(bb["get"])
@@ -242,7 +236,8 @@ def main() -> int:
         "put_sub": {"raw": raw_ps, "ours": ours_ps, "ratio_p50": ours_ps["p50_ms"] / raw_ps["p50_ms"]},
         "get": {"raw": raw_g, "ours": ours_g, "ratio_p50": ours_g["p50_ms"] / raw_g["p50_ms"]},
         "put_sub_raw_recv": raw_recv,
-        "put_sub_ours_std_asyncio": ours_std,
+        "put_sub_std_asyncio": {"raw": raw_std, "ours": ours_std,
+                                "ratio_p50": ours_std["p50_ms"] / raw_std["p50_ms"]},
         "acked_put": acked,
         "get_1000_keys": g1000,
         "targets": {"put_sub_ratio_p50<=1.5": ours_ps["p50_ms"] / raw_ps["p50_ms"] <= 1.5,
@@ -260,8 +255,8 @@ def main() -> int:
               f"{result[key]['ratio_p50']:>10.2f}x")  # type: ignore[index]
     print(f"{'  raw with recv() handler':<28}{raw_recv['p50_ms']:>10.3f}{raw_recv['p99_ms']:>10.3f}"
           f"{ours_ps['p50_ms']:>10.3f}{ours_ps['p99_ms']:>10.3f}{ours_ps['p50_ms'] / raw_recv['p50_ms']:>10.2f}x")
-    print(f"{'  ours on std asyncio loop':<28}{raw_ps['p50_ms']:>10.3f}{raw_ps['p99_ms']:>10.3f}"
-          f"{ours_std['p50_ms']:>10.3f}{ours_std['p99_ms']:>10.3f}{ours_std['p50_ms'] / raw_ps['p50_ms']:>10.2f}x")
+    print(f"{'  both on std asyncio loop':<28}{raw_std['p50_ms']:>10.3f}{raw_std['p99_ms']:>10.3f}"
+          f"{ours_std['p50_ms']:>10.3f}{ours_std['p99_ms']:>10.3f}{ours_std['p50_ms'] / raw_std['p50_ms']:>10.2f}x")
     print(f"{'acknowledged put [ms]':<28}{'':>20}{acked['p50_ms']:>10.3f}{acked['p99_ms']:>10.3f}")
     print(f"{'get of 1,000 keys [ms]':<28}{'':>20}{g1000['p50_ms']:>10.3f}{g1000['p99_ms']:>10.3f}")
     for t, ok in result["targets"].items():  # type: ignore[union-attr]

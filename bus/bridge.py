@@ -176,12 +176,15 @@ class _Stream(abc.ABC, Generic[_Item]):
         self._latest_mode = mode == "latest"
         self._inbox: collections.deque[_Item] = collections.deque()  # appended on zenoh's thread
         self._latest: dict[str, _Item] = {}  # insertion-ordered: the oldest key first
-        self._fifo: collections.deque[_Item] = collections.deque()
+        # "fifo": the inbox is the queue itself (deque appends and pops are atomic); the drain
+        # only wakes the consumers. "latest": the drain moves the inbox into ``_latest``.
+        self._fifo = self._inbox
         self._waiters: list[asyncio.Future[None]] = []
         self._drain_pending = False
         self._closed = False
+        self._moved = 0  # "latest": items moved out of the inbox
+        self._popped = 0  # "fifo": items taken by consumers
         self.key_expr = key_expr
-        self.received = 0
         self.superseded = 0
         # A subscriber on a concrete key only ever sees that key: skip converting it per sample.
         concrete_key = None if any(c in key_expr for c in "*$") else key_expr
@@ -219,7 +222,6 @@ class _Stream(abc.ABC, Generic[_Item]):
             return
         if not inbox:
             return
-        n = 0
         if self._latest_mode:
             latest, key_of = self._latest, self._key_of
             while inbox:
@@ -228,14 +230,15 @@ class _Stream(abc.ABC, Generic[_Item]):
                 if latest.pop(key, None) is not None:
                     self.superseded += 1
                 latest[key] = item
-                n += 1
-        else:
-            fifo = self._fifo
-            while inbox:
-                fifo.append(inbox.popleft())
-                n += 1
-        self.received += n
+                self._moved += 1
         self._wake()
+
+    @property
+    def received(self) -> int:
+        """Samples queued so far ("latest": superseded ones included)."""
+        if self._latest_mode:
+            return self._moved + len(self._inbox)
+        return self._popped + len(self._fifo)
 
     def _wake(self) -> None:
         if self._waiters:
@@ -249,6 +252,7 @@ class _Stream(abc.ABC, Generic[_Item]):
             if self._latest:
                 return self._latest.pop(next(iter(self._latest)))
         elif self._fifo:
+            self._popped += 1
             return self._fifo.popleft()
         return None
 
