@@ -11,6 +11,8 @@ hangs in zenoh's thread shutdown and its liveliness token vanishes at once
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import faulthandler
 import logging
 import os
 import signal
@@ -30,8 +32,10 @@ EXIT_USAGE = 2
 
 
 def _hard_exit() -> None:
-    logging.getLogger("microfab.process").error("still running %.0f s after a stop signal: exiting hard",
-                                                 STOP_WATCHDOG_S)
+    logging.getLogger("microfab.process").error(
+        "still running %.0f s after a stop signal: exiting hard; where every thread was:", STOP_WATCHDOG_S)
+    with contextlib.suppress(Exception):
+        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
     sys.stderr.flush()
     os._exit(EXIT_FAILED)
 

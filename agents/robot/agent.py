@@ -23,6 +23,7 @@ blackboard. Provides:
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
 import random
@@ -576,12 +577,20 @@ class RobotAgent:
     async def run(self) -> None:
         Bidder(self.ctx.bus, kind="robot", agent_id=self.rid, on_bid=self.on_bid, on_award=self.on_award).serve()
         self.publish_state()
-        async with asyncio.TaskGroup() as tg:
-            tg.create_task(self._follow_postures())
-            tg.create_task(self._follow("path", PathMsg, self._paths))
-            tg.create_task(self._follow("trajectory", TrajectoryMsg, self._trajectories))
-            tg.create_task(self._follow("prediction", PredictionMsg, self._predictions))
-            tg.create_task(self._follow_alive())
-            tg.create_task(self._follow_tasks())
-            tg.create_task(self.execute())
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._follow_postures())
+                tg.create_task(self._follow("path", PathMsg, self._paths))
+                tg.create_task(self._follow("trajectory", TrajectoryMsg, self._trajectories))
+                tg.create_task(self._follow("prediction", PredictionMsg, self._predictions))
+                tg.create_task(self._follow_alive())
+                tg.create_task(self._follow_tasks())
+                tg.create_task(self.execute())
+        finally:
+            # A control tick in flight must not outlive the agent: its put would meet a closed session.
+            tick, self._pending = self._tick_task, None
+            if tick is not None and not tick.done():
+                tick.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await tick
 
