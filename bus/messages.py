@@ -130,8 +130,13 @@ class TrajectoryMsg(Message):
     velocities_mps: list[XY]
 
 
+PREDICTION_STANDING_STILL = "standing_still"
+
+
 class PredictionMsg(Message):
-    """NMPC predicted states Q* over the horizon (x, y, yaw) at step Δτ from ``t0_s``."""
+    """NMPC predicted states Q* over the horizon (x, y, yaw) at step Δτ from ``t0_s``.
+    ``solver_status`` is ``PREDICTION_STANDING_STILL`` for a tick the robot stands still without a
+    solve (the first tick of a leg), so that lower-priority robots waiting for this tick's Q* get it."""
 
     robot_id: Id
     priority: Priority

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from blackboard.client import Blackboard
 from bus.bridge import Bus
-from bus.messages import Clock, OrderState, Posture, PredictionMsg, RobotCmd, TaskRecord
+from bus.messages import PREDICTION_STANDING_STILL, Clock, OrderState, Posture, PredictionMsg, RobotCmd, TaskRecord
 from bus.runtime import EXIT_FAILED, run_process
 from bus.session import BusSettings
 from deploy.launcher import Launcher, ProcSpec, python_module_argv
@@ -97,6 +97,8 @@ class Recorder:
         f = self.files
         async for r in self.bus.subscribe(self.bus.keys.all_robots("prediction"), PredictionMsg, mode="fifo"):
             p = r.v
+            if p.solver_status == PREDICTION_STANDING_STILL:
+                continue  # no solve this tick (a leg's first tick)
             f.nmpc(p.t0_s, p.robot_id, p.solve_ms, p.solver_status)  # type: ignore[attr-defined]
 
     async def _events(self) -> None:

@@ -37,6 +37,7 @@ from agents.robot.navigation.nmpc import NeighbourPrediction, Nmpc, NmpcParams, 
 from agents.robot.navigation.unicycle import UnicycleModel
 from agents.robot.navigator import LegPlan, Navigator, OtherPath
 from bus.messages import (
+    PREDICTION_STANDING_STILL,
     Announce,
     AwardMsg,
     AwardReply,
@@ -460,7 +461,12 @@ class RobotAgent:
             return
         if not self._active_sent:
             # Join the lock-step wait set first, standing still for this tick: from the next tick on the
-            # plant waits for every command of this leg, so each command lasts exactly one tick.
+            # plant waits for every command of this leg, so each command lasts exactly one tick. My path
+            # is already out, so lower-priority robots nearby wait for my Q* of this tick: it is "here".
+            self.ctx.bus.put(self.keys.prediction(self.rid), block=True, msg=PredictionMsg(
+                robot_id=self.rid, priority=leg.priority, k=p.k, t0_s=p.t_s, dtau_s=self.nmpc.params.dtau_s,
+                states=[(p.x_m, p.y_m, p.yaw_rad)] * (self.nmpc.params.horizon_steps + 1),
+                solve_ms=0.0, solver_status=PREDICTION_STANDING_STILL))
             self.ctx.bus.put(self.keys.cmd(self.rid), RobotCmd(robot_id=self.rid, k=p.k, v_mps=0.0, omega_radps=0.0,
                                                                pallet=pallet, active=True), block=True)
             self._active_sent = True
