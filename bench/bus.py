@@ -9,7 +9,7 @@ client sessions in this process (one writer, one reader, both through the router
   alternating blocks of ``--block`` samples on one event loop (uvloop, as microfab's
   processes run; then again on the standard asyncio loop) so that load from other processes
   hits every variant alike. The blackboard sees every sample (it subscribes to fab/bench/**)
-  as it does in a cell;
+  as it does in a cell; for comparison also through a second router no blackboard listens on;
 - get latency of one stored key, raw ``session.get`` vs ``Blackboard.get``;
 - acknowledged put latency (reply only after the SQLite commit);
 - a get of 1,000 stored keys through ``Blackboard.get_many``.
@@ -223,6 +223,14 @@ def main() -> int:
         # For comparison, the same interleaved measurement on the standard asyncio loop.
         pooled_std = asyncio.run(put_sub_interleaved(settings, n, block=args.block))
         raw_std, ours_std = pct(pooled_std["raw"]), pct(pooled_std["ours"])
+        # And in a bare topology: a second router that no blackboard listens on. Raw zenoh is faster
+        # there, so our fixed cost per sample weighs more in the ratio.
+        bare_endpoint = f"tcp/127.0.0.1:{free_port()}"
+        procs.append(subprocess.Popen([*cli, "router", "--listen", bare_endpoint, "--site", "bench"], cwd=REPO,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
+        bare = BusSettings(site="bench", mode="client", connect=(bare_endpoint,))
+        pooled_bare = run_loop(put_sub_interleaved(bare, n, block=args.block))
+        raw_bare, ours_bare = pct(pooled_bare["raw"]), pct(pooled_bare["ours"])
         bb = run_loop(ours_bb(settings, n))
         raw_g = pct(raw_get(settings, "fab/bench/order/bench/state", n))
         ours_g = pct(bb["get"])
@@ -238,6 +246,8 @@ def main() -> int:
         "put_sub_raw_recv": raw_recv,
         "put_sub_std_asyncio": {"raw": raw_std, "ours": ours_std,
                                 "ratio_p50": ours_std["p50_ms"] / raw_std["p50_ms"]},
+        "put_sub_router_only": {"raw": raw_bare, "ours": ours_bare,
+                                "ratio_p50": ours_bare["p50_ms"] / raw_bare["p50_ms"]},
         "acked_put": acked,
         "get_1000_keys": g1000,
         "targets": {"put_sub_ratio_p50<=1.5": ours_ps["p50_ms"] / raw_ps["p50_ms"] <= 1.5,
@@ -257,6 +267,8 @@ def main() -> int:
           f"{ours_ps['p50_ms']:>10.3f}{ours_ps['p99_ms']:>10.3f}{ours_ps['p50_ms'] / raw_recv['p50_ms']:>10.2f}x")
     print(f"{'  both on std asyncio loop':<28}{raw_std['p50_ms']:>10.3f}{raw_std['p99_ms']:>10.3f}"
           f"{ours_std['p50_ms']:>10.3f}{ours_std['p99_ms']:>10.3f}{ours_std['p50_ms'] / raw_std['p50_ms']:>10.2f}x")
+    print(f"{'  router only, no blackboard':<28}{raw_bare['p50_ms']:>10.3f}{raw_bare['p99_ms']:>10.3f}"
+          f"{ours_bare['p50_ms']:>10.3f}{ours_bare['p99_ms']:>10.3f}{ours_bare['p50_ms'] / raw_bare['p50_ms']:>10.2f}x")
     print(f"{'acknowledged put [ms]':<28}{'':>20}{acked['p50_ms']:>10.3f}{acked['p99_ms']:>10.3f}")
     print(f"{'get of 1,000 keys [ms]':<28}{'':>20}{g1000['p50_ms']:>10.3f}{g1000['p99_ms']:>10.3f}")
     for t, ok in result["targets"].items():  # type: ignore[union-attr]
