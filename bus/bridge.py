@@ -48,17 +48,32 @@ JSON = zenoh.Encoding.APPLICATION_JSON
 SESSION_CLOSE_TIMEOUT_S = 3.0
 
 
-class RawSample:
-    """What a subscriber or a query keeps of a zenoh sample: key, payload bytes, timestamp, kind.
+class _Stamped:
+    """Key, delete flag and timestamp of a sample or reply. The timestamp's string form
+    (``<ntp64>/<id>``) is made on first use: most consumers never read it. A stored value's
+    timestamp travels as an attachment ``ts=...`` in blackboard replies and re-publishes
+    (zenoh-python cannot rebuild a Timestamp from its string losslessly); otherwise it is the
+    sample's own zenoh timestamp."""
 
-    Built on zenoh's thread with as little Python as possible (every microsecond there holds
-    the GIL the event loop is about to need); the timestamp's string form is made on first
-    use. A stored value's timestamp travels as an attachment ``ts=<ntp64>/<id>`` in blackboard
-    replies (zenoh-python cannot rebuild a Timestamp from its string losslessly); otherwise the
-    sample's own zenoh timestamp is used.
-    """
+    __slots__ = ("_ts", "_zenoh_ts", "deleted", "key")
 
-    __slots__ = ("_ts", "_zenoh_ts", "deleted", "key", "payload")
+    def __init__(self, key: str, timestamp: str | None, deleted: bool, zenoh_ts: zenoh.Timestamp | None) -> None:
+        self.key = key
+        self.deleted = deleted
+        self._ts = timestamp
+        self._zenoh_ts = zenoh_ts
+
+    @property
+    def timestamp(self) -> str | None:
+        if self._ts is None and self._zenoh_ts is not None:
+            self._ts = str(self._zenoh_ts)
+        return self._ts
+
+
+class RawSample(_Stamped):
+    """What a raw subscriber or a query keeps of a zenoh sample: key, payload bytes, timestamp, kind."""
+
+    __slots__ = ("payload",)
 
     def __init__(
         self,
@@ -69,27 +84,17 @@ class RawSample:
         *,
         zenoh_ts: zenoh.Timestamp | None = None,
     ) -> None:
-        self.key = key
+        super().__init__(key, timestamp, deleted, zenoh_ts)
         self.payload = payload
-        self.deleted = deleted
-        self._ts = timestamp
-        self._zenoh_ts = zenoh_ts
-
-    @property
-    def timestamp(self) -> str | None:
-        if self._ts is None and self._zenoh_ts is not None:
-            self._ts = str(self._zenoh_ts)
-        return self._ts
 
     def __repr__(self) -> str:
         return f"RawSample(key={self.key!r}, {len(self.payload)} B, ts={self.timestamp}, deleted={self.deleted})"
 
 
-class Received(Generic[M]):
-    """A decoded sample or reply. ``value`` is None for a delete. ``timestamp``: the stored
-    write's (blackboard replies and re-publishes) or the sample's own, as ``<ntp64>/<id>``."""
+class Received(_Stamped, Generic[M]):
+    """A decoded sample or reply. ``value`` is None for a delete."""
 
-    __slots__ = ("_ts", "_zenoh_ts", "deleted", "key", "value")
+    __slots__ = ("value",)
 
     def __init__(
         self,
@@ -100,17 +105,8 @@ class Received(Generic[M]):
         *,
         zenoh_ts: zenoh.Timestamp | None = None,
     ) -> None:
-        self.key = key
+        super().__init__(key, timestamp, deleted, zenoh_ts)
         self.value = value
-        self.deleted = deleted
-        self._ts = timestamp
-        self._zenoh_ts = zenoh_ts
-
-    @property
-    def timestamp(self) -> str | None:
-        if self._ts is None and self._zenoh_ts is not None:
-            self._ts = str(self._zenoh_ts)
-        return self._ts
 
     @property
     def v(self) -> M:

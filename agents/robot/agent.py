@@ -369,6 +369,13 @@ class RobotAgent:
         if pending is not None and not t.cancelled():
             self._on_tick(pending)
 
+    def _publish_prediction(self, p: Posture, leg: Leg, states: list[tuple[float, float, float]], *,
+                            solve_ms: float, status: str) -> None:
+        """This tick's Q* (x, y, yaw over the horizon), for the lower-priority robots nearby."""
+        self.ctx.bus.put(self.keys.prediction(self.rid), block=True, msg=PredictionMsg(
+            robot_id=self.rid, priority=leg.priority, k=p.k, t0_s=p.t_s, dtau_s=self.nmpc.params.dtau_s,
+            states=states, solve_ms=solve_ms, solver_status=status))
+
     _tick_task: asyncio.Task[None] | None = None
     _skipped_ticks: int = 0
     _progress: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -463,10 +470,8 @@ class RobotAgent:
             # Join the lock-step wait set first, standing still for this tick: from the next tick on the
             # plant waits for every command of this leg, so each command lasts exactly one tick. My path
             # is already out, so lower-priority robots nearby wait for my Q* of this tick: it is "here".
-            self.ctx.bus.put(self.keys.prediction(self.rid), block=True, msg=PredictionMsg(
-                robot_id=self.rid, priority=leg.priority, k=p.k, t0_s=p.t_s, dtau_s=self.nmpc.params.dtau_s,
-                states=[(p.x_m, p.y_m, p.yaw_rad)] * (self.nmpc.params.horizon_steps + 1),
-                solve_ms=0.0, solver_status=PREDICTION_STANDING_STILL))
+            self._publish_prediction(p, leg, [(p.x_m, p.y_m, p.yaw_rad)] * (self.nmpc.params.horizon_steps + 1),
+                                     solve_ms=0.0, status=PREDICTION_STANDING_STILL)
             self.ctx.bus.put(self.keys.cmd(self.rid), RobotCmd(robot_id=self.rid, k=p.k, v_mps=0.0, omega_radps=0.0,
                                                                pallet=pallet, active=True), block=True)
             self._active_sent = True
@@ -482,10 +487,8 @@ class RobotAgent:
         self.solve_ms.append(res.solve_time_s * 1e3)
         if res.status is NmpcStatus.FAILED_BRAKING:
             self.ctx.emit("solver_failure", robot_id=self.rid, status=res.solver_status, message=res.message)
-        self.ctx.bus.put(self.keys.prediction(self.rid), block=True, msg=PredictionMsg(
-            robot_id=self.rid, priority=leg.priority, k=p.k, t0_s=p.t_s, dtau_s=self.nmpc.params.dtau_s,
-            states=[(float(s[0]), float(s[1]), float(s[2])) for s in res.predicted_states],
-            solve_ms=res.solve_time_s * 1e3, solver_status=res.status.value))
+        self._publish_prediction(p, leg, [(float(s[0]), float(s[1]), float(s[2])) for s in res.predicted_states],
+                                 solve_ms=res.solve_time_s * 1e3, status=res.status.value)
         t_prog, x_prog, y_prog = self._progress
         if math.hypot(p.x_m - x_prog, p.y_m - y_prog) > PROGRESS_M:
             self._progress = (p.t_s, p.x_m, p.y_m)
