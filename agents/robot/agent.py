@@ -192,7 +192,9 @@ class RobotAgent:
             v = r.v
             if v.robot_id != self.rid:
                 into[v.robot_id] = v
-                if leaf == "prediction":
+                if leaf in ("prediction", "path"):
+                    # A new Q*, or a robot whose leg ended (idle path) or began: whoever waits for the
+                    # higher-priority predictions of this tick re-checks whom it still waits for.
                     self._prediction_event.set()
 
     async def _follow_tasks(self) -> None:
@@ -217,6 +219,7 @@ class RobotAgent:
         async for key, alive in self.ctx.bus.watch_alive(self.keys.all_alive("robot")):
             rid = key.rsplit("/", 1)[-1]
             (self._alive.add if alive else self._alive.discard)(rid)
+            self._prediction_event.set()  # a robot gone is no longer waited for
 
     def _is_moving(self, rid: str) -> bool:
         """A robot counts as moving if it is alive and its published path is for an unfinished leg."""
@@ -427,8 +430,9 @@ class RobotAgent:
                                            xy_m=np.asarray([[px + inset * ux, py + inset * uy]])))
         return out
 
-    async def _await_higher_predictions(self, k: int, me: Priority) -> None:
-        """Steps C-E: wait (bounded) for this tick's Q* of the higher-priority robots nearby."""
+    async def _await_higher_predictions(self, k: int, me: Priority) -> list[str]:
+        """Steps C-E: wait (bounded) for this tick's Q* of the higher-priority robots nearby; returns
+        those still missing when the bound ran out (empty when all arrived)."""
         assert self.posture is not None
         radius = self.ctx.scenario.motion.neighbour_radius_m
         loop = asyncio.get_running_loop()
@@ -440,12 +444,10 @@ class RobotAgent:
                                       self._postures[rid].y_m - self.posture.y_m) <= radius
                        and (self._predictions.get(rid) is None or self._predictions[rid].k < k)]
             if not missing or loop.time() >= t_end:
-                return
+                return missing
             self._prediction_event.clear()
-            try:
+            with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._prediction_event.wait(), max(t_end - loop.time(), 0.0))
-            except TimeoutError:
-                return
 
     async def _tick(self, p: Posture) -> None:
         t0 = asyncio.get_running_loop().time()
@@ -477,11 +479,12 @@ class RobotAgent:
             self._active_sent = True
             return
         t_wait = asyncio.get_running_loop().time()
-        await self._await_higher_predictions(p.k, leg.priority)
+        missing = await self._await_higher_predictions(p.k, leg.priority)
         waited = asyncio.get_running_loop().time() - t_wait
-        if waited > 0.5:
-            log.warning("%s: waited %.2f s at k=%d for the predictions of %s", self.rid, waited, p.k,
-                        self._higher(leg.priority))
+        if missing:
+            last = {rid: (self._predictions[rid].k if rid in self._predictions else None) for rid in missing}
+            log.warning("%s: waited %.2f s at k=%d; no Q* of this tick from %s (their last: %s); going on "
+                        "with what I have", self.rid, waited, p.k, missing, last)
         nbs = self._neighbours(p.k, leg.priority)
         res: NmpcResult = await asyncio.to_thread(self.nmpc.step, p.x_m, p.y_m, p.yaw_rad, neighbours=nbs)
         self.solve_ms.append(res.solve_time_s * 1e3)
