@@ -142,3 +142,47 @@ def test_the_event_loop_stays_responsive_while_samples_flood_in() -> None:
             assert lags[len(lags) // 2] < 0.05, f"median loop lag {lags[len(lags) // 2]:.3f} s"
 
     run(main(), 60)
+
+
+def test_a_consumer_that_times_out_does_not_disturb_another_waiting_on_the_same_subscription() -> None:
+    async def main() -> None:
+        async with pair() as (a, b):
+            sub = b.subscribe(b.keys.posture("R1"), Posture, mode="fifo")
+            await settle()
+            patient = asyncio.ensure_future(sub.next(5))
+            impatient = asyncio.ensure_future(sub.next(0.05))
+            done, _ = await asyncio.wait([impatient], timeout=2)
+            assert impatient in done and impatient.exception() is not None  # BusTimeout
+            a.put(a.keys.posture("R1"), posture(7), block=True)
+            got = await asyncio.wait_for(patient, 5)
+            assert got.v.k == 7
+            assert sub.pending() == 0 and sub.received == 1
+
+    run(main(), 30)
+
+
+def test_raw_subscription_delivers_bytes_and_deletes_with_timestamps() -> None:
+    async def main() -> None:
+        async with pair() as (a, b):
+            key = a.keys.posture("R1")
+            raw = b.subscribe_raw(key)
+            decoded = b.subscribe(key, Posture, mode="fifo")  # deletes skipped by default
+            await settle()
+            a.put(key, b"not json at all", block=True)
+            a.put(key, posture(3), block=True)
+            a.delete(key)
+            got = [await asyncio.wait_for(raw.next_raw(), 5) for _ in range(3)]
+            assert [g.deleted for g in got] == [False, False, True]
+            assert got[0].payload == b"not json at all"
+            assert all(g.key == key and g.timestamp for g in got)
+            first = await decoded.next(5)  # the junk is counted and skipped, the delete is skipped
+            assert first.v.k == 3 and b.invalid[key] == 1
+            with_deletes = b.subscribe(key, Posture, mode="latest", include_deletes=True)
+            await settle()
+            a.put(key, posture(4), block=True)
+            a.delete(key)  # supersedes the pending value of this key
+            await asyncio.sleep(0.3)
+            last = await with_deletes.next(5)
+            assert last.deleted and last.value is None and with_deletes.pending() == 0
+
+    run(main(), 30)
