@@ -330,6 +330,10 @@ class RobotAgent:
         self.nmpc.reset(v_mps=0.0)  # the leg's first tick commands a stand-still (joining the lock-step)
         done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self.leg = Leg(goal_xy_m=goal_xy, purpose=purpose, task_id=task_id, priority=prio, plan=plan, done=done)
+        if self.posture is not None:
+            # My path is out from this tick on, but this tick I stood still without a solve: say so, or a
+            # lower-priority robot that already sees the path waits for a Q* of this tick that never comes.
+            self._publish_standing_still(self.posture, self.leg)
         self._progress = (self.ctx.clock.now_s, self.posture.x_m if self.posture else 0.0,
                           self.posture.y_m if self.posture else 0.0)
         self.ctx.emit("leg_start", robot_id=self.rid, purpose=purpose, task_id=task_id or "",
@@ -371,6 +375,11 @@ class RobotAgent:
         pending, self._pending = self._pending, None
         if pending is not None and not t.cancelled():
             self._on_tick(pending)
+
+    def _publish_standing_still(self, p: Posture, leg: Leg) -> None:
+        """A Q* of "here" for tick ``p.k``, for a tick this robot stands still without a solve."""
+        self._publish_prediction(p, leg, [(p.x_m, p.y_m, p.yaw_rad)] * (self.nmpc.params.horizon_steps + 1),
+                                 solve_ms=0.0, status=PREDICTION_STANDING_STILL)
 
     def _publish_prediction(self, p: Posture, leg: Leg, states: list[tuple[float, float, float]], *,
                             solve_ms: float, status: str) -> None:
@@ -472,8 +481,7 @@ class RobotAgent:
             # Join the lock-step wait set first, standing still for this tick: from the next tick on the
             # plant waits for every command of this leg, so each command lasts exactly one tick. My path
             # is already out, so lower-priority robots nearby wait for my Q* of this tick: it is "here".
-            self._publish_prediction(p, leg, [(p.x_m, p.y_m, p.yaw_rad)] * (self.nmpc.params.horizon_steps + 1),
-                                     solve_ms=0.0, status=PREDICTION_STANDING_STILL)
+            self._publish_standing_still(p, leg)
             self.ctx.bus.put(self.keys.cmd(self.rid), RobotCmd(robot_id=self.rid, k=p.k, v_mps=0.0, omega_radps=0.0,
                                                                pallet=pallet, active=True), block=True)
             self._active_sent = True
