@@ -13,6 +13,7 @@ instead of waiting forever. When the robot holding an unfinished transport task 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 from dataclasses import dataclass, field
 
@@ -102,10 +103,9 @@ class OrderAgent:
                 if rec.status not in statuses and rec.assignee not in self._alive_robots:
                     raise _RobotLost(rec)
             self._changed.clear()
-            try:
-                await asyncio.wait_for(self._changed.wait(), 0.5)
-            except TimeoutError:
-                pass
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(0.5):  # not wait_for: see bus/runtime.py, cancel-safe waits
+                    await self._changed.wait()
 
     # --- auctions -------------------------------------------------------------------
     async def auction(self, rec: TaskRecord, kind: str) -> TaskRecord:

@@ -447,7 +447,8 @@ class Bus:
             with contextlib.suppress(Exception):
                 tok.undeclare()
         try:
-            await asyncio.wait_for(asyncio.to_thread(self.session.close), SESSION_CLOSE_TIMEOUT_S)
+            async with asyncio.timeout(SESSION_CLOSE_TIMEOUT_S):
+                await asyncio.to_thread(self.session.close)
         except TimeoutError:
             log.error("zenoh session did not close within %.0f s; leaving it", SESSION_CLOSE_TIMEOUT_S)
             return  # zenoh may still call back: keep the waker's fd open (the process is ending)
@@ -571,7 +572,8 @@ class Bus:
             congestion_control=zenoh.CongestionControl.BLOCK,  # replies inherit it: none dropped
         )
         try:
-            await asyncio.wait_for(asyncio.shield(done), timeout_s + 1.0)
+            async with asyncio.timeout(timeout_s + 1.0):
+                await asyncio.shield(done)
         except TimeoutError:
             log.warning("query %s: zenoh did not finalise within %.1f s", selector, timeout_s + 1.0)
         return list(replies)  # a copy: a late reply after a timeout must not change what we return
@@ -670,7 +672,8 @@ class Bus:
             selector, zenoh.handlers.Callback(on_reply, on_done, indirect=False), timeout=timeout_s
         )
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(asyncio.shield(done), timeout_s + 1.0)
+            async with asyncio.timeout(timeout_s + 1.0):
+                await asyncio.shield(done)
         return set(keys)
 
     def watch_alive(self, selector: str, *, history: bool = True) -> AliveWatch:
@@ -690,7 +693,8 @@ class Bus:
                 if left <= 0:
                     raise BusTimeout(f"not alive after {timeout_s} s: {sorted(wanted - present)}")
                 try:
-                    key, is_alive = await asyncio.wait_for(watch.__anext__(), left)
+                    async with asyncio.timeout(left):
+                        key, is_alive = await watch.__anext__()
                 except TimeoutError:
                     continue
                 if is_alive:

@@ -25,17 +25,26 @@ from fabcore.errors import MicrofabError
 
 T = TypeVar("T")
 
+# Cancel-safe waits: microfab code waits with ``async with asyncio.timeout(...)``, never with
+# ``asyncio.wait_for``. On Python 3.11, ``wait_for`` loses a cancellation that arrives while the
+# awaited thing completes (CPython gh-86296, fixed in 3.12): a plant woken by a robot's drop in the
+# same instant as its SIGTERM went on ticking until the stop watchdog killed it.
+
 STOP_WATCHDOG_S = 4.0
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_USAGE = 2
 
 
-def _hard_exit() -> None:
-    logging.getLogger("microfab.process").error(
-        "still running %.0f s after a stop signal: exiting hard; where every thread was:", STOP_WATCHDOG_S)
+def _hard_exit(loop: asyncio.AbstractEventLoop | None = None) -> None:
+    log = logging.getLogger("microfab.process")
+    log.error("still running %.0f s after a stop signal: exiting hard; where every thread was:", STOP_WATCHDOG_S)
     with contextlib.suppress(Exception):
         faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+    if loop is not None:  # and what every task still waits in (read from this thread: best effort)
+        with contextlib.suppress(Exception):
+            for t in list(asyncio.all_tasks(loop)):
+                t.print_stack(file=sys.stderr)
     sys.stderr.flush()
     os._exit(EXIT_FAILED)
 
@@ -71,7 +80,7 @@ def run_process(main: Callable[[], Awaitable[int | None]], *, name: str) -> int:
         def on_signal() -> None:
             task.cancel()
             # A process must stop when told to, even if a zenoh call in its shutdown path hangs.
-            watchdog = threading.Timer(STOP_WATCHDOG_S, _hard_exit)
+            watchdog = threading.Timer(STOP_WATCHDOG_S, _hard_exit, args=(loop,))
             watchdog.daemon = True
             watchdog.start()
 

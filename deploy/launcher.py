@@ -160,7 +160,8 @@ class Launcher:
         for run in self.running:
             for p in run.pumps:
                 with contextlib.suppress(Exception):
-                    await asyncio.wait_for(p, 2.0)
+                    async with asyncio.timeout(2.0):
+                        await p
 
     async def _stop_group(self, group: list[Running], grace_s: float) -> None:
         for run in group:

@@ -20,6 +20,7 @@ Time (DESIGN.md, "Time"):
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 from collections.abc import Callable
@@ -220,10 +221,9 @@ class PlantNode:
             if self.settings.mode == "lockstep":
                 while not self.gate.ready():
                     self._wake.clear()
-                    try:
-                        await asyncio.wait_for(self._wake.wait(), 0.05)
-                    except TimeoutError:
-                        pass
+                    with contextlib.suppress(TimeoutError):
+                        async with asyncio.timeout(0.05):  # not wait_for: see bus/runtime.py
+                            await self._wake.wait()
                     for rid in self.gate.overdue(tick_start):
                         last = self.gate.latest.get(rid)
                         self._drop(rid, f"no command for tick {self.k} within {self.gate.timeout_s} s "

@@ -456,7 +456,8 @@ class RobotAgent:
                 return missing
             self._prediction_event.clear()
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._prediction_event.wait(), max(t_end - loop.time(), 0.0))
+                async with asyncio.timeout_at(t_end):  # not wait_for: see bus/runtime.py, cancel-safe waits
+                    await self._prediction_event.wait()
 
     async def _tick(self, p: Posture) -> None:
         t0 = asyncio.get_running_loop().time()
