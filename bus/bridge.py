@@ -13,9 +13,9 @@ Requires: an open ``zenoh.Session`` and a running event loop. Provides ``Bus``:
 - liveliness: ``declare_token``, ``alive(selector)``, ``watch_alive(selector)``,
   ``wait_alive(keys)``.
 
-zenoh callbacks run on zenoh's threads. A subscriber's callback wakes the loop first and
-then copies and validates the sample while the loop thread wakes up (see ``_Stream``);
-query replies are collected on zenoh's thread and handed over once, when the query is
+zenoh callbacks run on zenoh's threads. A subscriber's callback copies and validates the
+sample there, queues it, and its last act is to wake the loop through ``LoopWaker`` (see
+``_Stream``); query replies are collected on zenoh's thread and handed over once, when the query is
 finalised. A payload that fails validation is counted (``Bus.invalid``), logged with its key
 and the reason, and dropped — the subscription keeps going.
 """
@@ -205,10 +205,6 @@ class _Stream(abc.ABC, Generic[_Item]):
     def _prepare(self, sample: zenoh.Sample, key: str | None) -> _Item:
         """Turn a zenoh sample into a queue item (on zenoh's thread)."""
 
-    @staticmethod
-    @abc.abstractmethod
-    def _key_of(item: _Item) -> str:
-        """The key an item belongs to ("latest" mode keeps one item per key)."""
 
     def _drain(self) -> None:  # the loop
         self._drain_pending = False  # first: an item appended from now on schedules a new drain
@@ -219,10 +215,10 @@ class _Stream(abc.ABC, Generic[_Item]):
         if not inbox:
             return
         if self._latest_mode:
-            latest, key_of = self._latest, self._key_of
+            latest = self._latest
             while inbox:
                 item = inbox.popleft()
-                key = key_of(item)
+                key = item.key  # type: ignore[attr-defined]  # every item type carries its key
                 if latest.pop(key, None) is not None:
                     self.superseded += 1
                 latest[key] = item
@@ -287,10 +283,6 @@ class RawSubscription(_Stream[RawSample]):
     def _prepare(self, sample: zenoh.Sample, key: str | None) -> RawSample:
         return _raw(sample, key)
 
-    @staticmethod
-    def _key_of(item: RawSample) -> str:
-        return item.key
-
     def pop_raw(self) -> RawSample | None:
         """Take the next sample without waiting (None when nothing is pending)."""
         return self._pop()
@@ -336,10 +328,6 @@ class Subscription(_Stream["Received[M] | PayloadError"], Generic[M]):
         except PayloadError as err:
             return err
         return Received(key, value, ts, False, zenoh_ts=zenoh_ts)
-
-    @staticmethod
-    def _key_of(item: Received[M] | PayloadError) -> str:
-        return item.key
 
     def __aiter__(self) -> AsyncIterator[Received[M]]:
         return self

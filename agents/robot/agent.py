@@ -108,7 +108,7 @@ class RobotAgent:
     _paths: dict[str, PathMsg] = field(default_factory=dict)
     _trajectories: dict[str, TrajectoryMsg] = field(default_factory=dict)
     _predictions: dict[str, PredictionMsg] = field(default_factory=dict)
-    _prediction_event: asyncio.Event = field(default_factory=asyncio.Event)
+    _wait_set_changed: asyncio.Event = field(default_factory=asyncio.Event)
     _alive: set[str] = field(default_factory=set)
     _active_sent: bool = False
     _pallet: str = "keep"
@@ -195,7 +195,7 @@ class RobotAgent:
                 if leaf in ("prediction", "path"):
                     # A new Q*, or a robot whose leg ended (idle path) or began: whoever waits for the
                     # higher-priority predictions of this tick re-checks whom it still waits for.
-                    self._prediction_event.set()
+                    self._wait_set_changed.set()
 
     async def _follow_tasks(self) -> None:
         """Exactly-once: drop a queued task, or abort the way to a pick-up, once its record names another."""
@@ -219,7 +219,7 @@ class RobotAgent:
         async for key, alive in self.ctx.bus.watch_alive(self.keys.all_alive("robot")):
             rid = key.rsplit("/", 1)[-1]
             (self._alive.add if alive else self._alive.discard)(rid)
-            self._prediction_event.set()  # a robot gone is no longer waited for
+            self._wait_set_changed.set()  # a robot gone is no longer waited for
 
     def _is_moving(self, rid: str) -> bool:
         """A robot counts as moving if it is alive and its published path is for an unfinished leg."""
@@ -454,10 +454,10 @@ class RobotAgent:
                        and (self._predictions.get(rid) is None or self._predictions[rid].k < k)]
             if not missing or loop.time() >= t_end:
                 return missing
-            self._prediction_event.clear()
+            self._wait_set_changed.clear()
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout_at(t_end):  # not wait_for: see bus/runtime.py, cancel-safe waits
-                    await self._prediction_event.wait()
+                    await self._wait_set_changed.wait()
 
     async def _tick(self, p: Posture) -> None:
         t0 = asyncio.get_running_loop().time()
