@@ -14,13 +14,13 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
-from typing import Annotated, Literal, Self
+from typing import Annotated, Final, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from fabcore.errors import ScenarioError
 
-SCENARIO_SCHEMA_VERSION = 1
+SCENARIO_SCHEMA_VERSION: Final = 1
 
 Id = Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]{1,64}$")]
 PosFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
@@ -105,11 +105,11 @@ class RobotBody(_Model):
     chassis_mass_kg: PosFloat = 4.0
     wheel_radius_m: PosFloat = 0.04
     wheel_width_m: PosFloat = 0.02
-    track_m: PosFloat = Field(0.24, description="distance between the two drive wheels")
-    castor_offset_m: PosFloat = Field(0.10, description="castor swivel axis behind the axle")
+    track_m: PosFloat = Field(default=0.24, description="distance between the two drive wheels")
+    castor_offset_m: PosFloat = Field(default=0.10, description="castor swivel axis behind the axle")
     castor_wheel_radius_m: PosFloat = 0.02
-    motor_armature_kgm2: NonNegFloat = Field(0.002, description="reflected rotor inertia per wheel")
-    motor_kv: PosFloat = Field(2.0, description="velocity servo gain [N m s / rad]")
+    motor_armature_kgm2: NonNegFloat = Field(default=0.002, description="reflected rotor inertia per wheel")
+    motor_kv: PosFloat = Field(default=2.0, description="velocity servo gain [N m s / rad]")
     motor_torque_max_nm: PosFloat = 2.0
 
     @model_validator(mode="after")
@@ -164,14 +164,14 @@ class PlanningParams(_Model):
     grid_resolution_m: PosFloat = 0.1
     inflation_margin_m: NonNegFloat = 0.05
     connectivity: Literal[4, 8] = 8
-    dt_long_s: PosFloat = Field(0.5, description="long-term step ΔT")
+    dt_long_s: PosFloat = Field(default=0.5, description="long-term step ΔT")
     method: Literal["spacetime", "paper"] = "spacetime"
     horizon_steps: Annotated[int, Field(ge=10)] = 2000
 
 
 class MotionParams(_Model):
     horizon_steps: Annotated[int, Field(ge=5, le=200)] = 30
-    dtau_s: PosFloat = Field(0.1, description="NMPC step Δτ (also the control period)")
+    dtau_s: PosFloat = Field(default=0.1, description="NMPC step Δτ (also the control period)")
     v_desired_mps: PosFloat = 0.4
     safety_margin_m: NonNegFloat = 0.05
     neighbour_radius_m: PosFloat = 3.0
@@ -196,7 +196,7 @@ class Scenario(_Model):
     schema_version: Literal[1] = SCENARIO_SCHEMA_VERSION
     name: str
     site: Id = "demo"
-    delta_m: PosFloat = Field(0.4, description="safe centre-to-centre distance δ between robots")
+    delta_m: PosFloat = Field(default=0.4, description="safe centre-to-centre distance δ between robots")
     floor: Floor
     walls: list[Wall] = []
     machines: list[Machine] = []
@@ -231,7 +231,8 @@ class Scenario(_Model):
             )
         for r in self.robots:
             self._check_on_floor(f"robots[{r.id}].start", r.start.x_m, r.start.y_m)
-        for m in [*self.machines, *self.stations]:
+        places: list[Machine | Station] = [*self.machines, *self.stations]
+        for m in places:
             self._check_on_floor(f"{m.id}.dock", m.dock.x_m, m.dock.y_m)
             if m.contains(m.dock.x_m, m.dock.y_m):
                 raise ValueError(f"{m.id}.dock lies inside its own footprint")
@@ -288,7 +289,8 @@ class Scenario(_Model):
         return [*self.walls, *self.machines, *self.stations]
 
     def dock(self, place_id: str) -> Pose2D:
-        for m in [*self.machines, *self.stations]:
+        places: list[Machine | Station] = [*self.machines, *self.stations]
+        for m in places:
             if m.id == place_id:
                 return m.dock
         raise ScenarioError(f"scenario {self.name!r} has no machine or station {place_id!r}")

@@ -162,7 +162,7 @@ def test_navigation_imports_no_bus_no_asyncio_no_pydantic() -> None:
 
     code = (
         "import sys\n"
-        "import agents.robot.navigation.nmpc, agents.robot.navigation.trajopt, agents.robot.navigation.twobot\n"
+        "import agents.robot.navigation.nmpc, agents.robot.navigation.trajopt, agents.robot.navigation.mapf\n"
         "bad = [m for m in ('zenoh', 'asyncio', 'pydantic', 'fabcore.scenario', 'plant') if m in sys.modules]\n"
         "print(','.join(bad))\n"
     )

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from fabcore.errors import GoalBlocked
 
@@ -78,7 +79,7 @@ class GridMap:
 
     def __init__(
         self,
-        occupied: np.ndarray,
+        occupied: ArrayLike,
         *,
         resolution_m: float = 1.0,
         origin_m: tuple[float, float] = (0.0, 0.0),
@@ -90,7 +91,7 @@ class GridMap:
         if not resolution_m > 0.0:
             raise ValueError("resolution_m must be positive")
         occ.setflags(write=False)
-        self.occupied: np.ndarray = occ
+        self.occupied: NDArray[np.bool_] = occ
         self.height: int = int(occ.shape[0])
         self.width: int = int(occ.shape[1])
         self.n_cells: int = self.height * self.width
@@ -365,7 +366,7 @@ class TimedPath:
         return cls(tuple((int(c[0]), int(c[1])) for c in data["cells"]), float(data["dt_s"]))
 
 
-def _connect_docks(occ: np.ndarray, hard: np.ndarray, docks: list[Cell],
+def _connect_docks(occ: NDArray[np.bool_], hard: NDArray[np.bool_], docks: list[Cell],
                    docks_m: Sequence[tuple[float, float]]) -> list[Cell]:
     """Clear margin-only cells so that every dock joins the largest free region (0-1 BFS).
 

@@ -38,9 +38,12 @@ from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
+from numpy.typing import NDArray
 
 from agents.robot.navigation.unicycle import UnicycleModel
 from fabcore.errors import ControlError
+
+FloatArray = NDArray[np.float64]
 
 NX = 7  # x, y, θ, s, d, v_prev, ω_prev
 NU = 3  # v, ω, σ
@@ -115,7 +118,7 @@ class NmpcParams:
         return cls(**kw)
 
 
-def _status_of(stats: dict) -> str:
+def _status_of(stats: dict[str, Any]) -> str:
     return str(stats.get("unified_return_status", stats.get("return_status", "exception")))
 
 
@@ -138,7 +141,7 @@ class NeighbourPrediction:
     """
 
     robot_id: str
-    xy_m: np.ndarray  # shape (n, 2) (extra columns such as θ are ignored)
+    xy_m: FloatArray  # shape (n, 2) (extra columns such as θ are ignored)
     shift_steps: int = 0
 
 
@@ -149,8 +152,8 @@ class NmpcResult:
     status: NmpcStatus
     v_mps: float
     omega_radps: float
-    predicted_states: np.ndarray  # (N+1, 5): x, y, θ, s, d (s, d in each stage's segment frame)
-    predicted_inputs: np.ndarray  # (N, 2): v, ω
+    predicted_states: FloatArray  # (N+1, 5): x, y, θ, s, d (s, d in each stage's segment frame)
+    predicted_inputs: FloatArray  # (N, 2): v, ω
     solve_time_s: float
     iterations: int
     solver: str
@@ -172,26 +175,26 @@ class NmpcResult:
 class Prepared:
     """The numeric data of one tick's NLP (see ``Nmpc.prepare``)."""
 
-    par: np.ndarray  # the packed parameter vector
-    x_init: np.ndarray  # [x, y, θ, s, d, v_prev, ω_prev]
-    nb_xy: np.ndarray  # (max_neighbours, N, 2) neighbour positions for k = 1..N
+    par: FloatArray  # the packed parameter vector
+    x_init: FloatArray  # [x, y, θ, s, d, v_prev, ω_prev]
+    nb_xy: FloatArray  # (max_neighbours, N, 2) neighbour positions for k = 1..N
     neighbours_used: tuple[str, ...]
     s_m: float
     d_m: float
-    xy_m: np.ndarray
+    xy_m: FloatArray
 
 
 @dataclass
 class _Path:
-    waypoints: np.ndarray  # (M, 2)
-    anchors: np.ndarray  # (M-1, 2): end point of each segment
-    starts: np.ndarray  # (M-1, 2)
-    phi: np.ndarray  # (M-1,)
-    length: np.ndarray  # (M-1,)
-    tail: np.ndarray = field(default_factory=lambda: np.zeros(0))  # length of the segments after i
+    waypoints: FloatArray  # (M, 2)
+    anchors: FloatArray  # (M-1, 2): end point of each segment
+    starts: FloatArray  # (M-1, 2)
+    phi: FloatArray  # (M-1,)
+    length: FloatArray  # (M-1,)
+    tail: FloatArray = field(default_factory=lambda: np.zeros(0))  # length of the segments after i
 
     @classmethod
-    def from_waypoints(cls, waypoints: np.ndarray) -> _Path:
+    def from_waypoints(cls, waypoints: FloatArray) -> _Path:
         w = np.asarray(waypoints, dtype=float).reshape(-1, 2)
         keep = [0]
         for i in range(1, len(w)):
@@ -212,17 +215,17 @@ class _Path:
     def n_seg(self) -> int:
         return len(self.phi)
 
-    def sd(self, i: int, xy: np.ndarray) -> tuple[float, float]:
+    def sd(self, i: int, xy: FloatArray) -> tuple[float, float]:
         dx, dy = xy[0] - self.anchors[i, 0], xy[1] - self.anchors[i, 1]
         c, s = math.cos(self.phi[i]), math.sin(self.phi[i])
         return dx * c + dy * s, -dx * s + dy * c
 
-    def seg_dist(self, i: int, xy: np.ndarray) -> float:
+    def seg_dist(self, i: int, xy: FloatArray) -> float:
         a, b = self.starts[i], self.anchors[i]
         t = float(np.clip(np.dot(xy - a, b - a) / (self.length[i] ** 2), 0.0, 1.0))
         return float(np.linalg.norm(xy - (a + t * (b - a))))
 
-    def advance(self, i: int, xy: np.ndarray) -> int:
+    def advance(self, i: int, xy: FloatArray) -> int:
         """Segment index for a point, never going back from ``i``."""
         while i < self.n_seg - 1:
             s, _ = self.sd(i, xy)
@@ -232,7 +235,7 @@ class _Path:
                 break
         return i
 
-    def remaining(self, i: int, xy: np.ndarray) -> float:
+    def remaining(self, i: int, xy: FloatArray) -> float:
         s, _ = self.sd(i, xy)
         return -s + float(self.tail[i])
 
@@ -255,9 +258,9 @@ class Nmpc:
         self._path: _Path | None = None
         self._seg = 0
         self._u_prev = np.zeros(2)
-        self._x_warm: np.ndarray | None = None
-        self._lam_g_warm: np.ndarray | None = None
-        self._lam_x_warm: np.ndarray | None = None
+        self._x_warm: FloatArray | None = None
+        self._lam_g_warm: FloatArray | None = None
+        self._lam_x_warm: FloatArray | None = None
 
     # ------------------------------------------------------------------ build
     def _build(self) -> None:
@@ -403,7 +406,7 @@ class Nmpc:
         return ca.nlpsol("nmpc_ipopt", "ipopt", self._nlp, opts_ipopt)
 
     # ------------------------------------------------------------------ path and state
-    def set_path(self, waypoints_xy_m: np.ndarray | Sequence[Sequence[float]]) -> None:
+    def set_path(self, waypoints_xy_m: FloatArray | Sequence[Sequence[float]]) -> None:
         """Set the path to follow (world waypoints, last one the goal); resets the warm start."""
         self._path = _Path.from_waypoints(np.asarray(waypoints_xy_m, dtype=float))
         self._seg = 0
@@ -419,7 +422,7 @@ class Nmpc:
         self._lam_x_warm = None
 
     @property
-    def path_waypoints(self) -> np.ndarray:
+    def path_waypoints(self) -> FloatArray:
         if self._path is None:
             raise ControlError("no path set")
         return self._path.waypoints.copy()
@@ -516,7 +519,7 @@ class Nmpc:
         yaw_rad: float,
         *,
         neighbours: Sequence[NeighbourPrediction] = (),
-        estimate_xy_m: np.ndarray | None = None,
+        estimate_xy_m: FloatArray | None = None,
     ) -> Prepared:
         """Step B: path coordinates, per-stage segments and v_D, neighbour slots -> the parameter vector.
 
@@ -572,7 +575,7 @@ class Nmpc:
         self._u_prev = np.array([v_mps, omega_radps], dtype=float)
 
     # ------------------------------------------------------------------ internals
-    def _solve(self, name: str, x0: np.ndarray, par: np.ndarray) -> tuple[dict | None, dict, str]:
+    def _solve(self, name: str, x0: FloatArray, par: FloatArray) -> tuple[dict[str, Any] | None, dict[str, Any], str]:
         solver = self._solvers.get(name)
         if solver is None:
             solver = self._solvers[name] = self._make_solver(name)
@@ -590,21 +593,23 @@ class Nmpc:
             return None, stats, f"{name}: {_status_of(stats)}"
         return sol, stats, ""
 
-    def _x_warm_states(self) -> np.ndarray:
+    def _x_warm_states(self) -> FloatArray:
         assert self._x_warm is not None
         n = self._n
         idx = np.arange(n + 1)[:, None] * (NX + NU) + np.arange(NX)[None, :]
-        return self._x_warm[idx]
+        states: FloatArray = self._x_warm[idx]
+        return states
 
-    def _warm_inputs(self) -> np.ndarray:
+    def _warm_inputs(self) -> FloatArray:
         assert self._x_warm is not None
         n = self._n
         idx = np.arange(n)[:, None] * (NX + NU) + NX + np.arange(NU)[None, :]
-        return self._x_warm[idx]
+        inputs: FloatArray = self._x_warm[idx]
+        return inputs
 
     def _initial_guess(
-        self, x_init: np.ndarray, nb_xy: np.ndarray, par: np.ndarray, *, cold: bool = False
-    ) -> np.ndarray:
+        self, x_init: FloatArray, nb_xy: FloatArray, par: FloatArray, *, cold: bool = False
+    ) -> FloatArray:
         n, p = self._n, self.params
         w0 = np.zeros(self._nvar)
         if self._x_warm is not None and not cold:
@@ -648,8 +653,8 @@ class Nmpc:
         return w0
 
     def _neighbour_params(
-        self, xy0: np.ndarray, neighbours: Sequence[NeighbourPrediction]
-    ) -> tuple[np.ndarray, tuple[str, ...]]:
+        self, xy0: FloatArray, neighbours: Sequence[NeighbourPrediction]
+    ) -> tuple[FloatArray, tuple[str, ...]]:
         n, m = self._n, self._m
         out = np.empty((m, n, 2))
         cand = []
@@ -674,7 +679,7 @@ class Nmpc:
         return out.ravel(), tuple(used)
 
     def _brake(
-        self, x_init: np.ndarray, dt: float, name: str, stats: dict, msg: str,
+        self, x_init: FloatArray, dt: float, name: str, stats: dict[str, Any], msg: str,
         rem: float, s0: float, d0: float, used: tuple[str, ...],
     ) -> NmpcResult:
         p, n = self.params, self._n

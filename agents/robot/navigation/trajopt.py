@@ -27,9 +27,12 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from numpy.typing import NDArray
 
 from agents.robot.navigation.unicycle import UnicycleModel
 from fabcore.errors import ControlError, SolverFailed
+
+FloatArray = NDArray[np.float64]
 
 FAR_M = 1.0e3
 
@@ -62,8 +65,8 @@ class TrajOptParams:
 class Trajectory:
     """An optimised long-term trajectory R*, V*."""
 
-    waypoints_xy_m: np.ndarray  # (K+1, 2): r(0..K)
-    velocities_mps: np.ndarray  # (K, 2): v(k), constant on [kΔT, (k+1)ΔT)
+    waypoints_xy_m: FloatArray  # (K+1, 2): r(0..K)
+    velocities_mps: FloatArray  # (K, 2): v(k), constant on [kΔT, (k+1)ΔT)
     dt_s: float
     solve_time_s: float
     iterations: int
@@ -74,7 +77,7 @@ class Trajectory:
     def steps(self) -> int:
         return len(self.velocities_mps)
 
-    def min_clearance_m(self, others: Sequence[np.ndarray]) -> float:
+    def min_clearance_m(self, others: Sequence[FloatArray]) -> float:
         """Smallest ‖r(k) − r_j(k)‖ over k and the given trajectories (held at their ends)."""
         best = math.inf
         for o in others:
@@ -102,7 +105,7 @@ class Trajectory:
         return worst
 
 
-def _hold(traj: np.ndarray, n: int) -> np.ndarray:
+def _hold(traj: FloatArray, n: int) -> FloatArray:
     """The first n points of a trajectory, its last point repeated if it is shorter."""
     traj = traj.reshape(-1, traj.shape[-1])[:, :2]
     if len(traj) == 0:
@@ -111,7 +114,7 @@ def _hold(traj: np.ndarray, n: int) -> np.ndarray:
     return traj[idx]
 
 
-def _push_out(points: np.ndarray, others: np.ndarray, delta_m: float) -> np.ndarray:
+def _push_out(points: FloatArray, others: FloatArray, delta_m: float) -> FloatArray:
     """Move warm-start points out of the δ-discs of the others (a point on top of another robot has a
     zero distance gradient, which the NLP cannot leave); coincident points move to the left of the path."""
     pts = points.copy()
@@ -129,7 +132,7 @@ def _push_out(points: np.ndarray, others: np.ndarray, delta_m: float) -> np.ndar
     return pts
 
 
-def resample_path(path_xy_m: np.ndarray, steps: int) -> np.ndarray:
+def resample_path(path_xy_m: FloatArray, steps: int) -> FloatArray:
     """``steps + 1`` points spread evenly by arc length along a polyline (the warm start)."""
     p = np.asarray(path_xy_m, dtype=float).reshape(-1, 2)
     if len(p) == 1:
@@ -141,12 +144,12 @@ def resample_path(path_xy_m: np.ndarray, steps: int) -> np.ndarray:
 
 
 def corridor_boxes(
-    points_xy_m: np.ndarray,
+    points_xy_m: FloatArray,
     is_free: Callable[[float, float], bool],
     *,
     max_half_width_m: float = 1.0,
     resolution_m: float = 0.05,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[FloatArray, FloatArray]:
     """Grow an axis-aligned free box around each point (one per step) by ``resolution_m`` per side
     while every sample on the new edge is free. Returns (lower (n, 2), upper (n, 2)).
 
@@ -197,9 +200,9 @@ class TrajectoryOptimizer:
 
     def __init__(self, *, params: TrajOptParams) -> None:
         self.params = params
-        self._solvers: dict[tuple[int, int], tuple[ca.Function, np.ndarray, np.ndarray]] = {}
+        self._solvers: dict[tuple[int, int], tuple[ca.Function, FloatArray, FloatArray]] = {}
 
-    def _solver(self, steps: int, slots: int) -> tuple[ca.Function, np.ndarray, np.ndarray]:
+    def _solver(self, steps: int, slots: int) -> tuple[ca.Function, FloatArray, FloatArray]:
         key = (steps, slots)
         if key in self._solvers:
             return self._solvers[key]
@@ -242,10 +245,10 @@ class TrajectoryOptimizer:
         *,
         start_xy_m: Sequence[float],
         goal_xy_m: Sequence[float],
-        path_xy_m: np.ndarray,
+        path_xy_m: FloatArray,
         steps: int,
-        higher: Sequence[np.ndarray] = (),
-        boxes: tuple[np.ndarray, np.ndarray] | None = None,
+        higher: Sequence[FloatArray] = (),
+        boxes: tuple[FloatArray, FloatArray] | None = None,
         slots: int | None = None,
     ) -> Trajectory:
         """Solve Eq. 4 for ``steps`` = K, warm-started from the grid path: taken as timed if it has K+1

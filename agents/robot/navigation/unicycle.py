@@ -19,6 +19,9 @@ import math
 
 import casadi as ca
 import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
 
 NQ = 5
 NU = 2
@@ -90,12 +93,12 @@ class UnicycleModel:
     def __init__(self) -> None:
         self.f, self.step, self.reframe, self.path_coords = _build_functions()
 
-    def step_np(self, q: np.ndarray, u: np.ndarray, phi_rad: float, dtau_s: float) -> np.ndarray:
+    def step_np(self, q: FloatArray, u: FloatArray, phi_rad: float, dtau_s: float) -> FloatArray:
         """One explicit Euler step (Eq. 8-9) evaluated numerically."""
         return np.asarray(self.step(q, u, phi_rad, dtau_s), dtype=float).reshape(NQ)
 
     def path_coords_np(
-        self, x_m: float, y_m: float, anchor_xy_m: np.ndarray, phi_rad: float
+        self, x_m: float, y_m: float, anchor_xy_m: FloatArray, phi_rad: float
     ) -> tuple[float, float]:
         """(s, d) of the point relative to the segment frame (anchor, phi)."""
         dx, dy = x_m - float(anchor_xy_m[0]), y_m - float(anchor_xy_m[1])
