@@ -136,13 +136,26 @@ def marginal_distance_m(route: RouteState, task: TransportTask, distance_fn: Dis
 
 
 def marginal_cost(route: RouteState, task: TransportTask, distance_fn: DistanceFn = euclidean, *,
-                  model: CostModel = "chained") -> float:
+                  model: CostModel = "chained", queue_price_per_s: float = 0.0, handling_s: float = 0.0) -> float:
     """The robot's bid: cost of appending ``task`` to its route (``math.inf``: cannot reach it).
 
     chained: (travel from the last drop-off, or the robot's position, to the pick-up, plus
     pick-up to drop-off) × ``cost_per_m``; depot: depot → pick-up → drop-off → depot × ``cost_per_m``.
+    With ``queue_price_per_s`` > 0 (what the cell's robots bid) the time the task waits behind the route
+    already held — its driving time plus ``handling_s`` per pick-up and per drop-off — is priced too, so that
+    work spreads over idle robots. This is the one pricing function: the robot agent bids with it and the
+    auction benchmark measures it.
     """
-    return marginal_distance_m(route, task, distance_fn, model=model) * route.robot.cost_per_m
+    cost = marginal_distance_m(route, task, distance_fn, model=model) * route.robot.cost_per_m
+    if queue_price_per_s > 0.0 and route.tasks:
+        cost += queue_price_per_s * queue_time_s(route, distance_fn, model=model, handling_s=handling_s)
+    return cost
+
+
+def queue_time_s(route: RouteState, distance_fn: DistanceFn = euclidean, *, model: CostModel = "chained",
+                 handling_s: float = 0.0) -> float:
+    """Time until the route held is done: its driving time plus ``handling_s`` per pick-up and drop-off."""
+    return route_duration_s(route, distance_fn, model=model) + 2.0 * handling_s * len(route.tasks)
 
 
 def route_distance_m(route: RouteState, distance_fn: DistanceFn = euclidean, *,
@@ -233,11 +246,13 @@ def _finish(method: str, model: CostModel, robots: Sequence[RobotSpec],
 
 def sequential_auction(tasks: Sequence[TransportTask], robots: Sequence[RobotSpec], *,
                        capacity: int | None = None, distance_fn: DistanceFn = euclidean,
-                       model: CostModel = "chained") -> Allocation:
+                       model: CostModel = "chained", queue_price_per_s: float = 0.0,
+                       handling_s: float = 0.0) -> Allocation:
     """Announce the tasks one at a time, in order; the lowest marginal-cost bid wins each.
 
     Ties go to the lowest robot id; a robot holding ``capacity`` tasks does not bid; an
-    infinite bid (unreachable) is no bid. ``AuctionError`` if a task gets no bid.
+    infinite bid (unreachable) is no bid. ``AuctionError`` if a task gets no bid. The bids are
+    ``marginal_cost`` with ``queue_price_per_s`` and ``handling_s``, as the cell's robots bid.
     """
     _check(tasks, robots, capacity)
     d = _cached(distance_fn)
@@ -249,7 +264,8 @@ def sequential_auction(tasks: Sequence[TransportTask], robots: Sequence[RobotSpe
             st = states[rid]
             if capacity is not None and len(st.tasks) >= capacity:
                 continue
-            bid = marginal_cost(st, task, d, model=model)
+            bid = marginal_cost(st, task, d, model=model, queue_price_per_s=queue_price_per_s,
+                                handling_s=handling_s)
             if math.isfinite(bid) and (best is None or bid < best[0] - _EPS):
                 best = (bid, rid)
         if best is None:

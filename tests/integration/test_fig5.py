@@ -1,29 +1,27 @@
 """The paper's Figure 5 scene with steps A-F: robot 2 keeps its path, robot 1 gives way.
 
-Run on the kinematic unicycle plant (the NMPC's own model, and with 10 Euler sub-steps as a model
-mismatch) and on the MuJoCo plant (``plant.sim.PlantSim``, differential drive with castor).
+Two robots' ``Leg`` controllers run the cell's own steps-A-F loop (``agents.robot.leg.drive``, through
+``agents.robot.simrun.run_legs``) with the cell's parameters (3 neighbour slots, machines as NMPC
+obstacles) on an in-process lock-step floor: the kinematic unicycle (the NMPC's own model, and with 10
+Euler sub-steps as a model mismatch) and the MuJoCo plant (``plant.sim.PlantSim``, differential drive
+with castor).
 """
 
 from __future__ import annotations
 
-import importlib.util
+import asyncio
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from agents.robot.mujoco_plant import MujocoPlant
+from agents.robot.drivetrain import Bodies, KinematicBodies, SimBodies, SimFloor
+from agents.robot.leg import Leg
 from agents.robot.navigation.nmpc import Nmpc, NmpcParams, NmpcStatus
-from agents.robot.navigation.twobot import (
-    KinematicPlant,
-    Plant,
-    Posture,
-    RobotSpec,
-    TwoRobotLog,
-    TwoRobotParams,
-    TwoRobotRoutine,
-)
 from agents.robot.navigation.unicycle import UnicycleModel
+from agents.robot.params import RobotParams
+from agents.robot.simrun import LegRunLog, run_legs
+from bus.messages import Priority
 from fabcore.scenario import Pose2D, Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -43,9 +41,12 @@ def scenario() -> Scenario:
 # The Figure-5 crossing: robot 2 from (1.0, 0.7) to M2's dock, robot 1 from (1.0, 3.3) to M3's dock.
 FIG5_STARTS = {"R2": (1.0, 0.7), "R1": (1.0, 3.3)}
 FIG5_GOALS = {"R2": "M2", "R1": "M3"}
+# Robot 2 started first: it has the higher priority (the paper's Eq. 12 / 13).
+PRIORITY = {"R2": Priority(started_s=0.0, tiebreak=0.5, robot_id="R2"),
+            "R1": Priority(started_s=1.0, tiebreak=0.5, robot_id="R1")}
 
 
-def paths(scenario: Scenario) -> dict[str, np.ndarray]:
+def straight_paths(scenario: Scenario) -> dict[str, np.ndarray]:
     """Straight routes (the grid planner's are nearly straight here)."""
     out = {}
     for rid, start in FIG5_STARTS.items():
@@ -63,26 +64,26 @@ def fig5_scenario(scenario: Scenario) -> Scenario:
     return scenario.model_copy(update={"robots": robots})
 
 
-def run_fig5(scenario: Scenario, plant: Plant, model: UnicycleModel) -> TwoRobotLog:
-    p = paths(scenario)
-    specs = {}
-    for rid, nnb in (("R2", 0), ("R1", 1)):
-        c = Nmpc(model, params=NmpcParams.from_scenario(scenario, rid, max_neighbours=nnb))
-        c.set_path(p[rid])
-        specs[rid] = RobotSpec(robot_id=rid, nmpc=c, path_xy_m=p[rid])
-    routine = TwoRobotRoutine(plant, specs["R2"], specs["R1"], params=TwoRobotParams(max_steps=300))
-    return routine.run()
+def run_fig5(scenario: Scenario, bodies: Bodies, routes: dict[str, np.ndarray]) -> LegRunLog:
+    params = RobotParams.from_scenario(scenario)
+    model = UnicycleModel()
+    floor = SimFloor(bodies, list(FIG5_STARTS), period_s=scenario.motion.dtau_s)
+    legs = []
+    for rid in ("R2", "R1"):
+        nmpc = Nmpc(model, params=NmpcParams.from_scenario(scenario, rid, max_neighbours=params.max_neighbours))
+        goal = (float(routes[rid][-1][0]), float(routes[rid][-1][1]))
+        legs.append(Leg(nmpc, robot_id=rid, goal_xy_m=goal, waypoints_xy_m=routes[rid], priority=PRIORITY[rid],
+                        params=params, start=floor.posture(rid)))
+    return asyncio.run(run_legs(floor, legs, scenario=scenario, params=params, max_ticks=400))
 
 
-def kinematic(scenario: Scenario, model: UnicycleModel, substeps: int) -> KinematicPlant:
-    init = {rid: Posture(x_m=x, y_m=y, yaw_rad=0.0) for rid, (x, y) in FIG5_STARTS.items()}
-    return KinematicPlant(model, init, substeps=substeps)
+def kinematic(substeps: int) -> KinematicBodies:
+    starts = {rid: (x, y, 0.0) for rid, (x, y) in FIG5_STARTS.items()}
+    return KinematicBodies(UnicycleModel(), starts, substeps=substeps)
 
 
-def check_paper_result(log: TwoRobotLog, scenario: Scenario) -> None:
-    delta = scenario.delta_m
-    r12 = log.distance_m()
-    assert np.min(r12) >= delta, f"R12 fell to {np.min(r12):.3f} m"
+def check_limits(log: LegRunLog, scenario: Scenario) -> None:
+    assert log.min_separation_m() >= scenario.delta_m, f"R12 fell to {log.min_separation_m():.3f} m"
     assert log.reached == {"R2": True, "R1": True}
     for rid in log.ids:
         lim = scenario.robot(rid).limits
@@ -93,6 +94,10 @@ def check_paper_result(log: TwoRobotLog, scenario: Scenario) -> None:
         assert np.max(np.abs(a_x)) <= lim.a_x_max_mps2 + EPS
         assert np.max(np.abs(a_y)) <= lim.a_y_max_mps2 + EPS
         assert all(r.status is not NmpcStatus.FAILED_BRAKING for r in log.results[rid])
+
+
+def check_paper_result(log: LegRunLog, scenario: Scenario) -> None:
+    check_limits(log, scenario)
     # Robot 2 keeps its path; robot 1 returns to its path after robot 2 has passed.
     d2 = log.lateral_offsets("R2")
     d1 = log.lateral_offsets("R1")
@@ -108,23 +113,17 @@ def check_paper_result(log: TwoRobotLog, scenario: Scenario) -> None:
 
 @pytest.mark.parametrize("substeps", [1, 10])
 def test_fig5_on_the_kinematic_plant(scenario: Scenario, substeps: int) -> None:
-    model = UnicycleModel()
-    log = run_fig5(scenario, kinematic(scenario, model, substeps), model)
+    log = run_fig5(scenario, kinematic(substeps), straight_paths(scenario))
     check_paper_result(log, scenario)
 
 
-@pytest.mark.skipif(
-    importlib.util.find_spec("plant.sim") is None,
-    reason="plant/sim.py (the MuJoCo plant) is not in this tree",
-)
 def test_fig5_on_the_mujoco_plant(scenario: Scenario) -> None:
     from plant.sim import PlantSim
 
-    model = UnicycleModel()
-    plant = MujocoPlant(PlantSim(fig5_scenario(scenario)))
-    log = run_fig5(scenario, plant, model)
+    bodies = SimBodies(PlantSim(fig5_scenario(scenario)))
+    log = run_fig5(scenario, bodies, straight_paths(scenario))
     check_paper_result(log, scenario)
-    assert plant.contacts == []
+    assert bodies.contacts == []
     for rid in log.ids:
         lim = scenario.robot(rid).limits
         v = np.array(log.measured_v[rid])
@@ -135,37 +134,14 @@ def test_fig5_on_the_mujoco_plant(scenario: Scenario) -> None:
         assert np.max(np.abs(v * om)) <= lim.a_y_max_mps2 + MEASURED_AY_TOL_MPS2
 
 
-def test_fig5_plots_are_written(scenario: Scenario, tmp_path: Path) -> None:
-    from agents.robot.motion_plots import write_motion_plots
-
-    model = UnicycleModel()
-    log = run_fig5(scenario, kinematic(scenario, model, 1), model)
-    limits = {r.id: r.limits for r in scenario.robots}
-    files = write_motion_plots(log, tmp_path, delta_m=scenario.delta_m, limits=limits)
-    assert [f.name for f in files] == ["fig5_trajectories.png", "fig5_distance.png", "fig5_inputs.png"]
-    assert all(f.stat().st_size > 10_000 for f in files)
-
-
 def test_fig5_with_grid_like_paths_and_corners(scenario: Scenario) -> None:
     """The same crossing with grid-planner-like polylines (corners at 45°) and a sub-stepped plant."""
-    model = UnicycleModel()
     routes = {
         "R2": np.array([[1.0, 0.7], [2.0, 0.7], [3.0, 1.7], [4.2, 1.7], [5.0, 3.0]]),
         "R1": np.array([[1.0, 3.3], [2.2, 3.3], [3.4, 2.0], [4.0, 1.0], [5.0, 1.0]]),
     }
-    specs = {}
-    for rid, nnb in (("R2", 0), ("R1", 1)):
-        c = Nmpc(model, params=NmpcParams.from_scenario(scenario, rid, max_neighbours=nnb))
-        c.set_path(routes[rid])
-        specs[rid] = RobotSpec(robot_id=rid, nmpc=c, path_xy_m=routes[rid])
-    plant = kinematic(scenario, model, 10)
-    log = TwoRobotRoutine(plant, specs["R2"], specs["R1"], params=TwoRobotParams(max_steps=300)).run()
-    assert np.min(log.distance_m()) >= scenario.delta_m
-    assert log.reached == {"R2": True, "R1": True}
+    log = run_fig5(scenario, kinematic(10), routes)
+    check_limits(log, scenario)
     for rid in log.ids:
-        lim = scenario.robot(rid).limits
-        a_x, a_y = log.accelerations(rid)
-        assert np.max(np.abs(log.commands(rid)[:, 0])) <= lim.v_max_mps + EPS
-        assert np.max(np.abs(a_x)) <= lim.a_x_max_mps2 + EPS and np.max(np.abs(a_y)) <= lim.a_y_max_mps2 + EPS
         assert np.max(np.abs(log.lateral_offsets(rid))) < 0.15
         assert abs(log.lateral_offsets(rid)[-1]) < 0.02

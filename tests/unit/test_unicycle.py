@@ -1,4 +1,4 @@
-"""The shared unicycle model: Eq. 5 dynamics, Euler step, path frames, and the kinematic plant."""
+"""The shared unicycle model: Eq. 5 dynamics, Euler step, path frames (the kinematic plant: test_drivetrain.py)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 
-from agents.robot.navigation.twobot import KinematicPlant, Posture
 from agents.robot.navigation.unicycle import UnicycleModel
 
 
@@ -44,16 +43,3 @@ def test_reframe_is_identity_in_one_frame_and_consistent_across_frames() -> None
     point = a0 + sd[0] * np.array([1.0, 0.0]) + sd[1] * np.array([0.0, 1.0])
     expected = m.path_coords_np(point[0], point[1], a1, phi1)
     np.testing.assert_allclose(np.asarray(m.reframe(sd, a0, phi0, a1, phi1)).ravel(), expected, atol=1e-12)
-
-
-def test_kinematic_plant_uses_the_model_step() -> None:
-    m = UnicycleModel()
-    plant = KinematicPlant(m, {"R1": Posture(x_m=1.0, y_m=1.0, yaw_rad=0.2)})
-    plant.set_command("R1", 0.4, 0.5)
-    plant.advance(0.1)
-    expected = m.step_np(np.array([1.0, 1.0, 0.2, 0.0, 0.0]), np.array([0.4, 0.5]), 0.0, 0.1)
-    p = plant.posture("R1")
-    assert (p.x_m, p.y_m) == (expected[0], expected[1])
-    assert abs(p.yaw_rad - expected[2]) < 1e-12
-    assert p.v_mps == 0.4 and p.omega_radps == 0.5
-    assert abs(plant.time_s - 0.1) < 1e-12

@@ -1,0 +1,80 @@
+"""All of a robot agent's tuning in one frozen, keyword-only object.
+
+Requires: the scenario (limits, δ, control period, neighbour radius, planning step). Provides
+``RobotParams``: the defaults below are the values the cell was measured with (NOTES.md); a scenario
+changes what it states (``RobotParams.from_scenario``), a test or benchmark passes its own with
+``dataclasses.replace``. Nothing else in ``agents/robot`` holds a tuning constant.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from fabcore.errors import ScenarioError
+from fabcore.scenario import Scenario
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotParams:
+    """How a robot bids, plans, drives and gives way.
+
+    Arrival, handling and retries:
+      ``arrive_tol_m`` — within this of the goal, slow and commanded to stop, the leg is done;
+      ``handling_s`` — simulated seconds to load or unload a pallet at a dock;
+      ``replan_pause_s`` — simulated seconds between planning attempts (a busy dock, no path yet);
+      ``max_plan_attempts`` — attempts before the leg is given up (the task goes back with a reason).
+    Bidding:
+      ``max_queue`` — tasks a robot holds at most (the current one included);
+      ``queue_price_per_s`` — price of a second of work already queued ahead of the new task.
+    Leaving docks and giving way:
+      ``back_out_m`` — a robot on a dock first backs out straight this far;
+      ``give_way_after`` — after this many failed attempts at a busy goal the robot clears the area;
+      ``wait_away_m`` — closer than this to a busy goal, the robot counts as in the way;
+      ``dock_clear_m`` — a robot closer than this to a dock makes the dock busy.
+    Progress:
+      ``stuck_s`` — simulated seconds without ``progress_m`` of movement: the leg is replanned.
+    NMPC neighbours:
+      ``neighbour_radius_m`` — robots within this radius are considered at all;
+      ``safety_ring_m`` — a lower-priority robot closer than this is avoided where it stands;
+      ``obstacle_radius_m`` — boxes (machines, stations, walls) within this are NMPC obstacles;
+      ``obstacle_clearance_m`` — the chassis keeps this off a box's edge;
+      ``max_neighbours`` — NMPC neighbour slots (nearest first);
+      ``prediction_wait_s`` — wall-clock bound on waiting for this tick's higher-priority Q*.
+    """
+
+    arrive_tol_m: float = 0.12
+    handling_s: float = 1.0
+    replan_pause_s: float = 1.0
+    max_plan_attempts: int = 600
+    max_queue: int = 2
+    queue_price_per_s: float = 0.1
+    back_out_m: float = 0.35
+    give_way_after: int = 2
+    wait_away_m: float = 1.2
+    dock_clear_m: float = 0.8
+    stuck_s: float = 15.0
+    progress_m: float = 0.1
+    stop_speed_mps: float = 0.05
+    neighbour_radius_m: float = 3.0
+    safety_ring_m: float = 0.8
+    obstacle_radius_m: float = 0.6
+    obstacle_clearance_m: float = 0.04
+    max_neighbours: int = 3
+    prediction_wait_s: float = 1.0
+    slow_tick_warn_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("arrive_tol_m", "replan_pause_s", "back_out_m", "stuck_s", "progress_m", "stop_speed_mps",
+                     "neighbour_radius_m", "prediction_wait_s"):
+            if not getattr(self, name) > 0.0:
+                raise ScenarioError(f"RobotParams.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("max_plan_attempts", "max_queue", "give_way_after"):
+            if getattr(self, name) < 1:
+                raise ScenarioError(f"RobotParams.{name} must be >= 1, got {getattr(self, name)}")
+        if self.max_neighbours < 0:
+            raise ScenarioError(f"RobotParams.max_neighbours must be >= 0, got {self.max_neighbours}")
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> RobotParams:
+        """The defaults, with what the scenario states (its ``motion.neighbour_radius_m``)."""
+        return cls(neighbour_radius_m=scenario.motion.neighbour_radius_m)

@@ -1,0 +1,175 @@
+"""What a robot knows of the others: postures, paths, trajectories, predictions, presence.
+
+Requires: the robot's id, the scenario (its boxes) and ``RobotParams``; the owner feeds it with
+``note_*`` (the agent from its bus subscriptions; a test directly). Provides, for one robot:
+
+- who is *moving* (alive, and its published path is for an unfinished leg) and who ranks higher
+  (``Priority.key``: the leg that started first, then the tie-break);
+- the inputs of grid planning: the higher-priority robots' timed paths and trajectories, and the
+  robots standing still (idle, handling a part, dead) as obstacles; whether a goal dock is busy;
+- steps C-E of the paper: which higher-priority robots nearby have not yet published their Q* for
+  tick ``k`` (``missing_predictions``), ``wait_changed`` to sleep until that may have changed, and
+  the NMPC's neighbour list (their Q* aligned with tick ``k``; robots standing still; lower-priority
+  robots too close to get out of the way; the nearest point of each box nearby).
+
+No bus here: the world is a cache the owner keeps current.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.robot.navigation.nmpc import NeighbourPrediction
+from agents.robot.navigator import OtherPath
+from agents.robot.params import RobotParams
+from bus.messages import PathMsg, Posture, PredictionMsg, Priority, TrajectoryMsg
+from fabcore.scenario import Box, Scenario
+
+XY = tuple[float, float]
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlanInputs:
+    """What grid planning of one leg needs to know of the others."""
+
+    higher: tuple[OtherPath, ...]
+    static_robots_xy_m: tuple[XY, ...]
+
+
+class World:
+    """One robot's view of the other robots (see the module docstring)."""
+
+    def __init__(self, robot_id: str, scenario: Scenario, *, params: RobotParams, keep_m: float) -> None:
+        """``keep_m``: the centre distance the NMPC keeps from a neighbour (δ + its safety margin)."""
+        self.me = robot_id
+        self.params = params
+        self.keep_m = keep_m
+        self.chassis_radius_m = scenario.robot_body.chassis_radius_m
+        self.boxes: tuple[Box, ...] = tuple(scenario.obstacles())
+        self.postures: dict[str, Posture] = {}
+        self.paths: dict[str, PathMsg] = {}
+        self.trajectories: dict[str, TrajectoryMsg] = {}
+        self.predictions: dict[str, PredictionMsg] = {}
+        self.alive: set[str] = set()
+        self._changed = asyncio.Event()
+
+    # --- feeding ----------------------------------------------------------------------
+    def note_posture(self, p: Posture) -> None:
+        if p.robot_id != self.me:
+            self.postures[p.robot_id] = p
+
+    def note_path(self, p: PathMsg) -> None:
+        if p.robot_id != self.me:
+            self.paths[p.robot_id] = p
+            self._changed.set()  # a leg began or ended: whom I wait for may change
+
+    def note_trajectory(self, t: TrajectoryMsg) -> None:
+        if t.robot_id != self.me:
+            self.trajectories[t.robot_id] = t
+
+    def note_prediction(self, q: PredictionMsg) -> None:
+        if q.robot_id != self.me:
+            self.predictions[q.robot_id] = q
+            self._changed.set()
+
+    def note_alive(self, robot_id: str, alive: bool) -> None:
+        if robot_id == self.me:
+            return
+        if alive:
+            self.alive.add(robot_id)
+        else:
+            self.alive.discard(robot_id)
+        self._changed.set()  # a robot gone is no longer waited for
+
+    async def wait_changed(self, deadline: float) -> None:
+        """Sleep until a path, prediction or presence changes, or the loop time ``deadline``."""
+        self._changed.clear()
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout_at(deadline):  # not wait_for: see bus/runtime.py, cancel-safe waits
+                await self._changed.wait()
+
+    # --- who ----------------------------------------------------------------------------
+    def is_moving(self, rid: str) -> bool:
+        """Alive, and its published path is for an unfinished leg."""
+        p = self.paths.get(rid)
+        return rid in self.alive and p is not None and p.task_id != "idle"
+
+    def higher(self, me: Priority) -> list[str]:
+        return [rid for rid, p in self.paths.items() if self.is_moving(rid) and p.priority.key() < me.key()]
+
+    def _within(self, rid: str, xy: XY, radius_m: float) -> bool:
+        q = self.postures.get(rid)
+        return q is not None and math.hypot(q.x_m - xy[0], q.y_m - xy[1]) <= radius_m
+
+    # --- planning -------------------------------------------------------------------------
+    def busy_goal(self, goal_xy: XY) -> str | None:
+        """A robot standing at (or just leaving) the goal dock: heading there would corner it."""
+        for rid in sorted(self.postures):
+            if rid in self.alive and self._within(rid, goal_xy, self.params.dock_clear_m):
+                return rid
+        return None
+
+    def plan_inputs(self, me: Priority) -> PlanInputs:
+        higher = []
+        for rid in self.higher(me):
+            p = self.paths[rid]
+            tr = self.trajectories.get(rid)
+            higher.append(OtherPath(robot_id=rid, t0_s=p.t0_s, dt_s=p.dt_s, cells=tuple(p.cells),
+                                    trajectory_xy_m=np.asarray(tr.points_m) if tr else None,
+                                    trajectory_t0_s=tr.t0_s if tr else None))
+        static = tuple((q.x_m, q.y_m) for rid, q in sorted(self.postures.items()) if not self.is_moving(rid))
+        return PlanInputs(higher=tuple(higher), static_robots_xy_m=static)
+
+    # --- steps C-E ------------------------------------------------------------------------
+    def missing_predictions(self, k: int, me: Priority, xy: XY) -> list[str]:
+        """Higher-priority robots within the neighbour radius without a Q* for tick ``k`` yet."""
+        return [rid for rid in self.higher(me)
+                if self._within(rid, xy, self.params.neighbour_radius_m)
+                and (rid not in self.predictions or self.predictions[rid].k < k)]
+
+    def neighbours(self, k: int, me: Priority, xy: XY) -> list[NeighbourPrediction]:
+        """The NMPC's neighbours at tick ``k`` for a robot at ``xy`` with priority ``me``."""
+        out = []
+        higher = set(self.higher(me))
+        for rid, q in sorted(self.postures.items()):
+            dist = math.hypot(q.x_m - xy[0], q.y_m - xy[1])
+            if dist > self.params.neighbour_radius_m:
+                continue
+            pred = self.predictions.get(rid)
+            if rid in higher and pred is not None:
+                # Aligned with this tick: skip what is already past; a prediction made for a later tick
+                # (this robot is catching up after joining) is used from its start.
+                pts = np.asarray([s[:2] for s in pred.states], dtype=float)[max(k - pred.k, 0):]
+                if len(pts) == 0:
+                    pts = np.asarray([[q.x_m, q.y_m]])
+                out.append(NeighbourPrediction(robot_id=rid, xy_m=pts))
+            elif not self.is_moving(rid) or dist < self.params.safety_ring_m:
+                # Standing still; or (beyond the paper) a lower-priority robot this close may not get out
+                # of my way within its acceleration limits, so I do not drive into where it stands either.
+                out.append(NeighbourPrediction(robot_id=rid, xy_m=np.asarray([[q.x_m, q.y_m]])))
+        out.extend(self.box_points(xy))
+        return out
+
+    def box_points(self, xy: XY) -> list[NeighbourPrediction]:
+        """Machines, stations and walls near ``xy`` as static NMPC neighbours: the point of each box nearest
+        to the robot, moved into the box so that keeping ``keep_m`` from it keeps the chassis
+        ``obstacle_clearance_m`` off the box's edge (docks stay reachable). Beyond the paper: its NMPC only
+        knew the other robot; without this a robot giving way can be pushed into a machine."""
+        x, y = xy
+        inset = self.keep_m - self.chassis_radius_m - self.params.obstacle_clearance_m
+        out = []
+        for b in self.boxes:
+            px, py = min(max(x, b.x_min_m), b.x_max_m), min(max(y, b.y_min_m), b.y_max_m)
+            d = math.hypot(px - x, py - y)
+            if d > self.params.obstacle_radius_m or d < 1e-9:
+                continue
+            ux, uy = (px - x) / d, (py - y) / d
+            box_id = getattr(b, "id", "wall")
+            out.append(NeighbourPrediction(robot_id=f"box:{box_id}",
+                                           xy_m=np.asarray([[px + inset * ux, py + inset * uy]])))
+        return out

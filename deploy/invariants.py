@@ -1,0 +1,62 @@
+"""Invariants of a finished run, checked over the final blackboard (cf. Jepsen's checkers).
+
+Requires: the scenario, the final task records and order states (from the blackboard, a run directory or
+an in-process run). Provides ``check_run``: the list of violated invariants, each a sentence naming the
+record (empty: all hold):
+
+- every order of the scenario is done;
+- every task ended done (process) or delivered (transport);
+- one carrier per transport: the robot that picked the part up delivered it, and nobody else did either;
+- every process step went to a machine that offers it;
+- each task record's history runs forward in simulated time;
+- each part's transports chain: a transport starts where the part was (its input station or the machine
+  of the previous step) and the last one ends at the order's output station.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Mapping
+
+from bus.messages import OrderState, TaskRecord
+from fabcore.scenario import Scenario
+
+
+def check_run(scenario: Scenario, tasks: Mapping[str, TaskRecord], orders: Mapping[str, OrderState]) -> list[str]:
+    bad: list[str] = []
+    for o in scenario.orders:
+        st = orders.get(o.id)
+        if st is None:
+            bad.append(f"order {o.id}: no state on the blackboard")
+        elif st.status != "done":
+            bad.append(f"order {o.id}: {st.status} ({st.reason})")
+    by_part: dict[tuple[str, int], list[TaskRecord]] = defaultdict(list)
+    for tid, t in sorted(tasks.items()):
+        final = "done" if t.kind == "process" else "delivered"
+        if t.status != final:
+            bad.append(f"task {tid}: ended {t.status}, not {final} ({t.reason})")
+        times = [h[0] for h in t.history]
+        if any(b < a for a, b in zip(times, times[1:], strict=False)):
+            bad.append(f"task {tid}: history goes back in time: {times}")
+        if t.kind == "transport":
+            carriers = {who for _, st, who in t.history if st in ("picked_up", "delivered")}
+            if len(carriers) != 1:
+                bad.append(f"task {tid}: carried by {sorted(c or '?' for c in carriers)}, not exactly one robot")
+            by_part[(t.order_id, t.part)].append(t)
+        elif t.assignee is not None and t.step is not None:
+            caps = scenario.machine(t.assignee).capabilities if t.assignee in {m.id for m in scenario.machines} else {}
+            if t.step not in caps:
+                bad.append(f"task {tid}: step {t.step} given to {t.assignee}, which does not offer it")
+    for o in scenario.orders:
+        for part in range(o.quantity):
+            moves = sorted(by_part.get((o.id, part), []), key=lambda t: t.history[0][0] if t.history else 0.0)
+            if not moves:
+                continue
+            where = o.input_of(part)
+            for t in moves:
+                if t.source != where:
+                    bad.append(f"task {t.task_id}: picks part {o.id}/{part} up at {t.source}, but it was at {where}")
+                where = t.target or where
+            if orders.get(o.id) is not None and orders[o.id].status == "done" and where != o.output:
+                bad.append(f"order {o.id} part {part}: last transport ends at {where}, not the output {o.output}")
+    return bad

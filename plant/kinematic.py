@@ -1,0 +1,112 @@
+"""A kinematic plant with ``PlantSim``'s interface: unicycles on the floor, no physics.
+
+Requires: a validated ``Scenario``. Provides ``KinematicSim``: the same methods ``plant.node.PlantNode``
+uses of ``PlantSim`` (``robot_ids``, ``time_s``, ``set_command``, ``step_for``, ``posture(s)``, pallets),
+with the command clipped to the robot's limits like the MuJoCo plant and the pose advanced by the exact
+unicycle motion over each sub-step. Contacts are geometric: two chassis closer than two radii, or a
+chassis overlapping a wall, machine or station (reported when they start). It is what the in-process
+test tier runs on: deterministic, ~1000x faster than MuJoCo, no castor or wheel dynamics.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from fabcore.errors import PlantError
+from fabcore.scenario import Scenario
+from plant.sim import Contact, RobotPosture
+
+
+class KinematicSim:
+    """Kinematic unicycles with ``PlantSim``'s interface (see the module docstring)."""
+
+    def __init__(self, scenario: Scenario, *, substep_s: float = 0.02) -> None:
+        self.scenario = scenario
+        self.robot_ids: tuple[str, ...] = tuple(r.id for r in scenario.robots)
+        self._index = {rid: i for i, rid in enumerate(self.robot_ids)}
+        n = len(self.robot_ids)
+        self._pose = np.array([[r.start.x_m, r.start.y_m, r.start.yaw_rad] for r in scenario.robots], dtype=float)
+        self._u = np.zeros((n, 2))
+        self._limits = np.array([[r.limits.v_max_mps, r.limits.omega_max_radps] for r in scenario.robots])
+        self._carrying = [False] * n
+        self._t = 0.0
+        self._substep_s = substep_s
+        self._radius_m = scenario.robot_body.chassis_radius_m
+        self._boxes = scenario.obstacles()
+        self._touching: set[tuple[str, str]] = set()
+
+    @property
+    def time_s(self) -> float:
+        return self._t
+
+    def _robot(self, robot_id: str) -> int:
+        try:
+            return self._index[robot_id]
+        except KeyError:
+            raise PlantError(f"the plant has no robot {robot_id!r} (robots: {', '.join(self.robot_ids)})") from None
+
+    def set_command(self, robot_id: str, v_mps: float, omega_radps: float) -> None:
+        i = self._robot(robot_id)
+        if not (math.isfinite(v_mps) and math.isfinite(omega_radps)):
+            raise PlantError(f"non-finite command for {robot_id!r}: v={v_mps}, omega={omega_radps}")
+        self._u[i] = np.clip([v_mps, omega_radps], -self._limits[i], self._limits[i])
+
+    def step_for(self, duration_s: float) -> list[Contact]:
+        n_sub = max(1, round(duration_s / self._substep_s))
+        h = duration_s / n_sub
+        started: list[Contact] = []
+        for _ in range(n_sub):
+            v, w = self._u[:, 0], self._u[:, 1]
+            th = self._pose[:, 2]
+            small = np.abs(w) < 1e-9
+            w_safe = np.where(small, 1.0, w)
+            dx = np.where(small, v * h * np.cos(th), v / w_safe * (np.sin(th + w * h) - np.sin(th)))
+            dy = np.where(small, v * h * np.sin(th), -v / w_safe * (np.cos(th + w * h) - np.cos(th)))
+            self._pose[:, 0] += dx
+            self._pose[:, 1] += dy
+            self._pose[:, 2] = np.arctan2(np.sin(th + w * h), np.cos(th + w * h))
+            self._t += h
+            started.extend(self._contacts())
+        return started
+
+    def _contacts(self) -> list[Contact]:
+        now: set[tuple[str, str]] = set()
+        where: dict[tuple[str, str], tuple[float, float]] = {}
+        r = self._radius_m
+        xy = self._pose[:, :2]
+        for i, a in enumerate(self.robot_ids):
+            for j in range(i + 1, len(self.robot_ids)):
+                if float(np.hypot(*(xy[i] - xy[j]))) < 2 * r:
+                    pair = (a, self.robot_ids[j])
+                    now.add(pair)
+                    where[pair] = (float((xy[i, 0] + xy[j, 0]) / 2), float((xy[i, 1] + xy[j, 1]) / 2))
+            for b in self._boxes:
+                px = min(max(float(xy[i, 0]), b.x_min_m), b.x_max_m)
+                py = min(max(float(xy[i, 1]), b.y_min_m), b.y_max_m)
+                if math.hypot(px - xy[i, 0], py - xy[i, 1]) < r:
+                    pair = (a, getattr(b, "id", "wall"))
+                    now.add(pair)
+                    where[pair] = (px, py)
+        started = [Contact(a=p[0], b=p[1], t_s=self._t, pos_m=where[p]) for p in sorted(now - self._touching)]
+        self._touching = now
+        return started
+
+    def posture(self, robot_id: str) -> RobotPosture:
+        i = self._robot(robot_id)
+        x, y, th = self._pose[i]
+        return RobotPosture(x_m=float(x), y_m=float(y), yaw_rad=float(th), v_mps=float(self._u[i, 0]),
+                            omega_radps=float(self._u[i, 1]), t_s=self._t)
+
+    def postures(self) -> dict[str, RobotPosture]:
+        return {rid: self.posture(rid) for rid in self.robot_ids}
+
+    def attach_pallet(self, robot_id: str) -> None:
+        self._carrying[self._robot(robot_id)] = True
+
+    def detach_pallet(self, robot_id: str) -> None:
+        self._carrying[self._robot(robot_id)] = False
+
+    def carrying(self, robot_id: str) -> bool:
+        return self._carrying[self._robot(robot_id)]

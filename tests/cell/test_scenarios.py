@@ -1,0 +1,26 @@
+"""The shipped scenarios complete on the in-process tier with the multiprocess cell test's invariants."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from fabcore.scenario import load_scenario
+from tests.cell.conftest import assert_cell_ok, run_cell
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_paper_scenario_completes_in_process() -> None:
+    res = run_cell(load_scenario(ROOT / "scenarios" / "paper.toml"))
+    assert_cell_ok(res)
+    # Both robots worked: the paper's crossing (R2 -> M2, R1 -> M3) happened.
+    carriers = {t.assignee for t in res.tasks.values() if t.kind == "transport"}
+    assert carriers == {"R1", "R2"}
+
+
+@pytest.mark.slow
+def test_cell_scenario_completes_in_process() -> None:
+    res = run_cell(load_scenario(ROOT / "scenarios" / "cell.toml"))
+    assert_cell_ok(res)
