@@ -35,18 +35,16 @@ from typing import Any  # noqa: E402
 import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
-from agents.robot.motion_plots import write_motion_plots  # noqa: E402
+from agents.robot.drivetrain import Bodies, KinematicBodies, SimBodies, SimFloor  # noqa: E402
+from agents.robot.leg import Leg  # noqa: E402
 from agents.robot.navigation.nmpc import NSTAGE_P, NX, NeighbourPrediction, Nmpc, NmpcParams  # noqa: E402
 from agents.robot.navigation.trajopt import TrajectoryOptimizer, TrajOptParams  # noqa: E402
-from agents.robot.navigation.twobot import (  # noqa: E402
-    KinematicPlant,
-    Plant,
-    Posture,
-    RobotSpec,
-    TwoRobotParams,
-    TwoRobotRoutine,
-)
 from agents.robot.navigation.unicycle import UnicycleModel  # noqa: E402
+from agents.robot.params import RobotParams  # noqa: E402
+from agents.robot.simrun import run_legs  # noqa: E402
+from bus.messages import Priority  # noqa: E402
+from deploy.motion import motion_trace  # noqa: E402
+from deploy.plots import write_motion_plots  # noqa: E402
 from fabcore.scenario import Scenario, load_scenario  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -228,33 +226,35 @@ def bench_trajopt(scenario: Scenario, repeats: int) -> dict[str, float]:
 
 
 def run_plots(scenario: Scenario, out_dir: str, plant_kind: str) -> list[Path]:
-    """The Figure-5 scene: robot 2 from (1.0, 0.7) to M2's dock, robot 1 from (1.0, 3.3) to M3's dock."""
+    """The Figure-5 scene: robot 2 from (1.0, 0.7) to M2's dock, robot 1 from (1.0, 3.3) to M3's dock, driven
+    by the cell's own steps-A-F loop (``agents.robot.simrun.run_legs``)."""
+    import asyncio
+
     model = UnicycleModel()
     starts = {"R2": (1.0, 0.7), "R1": (1.0, 3.3)}
     routes = {rid: np.array([starts[rid], (scenario.dock(g).x_m, scenario.dock(g).y_m)])
               for rid, g in (("R2", "M2"), ("R1", "M3"))}
-    specs = {}
-    for rid, m in (("R2", 0), ("R1", 1)):
-        c = Nmpc(model, params=NmpcParams.from_scenario(scenario, rid, max_neighbours=m))
-        c.set_path(routes[rid])
-        specs[rid] = RobotSpec(robot_id=rid, nmpc=c, path_xy_m=routes[rid])
-    plant: Plant
+    bodies: Bodies
     if plant_kind == "mujoco":
-        from agents.robot.mujoco_plant import MujocoPlant
         from fabcore.scenario import Pose2D
         from plant.sim import PlantSim
 
         robots = [r.model_copy(update={"start": Pose2D(x_m=starts[r.id][0], y_m=starts[r.id][1])})
                   for r in scenario.robots]
-        plant = MujocoPlant(PlantSim(scenario.model_copy(update={"robots": robots})))
+        bodies = SimBodies(PlantSim(scenario.model_copy(update={"robots": robots})))
     else:
-        plant = KinematicPlant(model, {rid: Posture(x_m=x, y_m=y, yaw_rad=0.0) for rid, (x, y) in starts.items()})
-    log = TwoRobotRoutine(plant, specs["R2"], specs["R1"], params=TwoRobotParams()).run()
-    limits = {rid: specs[rid].nmpc.params for rid in specs}
+        bodies = KinematicBodies(model, {rid: (x, y, 0.0) for rid, (x, y) in starts.items()})
+    params = RobotParams.from_scenario(scenario)
+    floor = SimFloor(bodies, list(starts), period_s=scenario.motion.dtau_s)
+    legs = []
+    for i, rid in enumerate(("R2", "R1")):
+        c = Nmpc(model, params=NmpcParams.from_scenario(scenario, rid, max_neighbours=params.max_neighbours))
+        goal = (float(routes[rid][-1][0]), float(routes[rid][-1][1]))
+        legs.append(Leg(c, robot_id=rid, goal_xy_m=goal, waypoints_xy_m=routes[rid], params=params,
+                        priority=Priority(started_s=float(i), tiebreak=0.5, robot_id=rid), start=floor.posture(rid)))
+    log = asyncio.run(run_legs(floor, legs, scenario=scenario, params=params, max_ticks=400))
     title = f"Figure 5 scene on the {plant_kind} plant, min R12 {log.distance_m().min():.3f} m"
-    return write_motion_plots(
-        log, out_dir, delta_m=scenario.delta_m, limits=limits, prefix="fig5", title=title
-    )
+    return write_motion_plots(motion_trace(log, scenario), Path(out_dir), prefix="fig5", title=title)
 
 
 def main(settings: BenchSettings) -> int:

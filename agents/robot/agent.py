@@ -48,7 +48,7 @@ from bus.messages import (
     TrajectoryMsg,
 )
 from fabcore.errors import GoalBlocked, PlanningError
-from fabcore.scenario import Robot
+from fabcore.scenario import Machine, Robot, Station
 
 log = logging.getLogger("microfab.robot")
 
@@ -191,8 +191,8 @@ class RobotAgent:
         p = self.drivetrain.posture
         if p is None:
             return False
-        return any(math.hypot(d.dock.x_m - p.x_m, d.dock.y_m - p.y_m) < 2 * self.params.arrive_tol_m
-                   for d in [*self.ctx.scenario.machines, *self.ctx.scenario.stations])
+        places: list[Machine | Station] = [*self.ctx.scenario.machines, *self.ctx.scenario.stations]
+        return any(math.hypot(d.dock.x_m - p.x_m, d.dock.y_m - p.y_m) < 2 * self.params.arrive_tol_m for d in places)
 
     def _near(self, xy: XY, radius_m: float) -> bool:
         here = self._here()
@@ -294,8 +294,8 @@ class RobotAgent:
 
     async def _idle(self, parked: bool) -> bool:
         """Go to the parking spot unless already parked; then wait for a task. Returns parked."""
-        here = self._here()
-        if not parked and math.hypot(here[0] - self.park_xy_m[0], here[1] - self.park_xy_m[1]) > self.params.arrive_tol_m:
+        here, park = self._here(), self.park_xy_m
+        if not parked and math.hypot(here[0] - park[0], here[1] - park[1]) > self.params.arrive_tol_m:
             await self.drive_to(self.park_xy_m, "parking", None)
         self.status = "idle"
         self._publish_idle_path()

@@ -26,7 +26,7 @@ from agents.robot.navigation.grid import Cell, GridMap, InflationParams, TimedPa
 from agents.robot.navigation.mapf import SpaceTimeParams, SpaceTimePlanner
 from agents.robot.navigation.trajopt import TrajectoryOptimizer, TrajOptParams, corridor_boxes
 from fabcore.errors import ControlError, GoalBlocked, NoPathFound, PlanningError, StartBlocked
-from fabcore.scenario import Scenario
+from fabcore.scenario import Machine, Scenario, Station
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -58,7 +58,8 @@ class Navigator:
         self.scenario = scenario
         self.robot_id = robot_id
         pl = scenario.planning
-        docks = [(d.dock.x_m, d.dock.y_m) for d in [*scenario.machines, *scenario.stations]]
+        places: list[Machine | Station] = [*scenario.machines, *scenario.stations]
+        docks = [(d.dock.x_m, d.dock.y_m) for d in places]
         docks += [(r.start.x_m, r.start.y_m) for r in scenario.robots]
         self.grid = GridMap.from_boxes(
             boxes_from_obstacles(scenario.obstacles()),

@@ -39,6 +39,7 @@ class LegRunLog:
     measured_v: dict[str, list[float]] = field(default_factory=dict)
     measured_omega: dict[str, list[float]] = field(default_factory=dict)
     results: dict[str, list[NmpcResult]] = field(default_factory=dict)
+    result_t_s: dict[str, list[float]] = field(default_factory=dict)  # when each result was solved
     outcomes: dict[str, LegOutcome] = field(default_factory=dict)
     reached: dict[str, bool] = field(default_factory=dict)
 
@@ -91,7 +92,7 @@ async def run_legs(floor: SimFloor, legs: Sequence[Leg], *, scenario: Scenario, 
             w.note_alive(other.robot_id, True)
             w.note_path(leg_path(other, "leg"))
         worlds[leg.robot_id] = w
-        for key in ("xy_m", "yaw_rad", "cmd", "measured_v", "measured_omega", "results"):
+        for key in ("xy_m", "yaw_rad", "cmd", "measured_v", "measured_omega", "results", "result_t_s"):
             getattr(log, key)[leg.robot_id] = []
 
     def record(k: int, t_s: float, postures: Mapping[str, Posture]) -> None:
@@ -114,6 +115,7 @@ async def run_legs(floor: SimFloor, legs: Sequence[Leg], *, scenario: Scenario, 
     def on_result(rid: str) -> Callable[[Posture, NmpcResult], None]:
         def note(p: Posture, res: NmpcResult) -> None:
             log.results[rid].append(res)
+            log.result_t_s[rid].append(p.t_s)
         return note
 
     drivetrains = {leg.robot_id: floor.drivetrain(leg.robot_id) for leg in legs}

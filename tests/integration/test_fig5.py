@@ -145,3 +145,13 @@ def test_fig5_with_grid_like_paths_and_corners(scenario: Scenario) -> None:
     for rid in log.ids:
         assert np.max(np.abs(log.lateral_offsets(rid))) < 0.15
         assert abs(log.lateral_offsets(rid)[-1]) < 0.02
+
+
+def test_fig5_plots_are_written(scenario: Scenario, tmp_path: Path) -> None:
+    from deploy.motion import motion_trace
+    from deploy.plots import write_motion_plots
+
+    log = run_fig5(scenario, kinematic(1), straight_paths(scenario))
+    files = write_motion_plots(motion_trace(log, scenario), tmp_path)
+    assert [f.name for f in files] == ["fig5_trajectories.png", "fig5_distance.png", "fig5_inputs.png"]
+    assert all(f.stat().st_size > 10_000 for f in files)

@@ -4,6 +4,7 @@ against the plant node on the memory bus."""
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 from pathlib import Path
 
@@ -89,5 +90,5 @@ def test_bus_drivetrain_drives_the_plant_node_in_lockstep() -> None:
     seen = asyncio.run(go())
     tail = seen[-15:]
     assert [k for k, _, _ in tail] == list(range(tail[0][0], tail[0][0] + 15))
-    steps = [math.hypot(b[1] - a[1], b[2] - a[2]) for a, b in zip(tail, tail[1:], strict=False)]
+    steps = [math.hypot(b[1] - a[1], b[2] - a[2]) for a, b in itertools.pairwise(tail)]
     assert max(abs(s - 0.02) for s in steps) < 1e-9
