@@ -1,18 +1,21 @@
 """Typed client of the blackboard: get, put, put_acked, delete, watch.
 
-Requires: a ``Bus`` (and, for reads and acknowledged writes, a running blackboard
-process). Provides ``Blackboard``:
+Requires: a bus (any ``bus.protocol.MessageBus``: the zenoh bus or the memory bus) and, for
+reads and acknowledged writes, a running blackboard (its own process, or ``blackboard.memory``
+in-process). Provides ``Blackboard``:
 
-- ``get(key, Model)`` / ``get_many(selector, Model)``: the stored values (with their
-  stored timestamps);
+- ``get(key)`` / ``get_many(selector)``: the stored values (with their stored timestamps),
+  decoded with the typed key's model (or the model passed, which must be the key's);
 - ``put``: a plain timestamped put (state streams: latest value wins, may drop);
 - ``put_acked``: returns only after the blackboard committed the value to disk; retries with
   the *same* timestamp until it does (idempotent), raises ``BusTimeout`` after ``deadline_s``
   and ``BlackboardError`` if the blackboard refused the value;
 - ``delete``;
-- ``watch(selector, Model)``: the current values, then every change, with no gap: the
+- ``watch(selector)``: the current values, then every change, with no gap: the
   subscription is declared before the get, and anything not newer than what was already
   yielded for a key is skipped.
+
+A write of a model other than the typed key's is refused with TypeError before it leaves.
 """
 
 from __future__ import annotations
@@ -21,12 +24,14 @@ import asyncio
 import logging
 import time
 from collections.abc import AsyncIterator
-from typing import TypeVar
+from typing import TypeVar, overload
 
 from pydantic import BaseModel
 
-from bus.bridge import Bus, Received, ts_order
+from bus.keys import Key, check_value, resolve_model
 from bus.messages import BlackboardAck, BlackboardPut, encode
+from bus.protocol import MessageBus
+from bus.samples import Received, ts_order
 from fabcore.errors import BlackboardError, BusTimeout
 
 log = logging.getLogger("microfab.blackboard.client")
@@ -35,19 +40,29 @@ M = TypeVar("M", bound=BaseModel)
 
 
 class Blackboard:
-    def __init__(self, bus: Bus, *, get_timeout_s: float = 2.0) -> None:
+    def __init__(self, bus: MessageBus, *, get_timeout_s: float = 2.0) -> None:
         self.bus = bus
         self.keys = bus.keys
         self.get_timeout_s = get_timeout_s
 
-    async def get(self, key: str, model: type[M]) -> Received[M] | None:
-        got = await self.get_many(key, model)
+    @overload
+    async def get(self, key: Key[M], model: None = None) -> Received[M] | None: ...
+    @overload
+    async def get(self, key: str, model: type[M]) -> Received[M] | None: ...
+    async def get(self, key: str, model: type[M] | None = None) -> Received[M] | None:
+        """The stored value of ``key``, or None."""
+        got = await self.get_many(key, resolve_model(key, model))
         return got.get(key)
 
-    async def get_many(self, selector: str, model: type[M]) -> dict[str, Received[M]]:
+    @overload
+    async def get_many(self, selector: Key[M], model: None = None) -> dict[str, Received[M]]: ...
+    @overload
+    async def get_many(self, selector: str, model: type[M]) -> dict[str, Received[M]]: ...
+    async def get_many(self, selector: str, model: type[M] | None = None) -> dict[str, Received[M]]:
         """Stored values under ``selector``; the newest per key if several storages answer."""
+        resolved = resolve_model(selector, model)
         out: dict[str, Received[M]] = {}
-        for r in await self.bus.query(selector, model, timeout_s=self.get_timeout_s):
+        for r in await self.bus.query(str(selector), resolved, timeout_s=self.get_timeout_s):
             cur = out.get(r.key)
             if cur is None or _newer(r.timestamp, cur.timestamp):
                 out[r.key] = r
@@ -65,6 +80,7 @@ class Blackboard:
         self, key: str, msg: BaseModel, *, attempt_timeout_s: float = 0.5, deadline_s: float = 30.0
     ) -> str:
         """Write ``msg`` and wait until it is committed; returns the stored timestamp."""
+        check_value(key, msg)
         req = BlackboardPut(key=key, value=msg.model_dump_json(), timestamp=self.bus.new_timestamp())
         body = encode(req)
         t_end = time.monotonic() + deadline_s
@@ -86,11 +102,17 @@ class Blackboard:
             log.debug("put_acked %s: attempt %d unanswered, retrying", key, attempt)
             await asyncio.sleep(min(0.05 * attempt, 0.5))
 
-    async def watch(self, selector: str, model: type[M]) -> AsyncIterator[Received[M]]:
-        sub = self.bus.subscribe(selector, model, mode="fifo")
+    @overload
+    def watch(self, selector: Key[M], model: None = None) -> AsyncIterator[Received[M]]: ...
+    @overload
+    def watch(self, selector: str, model: type[M]) -> AsyncIterator[Received[M]]: ...
+    async def watch(self, selector: str, model: type[M] | None = None) -> AsyncIterator[Received[M]]:
+        """The stored values under ``selector`` (by key), then every change, with no gap and no repeat."""
+        resolved = resolve_model(selector, model)
+        sub = self.bus.subscribe(str(selector), resolved, mode="fifo")
         seen: dict[str, tuple[int, str]] = {}
         try:
-            for key, r in sorted((await self.get_many(selector, model)).items()):
+            for key, r in sorted((await self.get_many(str(selector), resolved)).items()):
                 if r.timestamp:
                     seen[key] = ts_order(r.timestamp)
                 yield r

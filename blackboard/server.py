@@ -1,9 +1,10 @@
 """The blackboard process: a durable zenoh storage of ``fab/<site>/**``.
 
-Requires: a bus (``Bus``) and a ``Store``. Provides, on the bus:
+Requires: a bus (any ``bus.protocol.MessageBus``: the zenoh bus in its own process, or the
+memory bus in-process, see ``blackboard.memory``) and a ``Store``. Provides, on the bus:
 
-- a subscriber on ``fab/<site>/**`` that keeps the latest value of every *stored* key
-  (``Keys.is_stored``), validated against its model; invalid payloads are counted by
+- a subscriber on ``fab/<site>/**`` that keeps the latest value of every *stored* key,
+  validated against its model (both from ``Keys.spec``: one table); invalid payloads are counted by
   reason, logged with their key, and dropped; puts on wildcard keys are refused;
 - a queryable on ``fab/<site>/**`` answering ``get`` on any key expression with the stored
   values (the stored timestamp rides along as a ``ts=`` attachment), so
@@ -25,8 +26,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from blackboard.store import Store
-from bus.bridge import Bus, RawSample, Request
-from bus.messages import BlackboardAck, BlackboardPut, BlackboardStats, decode, model_for
+from bus.bridge import Bus
+from bus.messages import BlackboardAck, BlackboardPut, BlackboardStats, decode
+from bus.protocol import LivelinessToken, MessageBus, RawSubscription, Request
+from bus.samples import RawSample
 from bus.session import BusSettings
 from fabcore.errors import BlackboardError, KeyExprError, PayloadError
 
@@ -44,7 +47,7 @@ class BlackboardSettings:
 
 
 class BlackboardServer:
-    def __init__(self, bus: Bus, store: Store, *, settings: BlackboardSettings) -> None:
+    def __init__(self, bus: MessageBus, store: Store, *, settings: BlackboardSettings) -> None:
         self.bus = bus
         self.store = store
         self.settings = settings
@@ -69,16 +72,16 @@ class BlackboardServer:
             self._invalid(key, "wildcard_key", "puts on wildcard key expressions are refused")
             return "wildcard_key"
         try:
-            parsed = self.keys.parse(key)
+            spec = self.keys.spec(key)
         except KeyExprError as err:
             self._invalid(key, "unknown_key", str(err))
             return "unknown_key"
-        if not self.keys.is_stored(key):
+        if not spec.stored:
             return "not_stored"
         if len(value) > MAX_VALUE_BYTES:
             self._invalid(key, "too_large", f"{len(value)} bytes > {MAX_VALUE_BYTES}")
             return "too_large"
-        model = model_for(parsed.kind, parsed.leaf)
+        model = spec.model
         if model is None:
             self._invalid(key, "unknown_key", "no model for this key")
             return "unknown_key"
@@ -151,22 +154,33 @@ class BlackboardServer:
 
     # --- lifecycle ------------------------------------------------------------------
     async def run(self) -> None:
-        sub = self.bus.subscribe_raw(self.keys.everything(), mode="fifo")
-        self.bus.serve(self.keys.everything(), self.on_get, complete=True)
-        self.bus.serve(self.keys.blackboard_put(), self.on_acked_put)
-        self.bus.serve(self.keys.blackboard_stats(), self.on_stats)
-        self.bus.declare_token(self.keys.alive("blackboard", self.settings.server_id))
-        log.info("blackboard %s serving %s (%d keys from %s)", self.settings.server_id,
-                 self.keys.everything(), len(self.store), self.settings.db)
-        self._ready.set()
-        async with asyncio.TaskGroup() as tg:
-            tg.create_task(self._committer())
-            while True:
-                try:
-                    raw = await sub.next_raw()
-                except StopAsyncIteration:
-                    return
-                self.on_sample(raw)
+        """Serve until cancelled or the bus closes. Its subscription and token go when it ends; its
+        queryables stay declared until the bus closes (give the blackboard a bus of its own)."""
+        sub: RawSubscription = self.bus.subscribe_raw(self.keys.everything(), mode="fifo")
+        token: LivelinessToken | None = None
+        try:
+            self.bus.serve(self.keys.everything(), self.on_get, complete=True)
+            self.bus.serve(self.keys.blackboard_put(), self.on_acked_put)
+            self.bus.serve(self.keys.blackboard_stats(), self.on_stats)
+            token = self.bus.declare_token(self.keys.alive("blackboard", self.settings.server_id))
+            log.info("blackboard %s serving %s (%d keys from %s)", self.settings.server_id,
+                     self.keys.everything(), len(self.store), self.settings.db)
+            self._ready.set()
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._committer())
+                while True:
+                    try:
+                        raw = await sub.next_raw()
+                    except StopAsyncIteration:
+                        break
+                    self.on_sample(raw)
+                raise _Stopped  # ends the committer
+        except* _Stopped:
+            pass
+        finally:
+            sub.close()
+            if token is not None:
+                token.undeclare()
 
     async def _committer(self) -> None:
         while True:
@@ -175,6 +189,10 @@ class BlackboardServer:
                 self.store.commit()
             except BlackboardError:
                 log.exception("batch commit failed; will retry")
+
+
+class _Stopped(Exception):
+    """Raised inside the task group to end the committer when the bus closed."""
 
 
 async def serve_blackboard(settings: BlackboardSettings) -> int:

@@ -1,6 +1,7 @@
 """The blackboard's storage: latest value per key, ordered by zenoh timestamps, in SQLite (WAL).
 
-Requires: a database path (or ``None`` for memory only). Provides ``Store``:
+Requires: a database path (or ``None``: SQLite's ``:memory:``, nothing survives the process — what
+the in-process blackboard of ``blackboard.memory`` uses). Provides ``Store``:
 ``apply_put`` / ``apply_delete`` (last writer wins by timestamp, never an older value over a
 newer one; deletes leave a tombstone so a late older put cannot resurrect the key),
 ``commit`` (one transaction for everything applied since the last commit, fsynced:
@@ -16,9 +17,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-import zenoh
-
-from bus.bridge import ts_order
+from bus.keyexpr import is_wildcard
+from bus.keyexpr import key_expr as key_expr_of
+from bus.samples import ts_order
 from fabcore.errors import BlackboardError
 
 Outcome = Literal["stored", "stale"]
@@ -102,11 +103,12 @@ class Store:
         return e if e is not None and e.value is not None else None
 
     def match(self, key_expr: str) -> list[tuple[str, Entry]]:
-        """Live entries whose key intersects ``key_expr`` (a concrete key or a wildcard)."""
-        if not any(c in key_expr for c in "*$"):
+        """Live entries whose key intersects ``key_expr`` (a concrete key or a wildcard); KeyExprError
+        for a malformed expression."""
+        if not is_wildcard(key_expr):
             e = self.get(key_expr)
             return [(key_expr, e)] if e is not None else []
-        ke = zenoh.KeyExpr(key_expr)
+        ke = key_expr_of(key_expr)
         return [(k, e) for k, e in self._mem.items() if e.value is not None and ke.intersects(k)]
 
     def close(self) -> None:

@@ -1,12 +1,13 @@
-"""The one bridge between zenoh's threads and asyncio.
+"""The one bridge between zenoh's threads and asyncio: the zenoh implementation of ``MessageBus``.
 
-Requires: an open ``zenoh.Session`` and a running event loop. Provides ``Bus``:
+Requires: an open ``zenoh.Session`` and a running event loop. Provides ``Bus`` (alias ``ZenohBus``;
+it satisfies ``bus.protocol.MessageBus``):
 
 - ``put`` / ``delete``: timestamped writes of pydantic models (JSON);
-- ``subscribe(key, Model, mode="latest"|"fifo")``: ``async for msg in sub`` — "latest" keeps
+- ``subscribe(key[, Model], mode="latest"|"fifo")``: ``async for msg in sub`` — "latest" keeps
   only the newest sample *per key* (state streams), "fifo" keeps every sample (events);
   ``subscribe_raw(key)``: the same with undecoded samples (deletes included);
-- ``query(selector, Model, timeout_s=…)``: replies gathered until every queryable answered
+- ``query(selector[, Model], timeout_s=…)``: replies gathered until every queryable answered
   or the timeout passed;
 - ``serve(key, handler)``: a queryable whose handler is a coroutine; the handler's
   exceptions are logged and answered with ``reply_err``; the process keeps running;
@@ -15,31 +16,38 @@ Requires: an open ``zenoh.Session`` and a running event loop. Provides ``Bus``:
 
 zenoh callbacks run on zenoh's threads. A subscriber's callback copies and validates the
 sample there, queues it, and its last act is to wake the loop through ``LoopWaker`` (see
-``_Stream``); query replies are collected on zenoh's thread and handed over once, when the query is
+``_declare_feed``); query replies are collected on zenoh's thread and handed over once, when the query is
 finalised. A payload that fails validation is counted (``Bus.invalid``), logged with its key
-and the reason, and dropped — the subscription keeps going.
+and the reason, and dropped — the subscription keeps going. The queues, the decoding and the
+handler runner are ``bus.streams``' (shared with the memory bus).
+
+No ``zenoh.ZError`` leaves this module: a call on a closed bus raises ``BusClosed``, a malformed
+key expression ``KeyExprError``, anything else zenoh refuses ``BusError`` (naming the call).
 """
 
 from __future__ import annotations
 
-import abc
 import asyncio
 import collections
 import contextlib
 import logging
-import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
 from dataclasses import dataclass
-from typing import Any, Generic, Literal, TypeVar
+from typing import TYPE_CHECKING, Any, Literal, TypeVar, overload
 
 import zenoh
 from pydantic import BaseModel
 
-from bus.keys import Keys
+from bus.keys import Key, Keys, check_value, resolve_model
 from bus.messages import decode, encode
+from bus.samples import TS_ATTACHMENT_PREFIX, RawSample, Received, ts_order
 from bus.session import BusSettings, open_session
+from bus.streams import AliveStream, DecodedStream, RawStream, decode_replies, run_handler, wait_alive
 from bus.waker import LoopWaker
-from fabcore.errors import BusError, BusTimeout, PayloadError
+from fabcore.errors import BusClosed, BusError, KeyExprError, PayloadError
+
+if TYPE_CHECKING:
+    from bus.protocol import MessageBus
 
 log = logging.getLogger("microfab.bus")
 
@@ -47,81 +55,29 @@ M = TypeVar("M", bound=BaseModel)
 JSON = zenoh.Encoding.APPLICATION_JSON
 SESSION_CLOSE_TIMEOUT_S = 3.0
 
-
-class _Stamped:
-    """Key, delete flag and timestamp of a sample or reply. The timestamp's string form
-    (``<ntp64>/<id>``) is made on first use: most consumers never read it. A stored value's
-    timestamp travels as an attachment ``ts=...`` in blackboard replies and re-publishes
-    (zenoh-python cannot rebuild a Timestamp from its string losslessly); otherwise it is the
-    sample's own zenoh timestamp."""
-
-    __slots__ = ("_ts", "_zenoh_ts", "deleted", "key")
-
-    def __init__(self, key: str, timestamp: str | None, deleted: bool, zenoh_ts: zenoh.Timestamp | None) -> None:
-        self.key = key
-        self.deleted = deleted
-        self._ts = timestamp
-        self._zenoh_ts = zenoh_ts
-
-    @property
-    def timestamp(self) -> str | None:
-        if self._ts is None and self._zenoh_ts is not None:
-            self._ts = str(self._zenoh_ts)
-        return self._ts
-
-
-class RawSample(_Stamped):
-    """What a raw subscriber or a query keeps of a zenoh sample: key, payload bytes, timestamp, kind."""
-
-    __slots__ = ("payload",)
-
-    def __init__(
-        self,
-        key: str,
-        payload: bytes,
-        timestamp: str | None = None,
-        deleted: bool = False,
-        *,
-        zenoh_ts: zenoh.Timestamp | None = None,
-    ) -> None:
-        super().__init__(key, timestamp, deleted, zenoh_ts)
-        self.payload = payload
-
-    def __repr__(self) -> str:
-        return f"RawSample(key={self.key!r}, {len(self.payload)} B, ts={self.timestamp}, deleted={self.deleted})"
-
-
-class Received(_Stamped, Generic[M]):
-    """A decoded sample or reply. ``value`` is None for a delete."""
-
-    __slots__ = ("value",)
-
-    def __init__(
-        self,
-        key: str,
-        value: M | None,
-        timestamp: str | None,
-        deleted: bool = False,
-        *,
-        zenoh_ts: zenoh.Timestamp | None = None,
-    ) -> None:
-        super().__init__(key, timestamp, deleted, zenoh_ts)
-        self.value = value
-
-    @property
-    def v(self) -> M:
-        """The value; raises for a delete (use where deletes were filtered out)."""
-        if self.value is None:
-            raise BusError(f"{self.key}: sample is a delete, it has no value")
-        return self.value
-
-    def __repr__(self) -> str:
-        return f"Received(key={self.key!r}, value={self.value!r}, ts={self.timestamp}, deleted={self.deleted})"
-
-
-TS_ATTACHMENT_PREFIX = b"ts="
 _TS_PREFIX_LEN = len(TS_ATTACHMENT_PREFIX)
 _DELETE = zenoh.SampleKind.DELETE
+
+
+def _bus_error(err: Exception, what: str) -> BusError:
+    """The typed error for a zenoh failure of ``what`` (zenoh's message, without its source location)."""
+    text = str(err).splitlines()[0] if str(err) else type(err).__name__
+    text = text.split(" at /", 1)[0]
+    if "session closed" in text.lower():
+        return BusClosed(f"{what}: the zenoh session is closed")
+    if "key expr" in text.lower() or "does not intersect" in text:
+        return KeyExprError(f"{what}: {text}")
+    return BusError(f"{what}: {text}")
+
+
+def _undeclare(entity: Any) -> None:
+    """Undeclare a zenoh subscriber, queryable or token (its stub is untyped)."""
+    entity.undeclare()
+
+
+def _drop(query: Any) -> None:
+    """Finalise a zenoh query: the querier learns this queryable is done (its stub is untyped)."""
+    query.drop()
 
 
 def _stored_ts(sample: zenoh.Sample) -> str | None:
@@ -144,161 +100,49 @@ def _raw(sample: zenoh.Sample, key: str | None = None) -> RawSample:
                      zenoh_ts=sample.timestamp if ts is None else None)
 
 
-def ts_order(ts: str) -> tuple[int, str]:
-    """Sort key of a zenoh timestamp string ``<ntp64>/<id hex>``: time first, then the id."""
-    time_part, _, id_part = ts.partition("/")
-    return (int(time_part), id_part.rjust(32, "0"))
+def _declare_feed(
+    bus: Bus, key_expr: str, stream: DecodedStream[Any] | RawStream, prepare: Callable[[zenoh.Sample, str | None], Any]
+) -> zenoh.Subscriber[None]:
+    """Declare the zenoh subscriber that feeds ``stream``.
 
-
-_Item = TypeVar("_Item")
-
-
-class _Stream(abc.ABC, Generic[_Item]):
-    """The queue between one zenoh subscriber and its asyncio consumers.
-
-    zenoh's thread prepares the item (copies, and for a decoded subscription validates, the
-    payload), appends it to the inbox and, unless a drain is already pending, hands a drain to
-    the loop through the bus's ``LoopWaker`` (which wakes the loop with the GIL released). A
-    burst of samples costs one wake-up, not one per sample.
-
-    "fifo" keeps every item in order; "latest" keeps only the newest item per key (a state
-    stream whose consumer is slow sees the newest value of each key, oldest key first).
+    zenoh's thread prepares the item (copies, and for a decoded subscription validates, the payload),
+    appends it to the stream's inbox and, unless a drain is already pending, hands a drain to the loop
+    through the bus's ``LoopWaker`` (which wakes the loop with the GIL released). A burst of samples
+    costs one wake-up, not one per sample.
     """
+    # A subscriber on a concrete key only ever sees that key: skip converting it per sample.
+    concrete_key = None if any(c in key_expr for c in "*$") else key_expr
+    call_soon = bus.waker.call_soon
+    inbox = stream._inbox
+    drain = stream._drain
 
-    def __init__(self, bus: Bus, key_expr: str, *, mode: Literal["latest", "fifo"]) -> None:
-        if mode not in ("latest", "fifo"):
-            raise BusError(f"subscription mode must be 'latest' or 'fifo', not {mode!r}")
-        self._bus = bus
-        self._latest_mode = mode == "latest"
-        self._inbox: collections.deque[_Item] = collections.deque()  # appended on zenoh's thread
-        self._latest: dict[str, _Item] = {}  # insertion-ordered: the oldest key first
-        # "fifo": the inbox is the queue itself (deque appends and pops are atomic); the drain
-        # only wakes the consumers. "latest": the drain moves the inbox into ``_latest``.
-        self._fifo = self._inbox
-        self._waiters: list[asyncio.Future[None]] = []
-        self._drain_pending = False
-        self._closed = False
-        self._moved = 0  # "latest": items moved out of the inbox
-        self._popped = 0  # "fifo": items taken by consumers
-        self.key_expr = key_expr
-        self.superseded = 0
-        # A subscriber on a concrete key only ever sees that key: skip converting it per sample.
-        concrete_key = None if any(c in key_expr for c in "*$") else key_expr
-        call_soon = bus.waker.call_soon
-        inbox = self._inbox
-        drain = self._drain
-        prepare = self._prepare
-
-        def on_sample(sample: zenoh.Sample) -> None:  # zenoh's thread
-            if self._closed:
-                return
-            inbox.append(prepare(sample, concrete_key))
-            if not self._drain_pending:
-                self._drain_pending = True
-                call_soon(drain)  # the last act: wakes the loop with the GIL released
-
-        self._sub = bus.session.declare_subscriber(
-            key_expr, zenoh.handlers.Callback(on_sample, indirect=False)
-        )
-
-    @abc.abstractmethod
-    def _prepare(self, sample: zenoh.Sample, key: str | None) -> _Item:
-        """Turn a zenoh sample into a queue item (on zenoh's thread)."""
-
-
-    def _drain(self) -> None:  # the loop
-        self._drain_pending = False  # first: an item appended from now on schedules a new drain
-        inbox = self._inbox
-        if self._closed:
-            inbox.clear()
+    def on_sample(sample: zenoh.Sample) -> None:  # zenoh's thread
+        if stream._closed:
             return
-        if not inbox:
-            return
-        if self._latest_mode:
-            latest = self._latest
-            while inbox:
-                item = inbox.popleft()
-                key = item.key  # type: ignore[attr-defined]  # every item type carries its key
-                if latest.pop(key, None) is not None:
-                    self.superseded += 1
-                latest[key] = item
-                self._moved += 1
-        self._wake()
+        inbox.append(prepare(sample, concrete_key))
+        if not stream._drain_pending:
+            stream._drain_pending = True
+            call_soon(drain)  # the last act: wakes the loop with the GIL released
 
-    @property
-    def received(self) -> int:
-        """Samples queued so far ("latest": superseded ones included)."""
-        if self._latest_mode:
-            return self._moved + len(self._inbox)
-        return self._popped + len(self._fifo)
-
-    def _wake(self) -> None:
-        if self._waiters:
-            waiters, self._waiters = self._waiters, []
-            for w in waiters:
-                if not w.done():
-                    w.set_result(None)
-
-    def _pop(self) -> _Item | None:
-        if self._latest_mode:
-            if self._latest:
-                return self._latest.pop(next(iter(self._latest)))
-        elif self._fifo:
-            self._popped += 1
-            return self._fifo.popleft()
-        return None
-
-    async def _next_item(self) -> _Item:
-        while True:
-            item = self._pop()
-            if item is not None:
-                return item
-            if self._closed:
-                raise StopAsyncIteration
-            w: asyncio.Future[None] = self._bus.loop.create_future()
-            self._waiters.append(w)
-            try:
-                await w
-            finally:
-                if w.cancelled():  # a timeout or a cancelled consumer: forget its future
-                    with contextlib.suppress(ValueError):
-                        self._waiters.remove(w)
-
-    def pending(self) -> int:
-        """Items ready for the consumer."""
-        return len(self._latest) if self._latest_mode else len(self._fifo)
-
-    def close(self) -> None:
-        if not self._closed:
-            self._closed = True
-            self._wake()
-            with contextlib.suppress(Exception):
-                self._sub.undeclare()
+    try:
+        return bus.session.declare_subscriber(key_expr, zenoh.handlers.Callback(on_sample, indirect=False))
+    except zenoh.ZError as err:
+        raise _bus_error(err, f"subscribe {key_expr!r}") from None
 
 
-class RawSubscription(_Stream[RawSample]):
+class RawSubscription(RawStream):
     """``await sub.next_raw()`` / ``async for raw in sub``: samples as bytes, deletes included,
     nothing decoded (the blackboard validates by key; recorders take any payload)."""
 
-    def _prepare(self, sample: zenoh.Sample, key: str | None) -> RawSample:
-        return _raw(sample, key)
+    def __init__(self, bus: Bus, key_expr: str, *, mode: Literal["latest", "fifo"]) -> None:
+        super().__init__(bus.loop, key_expr, mode=mode, call_soon=bus.waker.call_soon)
+        self._sub = _declare_feed(bus, key_expr, self, _raw)
 
-    def pop_raw(self) -> RawSample | None:
-        """Take the next sample without waiting (None when nothing is pending)."""
-        return self._pop()
-
-    async def next_raw(self) -> RawSample:
-        """Wait for the next sample; StopAsyncIteration when closed."""
-        return await self._next_item()
-
-    def __aiter__(self) -> AsyncIterator[RawSample]:
-        return self
-
-    async def __anext__(self) -> RawSample:
-        return await self._next_item()
+    def _release(self) -> None:
+        _undeclare(self._sub)
 
 
-class Subscription(_Stream["Received[M] | PayloadError"], Generic[M]):
+class Subscription(DecodedStream[M]):
     """``async for msg in sub``: validated ``Received[M]`` values. A payload that fails
     validation is counted on the bus (``Bus.invalid``), logged with its key and the reason, and
     skipped; deletes are skipped unless ``include_deletes``."""
@@ -312,9 +156,9 @@ class Subscription(_Stream["Received[M] | PayloadError"], Generic[M]):
         mode: Literal["latest", "fifo"],
         include_deletes: bool,
     ) -> None:
-        self._model = model
-        self._include_deletes = include_deletes
-        super().__init__(bus, key_expr, mode=mode)
+        super().__init__(bus.loop, key_expr, model, mode=mode, include_deletes=include_deletes,
+                         call_soon=bus.waker.call_soon, count_invalid=bus.count_invalid)
+        self._sub = _declare_feed(bus, key_expr, self, self._prepare)
 
     def _prepare(self, sample: zenoh.Sample, key: str | None) -> Received[M] | PayloadError:
         if key is None:
@@ -329,31 +173,13 @@ class Subscription(_Stream["Received[M] | PayloadError"], Generic[M]):
             return err
         return Received(key, value, ts, False, zenoh_ts=zenoh_ts)
 
-    def __aiter__(self) -> AsyncIterator[Received[M]]:
-        return self
-
-    async def __anext__(self) -> Received[M]:
-        while True:
-            item = await self._next_item()
-            if isinstance(item, PayloadError):
-                self._bus.count_invalid(item)
-                continue
-            if item.deleted and not self._include_deletes:
-                continue
-            return item
-
-    async def next(self, timeout_s: float | None = None) -> Received[M]:
-        """The next value, or BusTimeout after ``timeout_s``."""
-        try:
-            async with asyncio.timeout(timeout_s):  # no extra task, unlike wait_for
-                return await self.__anext__()
-        except TimeoutError:
-            raise BusTimeout(f"no sample on {self.key_expr} within {timeout_s} s") from None
+    def _release(self) -> None:
+        _undeclare(self._sub)
 
 
 @dataclass
 class Request:
-    """A query as seen by a ``serve`` handler."""
+    """A query as seen by a ``serve`` handler (satisfies ``bus.protocol.Request``)."""
 
     key_expr: str
     parameters: str
@@ -377,21 +203,45 @@ class Request:
         zenoh_timestamp: zenoh.Timestamp | None = None,
     ) -> None:
         """Reply with a value; ``timestamp`` (a stored write's) rides along as an attachment."""
+        check_value(key, msg)
         payload = msg if isinstance(msg, bytes) else encode(msg)
         att = TS_ATTACHMENT_PREFIX + timestamp.encode() if timestamp else None
-        self._query.reply(key, payload, encoding=JSON, timestamp=zenoh_timestamp, attachment=att)
+        try:
+            self._query.reply(key, payload, encoding=JSON, timestamp=zenoh_timestamp, attachment=att)
+        except zenoh.ZError as err:
+            raise _bus_error(err, f"reply on {key!r} to a query on {self.key_expr!r}") from None
         self.replied += 1
 
     def reply_delete(self, key: str) -> None:
-        self._query.reply_del(key)
+        try:
+            self._query.reply_del(key)
+        except zenoh.ZError as err:
+            raise _bus_error(err, f"reply_delete on {key!r} to a query on {self.key_expr!r}") from None
         self.replied += 1
 
     def reply_err(self, reason: str) -> None:
-        self._query.reply_err(reason.encode())
+        try:
+            self._query.reply_err(reason.encode())
+        except zenoh.ZError as err:
+            raise _bus_error(err, f"reply_err to a query on {self.key_expr!r}") from None
         self.replied += 1
 
 
 Handler = Callable[[Request], Awaitable[None]]
+
+
+class LivelinessToken:
+    """A declared liveliness token; ``undeclare`` withdraws it (idempotent, never raises for a closed bus)."""
+
+    def __init__(self, token: zenoh.LivelinessToken, key: str) -> None:
+        self._token: zenoh.LivelinessToken | None = token
+        self.key = key
+
+    def undeclare(self) -> None:
+        tok, self._token = self._token, None
+        if tok is not None:
+            with contextlib.suppress(zenoh.ZError):
+                _undeclare(tok)
 
 
 class Bus:
@@ -403,9 +253,9 @@ class Bus:
         self.loop = loop
         self.waker = LoopWaker(loop)
         self.invalid: collections.Counter[str] = collections.Counter()
-        self._subs: list[_Stream[Any] | AliveWatch] = []
+        self._subs: list[DecodedStream[Any] | RawStream | AliveWatch] = []
         self._queryables: list[Any] = []
-        self._tokens: list[zenoh.LivelinessToken] = []
+        self._tokens: list[LivelinessToken] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._handlers: set[asyncio.Task[None]] = set()
         self._closed = False
@@ -421,6 +271,14 @@ class Bus:
         finally:
             await bus.close()
 
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _check_open(self, what: str) -> None:
+        if self._closed:
+            raise BusClosed(f"{what}: the bus is closed")
+
     async def close(self) -> None:
         if self._closed:
             return
@@ -432,14 +290,15 @@ class Bus:
         if self._handlers:
             await asyncio.gather(*self._handlers, return_exceptions=True)
         for tok in self._tokens:
-            with contextlib.suppress(Exception):
-                tok.undeclare()
+            tok.undeclare()
         try:
             async with asyncio.timeout(SESSION_CLOSE_TIMEOUT_S):
                 await asyncio.to_thread(self.session.close)
         except TimeoutError:
             log.error("zenoh session did not close within %.0f s; leaving it", SESSION_CLOSE_TIMEOUT_S)
             return  # zenoh may still call back: keep the waker's fd open (the process is ending)
+        except zenoh.ZError as err:
+            log.warning("closing the zenoh session failed: %s", err)
         self.waker.close()
 
     # --- errors ---------------------------------------------------------------------
@@ -453,6 +312,7 @@ class Bus:
 
     # --- writes ---------------------------------------------------------------------
     def new_timestamp(self) -> str:
+        self._check_open("new_timestamp")
         return str(self.session.new_timestamp())
 
     def put(
@@ -470,50 +330,77 @@ class Bus:
         pass ``block=True`` for records — and use the blackboard's acknowledged put for
         records that must not be lost. ``stored_timestamp`` (the blackboard re-publishing
         a committed write) travels as the ``ts=`` attachment; ``remote_only`` keeps the
-        sample away from this session's own subscribers.
+        sample away from this session's own subscribers. A typed key refuses another model
+        (TypeError).
         """
+        if self._closed:
+            raise BusClosed(f"put {key!r}: the bus is closed")
+        check_value(key, msg)
         payload = msg if isinstance(msg, bytes) else encode(msg)
-        if stored_timestamp is not None or remote_only:
-            att = TS_ATTACHMENT_PREFIX + stored_timestamp.encode() if stored_timestamp else None
-            self.session.put(
-                key,
-                payload,
-                encoding=JSON,
-                attachment=att,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                allowed_destination=zenoh.Locality.REMOTE if remote_only else None,
-            )
-            return stored_timestamp or ""
-        ts = self.session.new_timestamp()
-        pub = self._publishers.get(key)
-        if pub is None:
-            pub = self.session.declare_publisher(
-                key,
-                encoding=JSON,
-                congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
-            )
-            self._publishers[key] = pub
-        pub.put(payload, timestamp=ts)
+        try:
+            if stored_timestamp is not None or remote_only:
+                att = TS_ATTACHMENT_PREFIX + stored_timestamp.encode() if stored_timestamp else None
+                zts = None if stored_timestamp else self.session.new_timestamp()
+                self.session.put(
+                    key,
+                    payload,
+                    encoding=JSON,
+                    attachment=att,
+                    timestamp=zts,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                    allowed_destination=zenoh.Locality.REMOTE if remote_only else None,
+                )
+                return stored_timestamp or str(zts)
+            ts = self.session.new_timestamp()
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self.session.declare_publisher(
+                    key,
+                    encoding=JSON,
+                    congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+                )
+                self._publishers[key] = pub
+            pub.put(payload, timestamp=ts)
+        except zenoh.ZError as err:
+            raise _bus_error(err, f"put {key!r}") from None
         return str(ts)
 
     def delete(self, key: str) -> None:
-        self.session.delete(key, timestamp=self.session.new_timestamp())
+        self._check_open(f"delete {key!r}")
+        try:
+            self.session.delete(key, timestamp=self.session.new_timestamp())
+        except zenoh.ZError as err:
+            raise _bus_error(err, f"delete {key!r}") from None
 
     # --- reads ----------------------------------------------------------------------
+    @overload
+    def subscribe(
+        self, key_expr: Key[M], model: None = None, *, mode: Literal["latest", "fifo"] = "latest",
+        include_deletes: bool = False,
+    ) -> Subscription[M]: ...
+    @overload
+    def subscribe(
+        self, key_expr: str, model: type[M], *, mode: Literal["latest", "fifo"] = "latest",
+        include_deletes: bool = False,
+    ) -> Subscription[M]: ...
     def subscribe(
         self,
         key_expr: str,
-        model: type[M],
+        model: type[M] | None = None,
         *,
         mode: Literal["latest", "fifo"] = "latest",
         include_deletes: bool = False,
     ) -> Subscription[M]:
-        sub: Subscription[M] = Subscription(self, key_expr, model, mode=mode, include_deletes=include_deletes)
+        """Decoded samples under ``key_expr``; the model is the typed key's unless given."""
+        self._check_open(f"subscribe {key_expr!r}")
+        resolved = resolve_model(key_expr, model)
+        sub: Subscription[M] = Subscription(self, key_expr, resolved, mode=mode, include_deletes=include_deletes)
         self._subs.append(sub)
         return sub
 
     def subscribe_raw(self, key_expr: str, *, mode: Literal["latest", "fifo"] = "fifo") -> RawSubscription:
         """Samples as bytes (deletes included), for consumers that validate by key themselves."""
+        self._check_open(f"subscribe_raw {key_expr!r}")
         sub = RawSubscription(self, key_expr, mode=mode)
         self._subs.append(sub)
         return sub
@@ -524,9 +411,9 @@ class Bus:
         *,
         payload: BaseModel | bytes | None = None,
         timeout_s: float = 1.0,
-        target: zenoh.QueryTarget = zenoh.QueryTarget.ALL,
     ) -> list[RawSample | str]:
         """Replies as RawSample, or the error text for a ``reply_err``."""
+        self._check_open(f"query {selector!r}")
         loop = self.loop
         done: asyncio.Future[None] = loop.create_future()
         replies: list[RawSample | str] = []
@@ -550,15 +437,18 @@ class Bus:
             self.waker.call_soon(finish)
 
         body = None if payload is None else (payload if isinstance(payload, bytes) else encode(payload))
-        self.session.get(
-            selector,
-            zenoh.handlers.Callback(on_reply, on_done, indirect=False),
-            payload=body,
-            timeout=timeout_s,
-            target=target,
-            consolidation=zenoh.ConsolidationMode.NONE,
-            congestion_control=zenoh.CongestionControl.BLOCK,  # replies inherit it: none dropped
-        )
+        try:
+            self.session.get(
+                selector,
+                zenoh.handlers.Callback(on_reply, on_done, indirect=False),
+                payload=body,
+                timeout=timeout_s,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                congestion_control=zenoh.CongestionControl.BLOCK,  # replies inherit it: none dropped
+            )
+        except zenoh.ZError as err:
+            raise _bus_error(err, f"query {selector!r}") from None
         try:
             async with asyncio.timeout(timeout_s + 1.0):
                 await asyncio.shield(done)
@@ -566,31 +456,32 @@ class Bus:
             log.warning("query %s: zenoh did not finalise within %.1f s", selector, timeout_s + 1.0)
         return list(replies)  # a copy: a late reply after a timeout must not change what we return
 
+    @overload
+    async def query(
+        self, selector: Key[M], model: None = None, *, payload: BaseModel | bytes | None = None,
+        timeout_s: float = 1.0,
+    ) -> list[Received[M]]: ...
+    @overload
+    async def query(
+        self, selector: str, model: type[M], *, payload: BaseModel | bytes | None = None, timeout_s: float = 1.0
+    ) -> list[Received[M]]: ...
     async def query(
         self,
         selector: str,
-        model: type[M],
+        model: type[M] | None = None,
         *,
         payload: BaseModel | bytes | None = None,
         timeout_s: float = 1.0,
     ) -> list[Received[M]]:
         """Decoded replies; invalid ones are counted and dropped, error replies logged."""
-        out: list[Received[M]] = []
-        for r in await self.query_raw(selector, payload=payload, timeout_s=timeout_s):
-            if isinstance(r, str):
-                log.warning("query %s: error reply: %s", selector, r)
-                continue
-            if r.deleted:
-                continue
-            try:
-                out.append(Received(r.key, decode(r.key, r.payload, model), r.timestamp))
-            except PayloadError as err:
-                self.count_invalid(err)
-        return out
+        resolved = resolve_model(selector, model)
+        raws = await self.query_raw(selector, payload=payload, timeout_s=timeout_s)
+        return decode_replies(selector, raws, resolved, self.count_invalid)
 
     # --- queryables -----------------------------------------------------------------
     def serve(self, key_expr: str, handler: Handler, *, complete: bool = False) -> None:
         """Answer queries on ``key_expr`` with the coroutine ``handler`` (one task per query)."""
+        self._check_open(f"serve {key_expr!r}")
 
         def on_query(query: zenoh.Query) -> None:
             payload = query.payload
@@ -603,43 +494,37 @@ class Bus:
             )
             self.waker.call_soon(self._start_handler, handler, req)
 
-        q = self.session.declare_queryable(
-            key_expr, zenoh.handlers.Callback(on_query, indirect=False), complete=complete
-        )
+        try:
+            q = self.session.declare_queryable(
+                key_expr, zenoh.handlers.Callback(on_query, indirect=False), complete=complete
+            )
+        except zenoh.ZError as err:
+            raise _bus_error(err, f"serve {key_expr!r}") from None
         self._queryables.append(q)
 
     def _start_handler(self, handler: Handler, req: Request) -> None:
         if self._closed:
-            req._query.drop()
+            _drop(req._query)
             return
-        task = self.loop.create_task(self._run_handler(handler, req))
+        task = self.loop.create_task(
+            run_handler(handler, req, count_invalid=self.count_invalid, finalize=lambda: _drop(req._query))
+        )
         self._handlers.add(task)
         task.add_done_callback(self._handlers.discard)
 
-    async def _run_handler(self, handler: Handler, req: Request) -> None:
-        try:
-            await handler(req)
-        except asyncio.CancelledError:
-            raise
-        except PayloadError as err:
-            self.count_invalid(err)
-            with contextlib.suppress(Exception):
-                req.reply_err(str(err))
-        except Exception as err:
-            log.exception("handler for %s failed", req.key_expr)
-            with contextlib.suppress(Exception):
-                req.reply_err(f"{type(err).__name__}: {err}")
-        finally:
-            req._query.drop()  # finalise: the querier learns this queryable is done
-
     # --- liveliness -----------------------------------------------------------------
-    def declare_token(self, key: str) -> zenoh.LivelinessToken:
-        tok = self.session.liveliness().declare_token(key)
+    def declare_token(self, key: str) -> LivelinessToken:
+        self._check_open(f"declare_token {key!r}")
+        try:
+            tok = LivelinessToken(self.session.liveliness().declare_token(key), key)
+        except zenoh.ZError as err:
+            raise _bus_error(err, f"declare_token {key!r}") from None
         self._tokens.append(tok)
         return tok
 
     async def alive(self, selector: str, *, timeout_s: float = 1.0) -> set[str]:
         """Keys of the liveliness tokens alive now under ``selector``."""
+        self._check_open(f"alive {selector!r}")
         loop = self.loop
         done: asyncio.Future[None] = loop.create_future()
         keys: set[str] = set()
@@ -656,77 +541,68 @@ class Bus:
         def on_done() -> None:
             self.waker.call_soon(finish)
 
-        self.session.liveliness().get(
-            selector, zenoh.handlers.Callback(on_reply, on_done, indirect=False), timeout=timeout_s
-        )
+        try:
+            self.session.liveliness().get(
+                selector, zenoh.handlers.Callback(on_reply, on_done, indirect=False), timeout=timeout_s
+            )
+        except zenoh.ZError as err:
+            raise _bus_error(err, f"alive {selector!r}") from None
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(timeout_s + 1.0):
                 await asyncio.shield(done)
         return set(keys)
 
     def watch_alive(self, selector: str, *, history: bool = True) -> AliveWatch:
+        self._check_open(f"watch_alive {selector!r}")
         w = AliveWatch(self, selector, history=history)
         self._subs.append(w)
         return w
 
     async def wait_alive(self, keys: Iterable[str], *, timeout_s: float) -> None:
         """Return once every key has a live token; BusTimeout naming the missing ones."""
-        wanted = set(keys)
-        watch = self.watch_alive(self.keys.all_alive())
-        deadline = time.monotonic() + timeout_s
-        present: set[str] = set()
-        try:
-            while not wanted <= present:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise BusTimeout(f"not alive after {timeout_s} s: {sorted(wanted - present)}")
-                try:
-                    async with asyncio.timeout(left):
-                        key, is_alive = await watch.__anext__()
-                except TimeoutError:
-                    continue
-                if is_alive:
-                    present.add(key)
-                else:
-                    present.discard(key)
-        finally:
-            watch.close()
+        await wait_alive(self.watch_alive(self.keys.all_alive()), keys, timeout_s=timeout_s)
 
 
-class AliveWatch:
+class AliveWatch(AliveStream):
     """``async for key, alive in watch``: liveliness tokens appearing (True) and vanishing (False)."""
 
     def __init__(self, bus: Bus, selector: str, *, history: bool) -> None:
-        self._queue: collections.deque[tuple[str, bool]] = collections.deque()
-        self._event = asyncio.Event()
-        self._closed = False
+        super().__init__(selector)
+        push = self.push
 
         def on_sample(sample: zenoh.Sample) -> None:
             item = (str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
-            bus.waker.call_soon(self._push, item)
+            bus.waker.call_soon(push, item)
 
-        self._sub = bus.session.liveliness().declare_subscriber(
-            selector, zenoh.handlers.Callback(on_sample, indirect=False), history=history
-        )
+        try:
+            self._sub = bus.session.liveliness().declare_subscriber(
+                selector, zenoh.handlers.Callback(on_sample, indirect=False), history=history
+            )
+        except zenoh.ZError as err:
+            raise _bus_error(err, f"watch_alive {selector!r}") from None
 
-    def _push(self, item: tuple[str, bool]) -> None:
-        self._queue.append(item)
-        self._event.set()
+    def _release(self) -> None:
+        _undeclare(self._sub)
 
-    def __aiter__(self) -> AliveWatch:
-        return self
 
-    async def __anext__(self) -> tuple[str, bool]:
-        while not self._queue:
-            if self._closed:
-                raise StopAsyncIteration
-            self._event.clear()
-            await self._event.wait()
-        return self._queue.popleft()
+ZenohBus = Bus
 
-    def close(self) -> None:
-        if not self._closed:
-            self._closed = True
-            self._event.set()
-            with contextlib.suppress(Exception):
-                self._sub.undeclare()
+if TYPE_CHECKING:
+    def _satisfies_protocol(bus: Bus) -> MessageBus:
+        return bus
+
+
+__all__ = [
+    "TS_ATTACHMENT_PREFIX",
+    "AliveWatch",
+    "Bus",
+    "Handler",
+    "LivelinessToken",
+    "RawSample",
+    "RawSubscription",
+    "Received",
+    "Request",
+    "Subscription",
+    "ZenohBus",
+    "ts_order",
+]

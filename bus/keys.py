@@ -1,8 +1,18 @@
 """Every zenoh key microfab uses, built in one place (DESIGN.md, "Keys").
 
 Requires: a site id. Provides: ``Keys(site)`` whose methods return validated key strings
-under ``fab/<site>/``, wildcard selectors for the collections, a parser, and the set of
-keys the blackboard stores. Call sites never f-string keys.
+under ``fab/<site>/``, wildcard selectors for the collections, a parser, and what every key
+holds (``Keys.model_for``, ``Keys.is_stored``: both read ``bus.messages.KEY_SPECS``). Call sites
+never f-string keys.
+
+Typed keys: a key (or selector) that holds one model is a ``Key[M]`` — a ``str`` with the same
+value that also carries ``.model`` — so ``bus.subscribe(keys.posture(r))``,
+``bb.get(keys.task(t))`` and ``bus.query(keys.all_bids("robot"))`` take the model from the key,
+and type-check as ``Received[Posture]``, ``Received[TaskRecord]``, ``Received[BidReply]``.
+``resolve_model`` is the one rule every bus and the blackboard client apply: the model passed
+explicitly (still accepted) must be the key's; ``check_value`` refuses a put of another model.
+Keys of several models or none (``events``, ``alive``, ``everything``, the generic
+``robot(id, leaf)``) stay plain ``str`` and need the model passed.
 
 Layout::
 
@@ -24,9 +34,30 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Generic, Literal, TypeVar, overload
 
+from pydantic import BaseModel
+
+from bus.messages import (
+    AwardReply,
+    BidReply,
+    BlackboardAck,
+    BlackboardStats,
+    Clock,
+    KeySpec,
+    MachineState,
+    OrderState,
+    PathMsg,
+    Posture,
+    PredictionMsg,
+    RobotCmd,
+    RobotState,
+    TaskRecord,
+    TrajectoryMsg,
+    key_spec,
+)
 from fabcore.errors import KeyExprError
+from fabcore.scenario import Scenario
 
 ROOT = "fab"
 _ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
@@ -34,7 +65,57 @@ _ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 AgentKind = Literal["robot", "machine", "order", "plant", "blackboard", "router", "launcher"]
 AGENT_KINDS: tuple[str, ...] = ("robot", "machine", "order", "plant", "blackboard", "router", "launcher")
 ROBOT_LEAVES = ("posture", "cmd", "path", "trajectory", "prediction", "state", "bid", "award")
-STORED_ROBOT_LEAVES = frozenset({"posture", "path", "trajectory", "prediction", "state"})
+STORED_ROBOT_LEAVES = frozenset(leaf for leaf in ROBOT_LEAVES if key_spec("robot", leaf).stored)
+StateKind = Literal["robot", "machine", "order"]
+BidderKind = Literal["robot", "machine"]
+
+M = TypeVar("M", bound=BaseModel)
+M_co = TypeVar("M_co", bound=BaseModel, covariant=True)
+
+
+class Key(str, Generic[M_co]):
+    """A key or selector string that knows the model of the values under it (``.model``).
+
+    Equal to, hashed like and usable wherever the plain ``str`` of the same value is (zenoh, dicts,
+    JSON); string operations return plain ``str``."""
+
+    model: type[M_co]  # covariant: a list of keys of several models is a list of Key[BaseModel]
+
+    def __new__(cls, value: str, model: type[M_co]) -> Key[M_co]:
+        self = super().__new__(cls, value)
+        self.model = model
+        return self
+
+    def __getnewargs__(self) -> tuple[str, type[M_co]]:  # type: ignore[override]  # pickling
+        return (str(self), self.model)
+
+
+def key_model(key: str) -> type[BaseModel] | None:
+    """The model a typed key carries, None for a plain ``str``."""
+    return key.model if isinstance(key, Key) else None
+
+
+def resolve_model(key: str, model: type[M] | None) -> type[M]:
+    """The model to decode values under ``key`` with: ``model`` if given, else the key's.
+
+    TypeError if neither names one, or if both do and they differ (the caller's model would
+    silently drop every value of the key's model as invalid)."""
+    carried: type[Any] | None = key_model(key)
+    if model is None:
+        if carried is None:
+            raise TypeError(f"{key!r} carries no model: pass the model to decode its values with")
+        return carried
+    if carried is not None and model is not carried:
+        raise TypeError(f"{key!r} holds {carried.__name__} values, not {model.__name__}")
+    return model
+
+
+def check_value(key: str, msg: BaseModel | bytes) -> None:
+    """TypeError if ``msg`` is a model other than the one ``key`` holds (bytes always pass: the
+    receivers validate them)."""
+    carried = key_model(key)
+    if carried is not None and not isinstance(msg, (carried, bytes)):
+        raise TypeError(f"{key!r} holds {carried.__name__} values, not {type(msg).__name__}")
 
 
 def check_id(what: str, value: str) -> str:
@@ -61,48 +142,74 @@ class Keys:
         self.site = check_id("site", site)
         self.prefix = f"{ROOT}/{self.site}"
 
-    # Concrete keys ----------------------------------------------------------------
-    def scenario(self) -> str:
-        return f"{self.prefix}/scenario"
+    @staticmethod
+    def _typed(value: str, kind: str, leaf: str | None) -> Key[Any]:
+        model = key_spec(kind, leaf).model
+        assert model is not None, (kind, leaf)
+        return Key(value, model)
 
-    def clock(self) -> str:
-        return f"{self.prefix}/clock"
-
-    def robot(self, robot_id: str, leaf: str) -> str:
+    def _robot(self, robot_id: str, leaf: str) -> str:
         if leaf not in ROBOT_LEAVES:
             raise KeyExprError(f"unknown robot key leaf {leaf!r}; expected one of {ROBOT_LEAVES}")
         return f"{self.prefix}/robot/{check_id('robot id', robot_id)}/{leaf}"
 
-    def posture(self, robot_id: str) -> str:
-        return self.robot(robot_id, "posture")
+    # Concrete keys ----------------------------------------------------------------
+    def scenario(self) -> Key[Scenario]:
+        return Key(f"{self.prefix}/scenario", Scenario)
 
-    def cmd(self, robot_id: str) -> str:
-        return self.robot(robot_id, "cmd")
+    def clock(self) -> Key[Clock]:
+        return Key(f"{self.prefix}/clock", Clock)
 
-    def path(self, robot_id: str) -> str:
-        return self.robot(robot_id, "path")
+    def robot(self, robot_id: str, leaf: str) -> str:
+        """Any robot key by its leaf, untyped (the leaf is only known at run time); prefer
+        ``posture``, ``cmd``, … which are typed."""
+        return self._robot(robot_id, leaf)
 
-    def trajectory(self, robot_id: str) -> str:
-        return self.robot(robot_id, "trajectory")
+    def posture(self, robot_id: str) -> Key[Posture]:
+        return Key(self._robot(robot_id, "posture"), Posture)
 
-    def prediction(self, robot_id: str) -> str:
-        return self.robot(robot_id, "prediction")
+    def cmd(self, robot_id: str) -> Key[RobotCmd]:
+        return Key(self._robot(robot_id, "cmd"), RobotCmd)
 
-    def state(self, kind: Literal["robot", "machine", "order"], entity_id: str) -> str:
+    def path(self, robot_id: str) -> Key[PathMsg]:
+        return Key(self._robot(robot_id, "path"), PathMsg)
+
+    def trajectory(self, robot_id: str) -> Key[TrajectoryMsg]:
+        return Key(self._robot(robot_id, "trajectory"), TrajectoryMsg)
+
+    def prediction(self, robot_id: str) -> Key[PredictionMsg]:
+        return Key(self._robot(robot_id, "prediction"), PredictionMsg)
+
+    @overload
+    def state(self, kind: Literal["robot"], entity_id: str) -> Key[RobotState]: ...
+    @overload
+    def state(self, kind: Literal["machine"], entity_id: str) -> Key[MachineState]: ...
+    @overload
+    def state(self, kind: Literal["order"], entity_id: str) -> Key[OrderState]: ...
+    def state(self, kind: StateKind, entity_id: str) -> Key[Any]:
         if kind not in ("robot", "machine", "order"):
             raise KeyExprError(f"no state key for kind {kind!r}")
-        return f"{self.prefix}/{kind}/{check_id(f'{kind} id', entity_id)}/state"
+        return self._typed(f"{self.prefix}/{kind}/{check_id(f'{kind} id', entity_id)}/state", kind, "state")
 
-    def bid(self, kind: Literal["robot", "machine"], entity_id: str) -> str:
-        return f"{self.prefix}/{kind}/{check_id(f'{kind} id', entity_id)}/bid"
+    def bid(self, kind: BidderKind, entity_id: str) -> Key[BidReply]:
+        """The queryable a bidder answers calls for bids on (replies: ``BidReply``)."""
+        return Key(f"{self.prefix}/{self._bidder(kind)}/{check_id(f'{kind} id', entity_id)}/bid", BidReply)
 
-    def award(self, kind: Literal["robot", "machine"], entity_id: str) -> str:
-        return f"{self.prefix}/{kind}/{check_id(f'{kind} id', entity_id)}/award"
+    def award(self, kind: BidderKind, entity_id: str) -> Key[AwardReply]:
+        """The queryable a bidder answers awards on (replies: ``AwardReply``)."""
+        return Key(f"{self.prefix}/{self._bidder(kind)}/{check_id(f'{kind} id', entity_id)}/award", AwardReply)
 
-    def task(self, task_id: str) -> str:
-        return f"{self.prefix}/task/{check_id('task id', task_id)}"
+    @staticmethod
+    def _bidder(kind: str) -> str:
+        if kind not in ("robot", "machine"):
+            raise KeyExprError(f"no bid or award key for kind {kind!r}")
+        return kind
+
+    def task(self, task_id: str) -> Key[TaskRecord]:
+        return Key(f"{self.prefix}/task/{check_id('task id', task_id)}", TaskRecord)
 
     def events(self, source: str) -> str:
+        """Events of ``source`` (several models: decode with ``bus.messages.EVENT_ADAPTER``)."""
         return f"{self.prefix}/events/{check_id('event source', source)}"
 
     def alive(self, kind: str, entity_id: str) -> str:
@@ -110,29 +217,58 @@ class Keys:
             raise KeyExprError(f"unknown agent kind {kind!r}; expected one of {AGENT_KINDS}")
         return f"{self.prefix}/alive/{kind}/{check_id(f'{kind} id', entity_id)}"
 
-    def blackboard_put(self) -> str:
-        return f"{self.prefix}/@blackboard/put"
+    def blackboard_put(self) -> Key[BlackboardAck]:
+        """The blackboard's acknowledged put (query payload ``BlackboardPut``, reply ``BlackboardAck``)."""
+        return Key(f"{self.prefix}/@blackboard/put", BlackboardAck)
 
-    def blackboard_stats(self) -> str:
-        return f"{self.prefix}/@blackboard/stats"
+    def blackboard_stats(self) -> Key[BlackboardStats]:
+        return Key(f"{self.prefix}/@blackboard/stats", BlackboardStats)
 
     # Selectors --------------------------------------------------------------------
     def everything(self) -> str:
         return f"{self.prefix}/**"
 
+    @overload
+    def all_robots(self, leaf: Literal["posture"]) -> Key[Posture]: ...
+    @overload
+    def all_robots(self, leaf: Literal["cmd"]) -> Key[RobotCmd]: ...
+    @overload
+    def all_robots(self, leaf: Literal["path"]) -> Key[PathMsg]: ...
+    @overload
+    def all_robots(self, leaf: Literal["trajectory"]) -> Key[TrajectoryMsg]: ...
+    @overload
+    def all_robots(self, leaf: Literal["prediction"]) -> Key[PredictionMsg]: ...
+    @overload
+    def all_robots(self, leaf: Literal["state"]) -> Key[RobotState]: ...
+    @overload
+    def all_robots(self, leaf: Literal["bid"]) -> Key[BidReply]: ...
+    @overload
+    def all_robots(self, leaf: Literal["award"]) -> Key[AwardReply]: ...
+    @overload
+    def all_robots(self, leaf: str) -> str: ...
     def all_robots(self, leaf: str) -> str:
+        """``robot/*/<leaf>``, typed by the leaf (a leaf known only at run time: a ``str`` statically,
+        a ``Key`` of the leaf's model at run time)."""
         if leaf not in ROBOT_LEAVES:
             raise KeyExprError(f"unknown robot key leaf {leaf!r}")
-        return f"{self.prefix}/robot/*/{leaf}"
+        return self._typed(f"{self.prefix}/robot/*/{leaf}", "robot", leaf)
 
-    def all_bids(self, kind: Literal["robot", "machine"]) -> str:
-        return f"{self.prefix}/{kind}/*/bid"
+    def all_bids(self, kind: BidderKind) -> Key[BidReply]:
+        return Key(f"{self.prefix}/{self._bidder(kind)}/*/bid", BidReply)
 
-    def all_states(self, kind: Literal["robot", "machine", "order"]) -> str:
-        return f"{self.prefix}/{kind}/*/state"
+    @overload
+    def all_states(self, kind: Literal["robot"]) -> Key[RobotState]: ...
+    @overload
+    def all_states(self, kind: Literal["machine"]) -> Key[MachineState]: ...
+    @overload
+    def all_states(self, kind: Literal["order"]) -> Key[OrderState]: ...
+    def all_states(self, kind: StateKind) -> Key[Any]:
+        if kind not in ("robot", "machine", "order"):
+            raise KeyExprError(f"no state key for kind {kind!r}")
+        return self._typed(f"{self.prefix}/{kind}/*/state", kind, "state")
 
-    def all_tasks(self) -> str:
-        return f"{self.prefix}/task/*"
+    def all_tasks(self) -> Key[TaskRecord]:
+        return Key(f"{self.prefix}/task/*", TaskRecord)
 
     def all_events(self) -> str:
         return f"{self.prefix}/events/*"
@@ -157,7 +293,7 @@ class Keys:
             return ParsedKey(head, None, None)
         if head in ("robot", "machine", "order") and len(parts) == 3:
             check_id(f"{head} id", parts[1])
-            allowed = ROBOT_LEAVES if head == "robot" else ("state", "bid", "award")
+            allowed: tuple[str, ...] = ROBOT_LEAVES if head == "robot" else ("state", "bid", "award")
             if head == "order":
                 allowed = ("state",)
             if parts[2] not in allowed:
@@ -173,13 +309,16 @@ class Keys:
             return ParsedKey("blackboard", None, parts[1])
         raise KeyExprError(f"unknown key {key!r}")
 
+    def spec(self, key: str) -> KeySpec:
+        """What a concrete key of this site holds (``bus.messages.KEY_SPECS``); KeyExprError for a key
+        ``parse`` refuses."""
+        p = self.parse(key)
+        return key_spec(p.kind, p.leaf)
+
+    def model_for(self, key: str) -> type[BaseModel] | None:
+        """The model held under a concrete key, or None for keys without one (events, alive)."""
+        return self.spec(key).model
+
     def is_stored(self, key: str) -> bool:
         """True for the keys the blackboard keeps (DESIGN.md's 'stored' column)."""
-        p = self.parse(key)
-        if p.kind == "scenario" or p.kind == "task":
-            return True
-        if p.kind == "robot":
-            return p.leaf in STORED_ROBOT_LEAVES
-        if p.kind in ("machine", "order"):
-            return p.leaf == "state"
-        return False
+        return self.spec(key).stored

@@ -1,20 +1,26 @@
 """Wire models: every payload on the bus is one of these, JSON-encoded, with a schema version.
 
 Requires: pydantic. Provides: frozen, ``extra="forbid"`` models with units in field names,
-``encode``/``decode`` helpers and ``model_for_key`` (which model a stored key holds; the
-blackboard validates with it). NaN and infinities are refused everywhere.
+``encode``/``decode`` helpers, the status literals (``TaskStatus``, ``RobotStatus``,
+``MachineStatus``, ``OrderStatus``), ``TaskRecord.transition`` (the one legal way to move a task
+to its next status) and ``KEY_SPECS``: the one table of which model every key holds and whether
+the blackboard stores it (``model_for``, ``bus.keys.Keys.is_stored`` and the typed keys of
+``bus.keys`` all read it). NaN and infinities are refused everywhere.
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal, TypeVar
+import enum
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Annotated, Any, Final, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
-from fabcore.errors import PayloadError
+from fabcore.errors import IllegalTransition, PayloadError
 from fabcore.scenario import Scenario
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION: Literal[1] = 1
 
 Id = Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]{1,64}$")]
 Cell = tuple[int, int]
@@ -29,6 +35,13 @@ class Message(BaseModel):
 
 
 M = TypeVar("M", bound=BaseModel)
+
+# --- statuses -----------------------------------------------------------------------------
+TaskKind = Literal["transport", "process"]
+TaskStatus = Literal["open", "awarded", "picked_up", "delivered", "processing", "done", "failed"]
+RobotStatus = Literal["idle", "to_pickup", "loading", "to_dropoff", "unloading", "parking", "failed"]
+MachineStatus = Literal["idle", "waiting_for_part", "busy", "waiting_for_pickup"]
+OrderStatus = Literal["waiting", "running", "done", "failed"]
 
 
 # --- plant ------------------------------------------------------------------------------
@@ -150,7 +163,7 @@ class PredictionMsg(Message):
 
 class RobotState(Message):
     robot_id: Id
-    status: Literal["idle", "to_pickup", "loading", "to_dropoff", "unloading", "parking", "failed"]
+    status: RobotStatus
     task_id: str | None = None
     queue: list[str] = []
     t_s: float
@@ -160,7 +173,7 @@ class RobotState(Message):
 
 class MachineState(Message):
     machine_id: Id
-    status: Literal["idle", "waiting_for_part", "busy", "waiting_for_pickup"]
+    status: MachineStatus
     current: str | None = None
     queue: list[str] = []
     t_s: float
@@ -169,7 +182,7 @@ class MachineState(Message):
 
 class OrderState(Message):
     order_id: Id
-    status: Literal["waiting", "running", "done", "failed"]
+    status: OrderStatus
     parts_done: int = 0
     quantity: int
     spent: float = 0.0
@@ -178,15 +191,44 @@ class OrderState(Message):
     reason: str = ""
 
 
+class _Keep(enum.Enum):
+    """Marks an argument of ``TaskRecord.transition`` that leaves its field as it is."""
+
+    KEEP = "keep"
+
+
+KEEP: Final = _Keep.KEEP
+
+# The lifecycle of a task: which status may follow which. "open" may follow "open" (an order re-writes
+# its pre-award copy after a declined award), "awarded" and "picked_up" (a lost robot's task is re-opened).
+TASK_TRANSITIONS: Mapping[TaskStatus, frozenset[TaskStatus]] = {
+    "open": frozenset({"open", "awarded", "failed"}),
+    "awarded": frozenset({"open", "picked_up", "processing", "failed"}),
+    "picked_up": frozenset({"open", "delivered", "failed"}),
+    "processing": frozenset({"done", "failed"}),
+    "delivered": frozenset(),
+    "done": frozenset(),
+    "failed": frozenset(),
+}
+_STATUSES_OF_KIND: Mapping[TaskKind, frozenset[TaskStatus]] = {
+    "transport": frozenset({"open", "awarded", "picked_up", "delivered", "failed"}),
+    "process": frozenset({"open", "awarded", "processing", "done", "failed"}),
+}
+# Statuses only the task's holder reaches: the assignee must stay the one the task was awarded to.
+_HOLDER_STATUSES: frozenset[TaskStatus] = frozenset({"picked_up", "delivered", "processing", "done"})
+
+
 class TaskRecord(Message):
-    """A transport or processing task and its lifecycle. Always written with acknowledged puts."""
+    """A transport or processing task and its lifecycle. Always written with acknowledged puts.
+
+    Move it on with ``transition`` only (the legal steps are ``TASK_TRANSITIONS``)."""
 
     task_id: Id
-    kind: Literal["transport", "process"]
+    kind: TaskKind
     order_id: Id
     part: int = Field(ge=0)
     step: str | None = None
-    status: Literal["open", "awarded", "picked_up", "delivered", "processing", "done", "failed"]
+    status: TaskStatus
     assignee: str | None = None
     source: str | None = None
     target: str | None = None
@@ -196,6 +238,61 @@ class TaskRecord(Message):
         default_factory=list, description="(t_s, status, assignee) transitions"
     )
     reason: str = ""
+
+    def transition(
+        self,
+        status: TaskStatus,
+        *,
+        t_s: float,
+        assignee: str | None,
+        price: float | _Keep | None = KEEP,
+        round: int | _Keep = KEEP,
+        reason: str | _Keep = KEEP,
+    ) -> TaskRecord:
+        """A copy moved to ``status`` at simulated time ``t_s``, held by ``assignee``, with the history
+        entry ``(t_s, status, assignee)`` appended; ``price``, ``round`` and ``reason`` change only when
+        given. The copy is validated like a received record.
+
+        Refuses (``IllegalTransition``) a step ``TASK_TRANSITIONS`` does not allow, a status of the
+        other kind of task (``picked_up``/``delivered`` are transport's, ``processing``/``done``
+        process'), an open task with an assignee, an awarded one without, and a holder's step
+        (picked up, delivered, processing, done) by anyone but the holder. Time is not checked: agents
+        read the plant's clock at slightly different moments.
+        """
+        refuse = self._refusal(status, assignee)
+        if refuse:
+            raise IllegalTransition(self.task_id, self.status, status, refuse)
+        data = dict(self.__dict__)
+        data.update(status=status, assignee=assignee, history=[*self.history, (t_s, status, assignee)])
+        if price is not KEEP:
+            data["price"] = price
+        if round is not KEEP:
+            data["round"] = round
+        if reason is not KEEP:
+            data["reason"] = reason
+        try:
+            return TaskRecord.model_validate(data)
+        except ValidationError as err:
+            first = err.errors()[0]
+            loc = ".".join(str(p) for p in first["loc"]) or "(top level)"
+            raise IllegalTransition(self.task_id, self.status, status, f"{loc}: {first['msg']}") from None
+
+    def _refusal(self, status: TaskStatus, assignee: str | None) -> str:
+        """Why ``status`` may not follow, or "" if it may."""
+        allowed = TASK_TRANSITIONS.get(self.status, frozenset())
+        if not allowed:
+            return f"{self.status!r} is final"
+        if status not in allowed:
+            return f"{self.status!r} may be followed by {sorted(allowed)} only"
+        if status not in _STATUSES_OF_KIND[self.kind]:
+            return f"a {self.kind} task has no status {status!r}"
+        if status == "open" and assignee is not None:
+            return "an open task has no assignee"
+        if status == "awarded" and assignee is None:
+            return "an award names its assignee"
+        if status in _HOLDER_STATUSES and (assignee is None or assignee != self.assignee):
+            return f"only the holder {self.assignee!r} moves it on, not {assignee!r}"
+        return ""
 
 
 class Announce(Message):
@@ -283,28 +380,45 @@ def decode(key: str, payload: bytes, model: type[M]) -> M:
         raise PayloadError(key, f"not JSON: {err}") from None
 
 
-_ROBOT_LEAF_MODELS: dict[str, type[BaseModel]] = {
-    "posture": Posture,
-    "cmd": RobotCmd,
-    "path": PathMsg,
-    "trajectory": TrajectoryMsg,
-    "prediction": PredictionMsg,
-    "state": RobotState,
+@dataclass(frozen=True, slots=True)
+class KeySpec:
+    """What a key holds: its model (None: no single model, e.g. events of several kinds, liveliness
+    tokens) and whether the blackboard stores it (DESIGN.md's "stored" column)."""
+
+    model: type[BaseModel] | None
+    stored: bool
+
+
+NO_SPEC = KeySpec(None, False)
+
+# The one table: (kind, leaf) of a parsed key -> what it holds. Queryable keys (bid, award, the
+# blackboard's put and stats) hold the model of their replies.
+KEY_SPECS: Mapping[tuple[str, str | None], KeySpec] = {
+    ("scenario", None): KeySpec(Scenario, True),
+    ("clock", None): KeySpec(Clock, False),
+    ("robot", "posture"): KeySpec(Posture, True),
+    ("robot", "cmd"): KeySpec(RobotCmd, False),
+    ("robot", "path"): KeySpec(PathMsg, True),
+    ("robot", "trajectory"): KeySpec(TrajectoryMsg, True),
+    ("robot", "prediction"): KeySpec(PredictionMsg, True),
+    ("robot", "state"): KeySpec(RobotState, True),
+    ("robot", "bid"): KeySpec(BidReply, False),
+    ("robot", "award"): KeySpec(AwardReply, False),
+    ("machine", "state"): KeySpec(MachineState, True),
+    ("machine", "bid"): KeySpec(BidReply, False),
+    ("machine", "award"): KeySpec(AwardReply, False),
+    ("order", "state"): KeySpec(OrderState, True),
+    ("task", None): KeySpec(TaskRecord, True),
+    ("blackboard", "put"): KeySpec(BlackboardAck, False),
+    ("blackboard", "stats"): KeySpec(BlackboardStats, False),
 }
 
 
+def key_spec(kind: str, leaf: str | None) -> KeySpec:
+    """What a parsed key (kind, leaf) holds; ``NO_SPEC`` for keys not in the table."""
+    return KEY_SPECS.get((kind, leaf), NO_SPEC)
+
+
 def model_for(kind: str, leaf: str | None) -> type[BaseModel] | None:
-    """The model stored under a parsed key (kind, leaf), or None for keys without one."""
-    if kind == "scenario":
-        return Scenario
-    if kind == "task":
-        return TaskRecord
-    if kind == "robot" and leaf is not None:
-        return _ROBOT_LEAF_MODELS.get(leaf)
-    if kind == "machine" and leaf == "state":
-        return MachineState
-    if kind == "order" and leaf == "state":
-        return OrderState
-    if kind == "clock":
-        return Clock
-    return None
+    """The model held under a parsed key (kind, leaf), or None for keys without one."""
+    return key_spec(kind, leaf).model

@@ -3,10 +3,13 @@
     MicrofabError
     ├── ScenarioError            invalid scenario file (names the file and the field)
     ├── BusError                 zenoh session, key or transport problem
-    │   ├── KeyExprError         a key outside the site, or a wildcard where a concrete key is needed
+    │   ├── KeyExprError         a malformed key expression, a key outside the site, or a wildcard where
+    │   │                        a concrete key is needed
     │   ├── PayloadError         a payload that fails validation (names the key and the reason)
-    │   └── BusTimeout           a query or acknowledged write that got no answer in time
+    │   ├── BusTimeout           a query or acknowledged write that got no answer in time
+    │   └── BusClosed            a put, query or declaration on a bus that was closed
     ├── BlackboardError          the storage refused or could not commit a write
+    ├── IllegalTransition        a task record asked to move to a status its lifecycle does not allow
     ├── PlantError               the MuJoCo plant could not be built or stepped
     ├── PlanningError            grid planning failed
     │   ├── StartBlocked         the start cell is an obstacle
@@ -34,7 +37,8 @@ class BusError(MicrofabError):
 
 
 class KeyExprError(BusError):
-    """A key outside ``fab/<site>/``, malformed, or a wildcard where a concrete key is needed."""
+    """A malformed key expression, a key outside ``fab/<site>/``, or a wildcard where a concrete key is
+    needed."""
 
 
 class PayloadError(BusError):
@@ -50,8 +54,24 @@ class BusTimeout(BusError):
     """A query or acknowledged write that got no answer within its timeout."""
 
 
+class BusClosed(BusError):
+    """A put, delete, query or declaration on a bus (zenoh session) that was already closed."""
+
+
 class BlackboardError(MicrofabError):
     """The blackboard refused or could not commit a write."""
+
+
+class IllegalTransition(MicrofabError):
+    """A task record asked to move to a status its lifecycle does not allow (names the task, the
+    statuses and the reason)."""
+
+    def __init__(self, task_id: str, from_status: str, to_status: str, reason: str) -> None:
+        super().__init__(f"task {task_id!r}: {from_status} -> {to_status} refused: {reason}")
+        self.task_id = task_id
+        self.from_status = from_status
+        self.to_status = to_status
+        self.reason = reason
 
 
 class PlantError(MicrofabError):

@@ -31,6 +31,7 @@ from typing import Literal
 from blackboard.client import Blackboard
 from bus.bridge import Bus
 from bus.messages import Clock, ContactEvent, Posture, RobotCmd, RobotDropped
+from bus.protocol import MessageBus
 from bus.session import BusSettings
 from fabcore.errors import PlantError, ScenarioError
 from fabcore.scenario import Scenario, load_scenario
@@ -107,7 +108,7 @@ class TickGate:
 
 
 class PlantNode:
-    def __init__(self, bus: Bus, sim: PlantSim, scenario: Scenario, *, settings: PlantNodeSettings) -> None:
+    def __init__(self, bus: MessageBus, sim: PlantSim, scenario: Scenario, *, settings: PlantNodeSettings) -> None:
         self.bus = bus
         self.sim = sim
         self.scenario = scenario
@@ -247,7 +248,7 @@ class _Finished(Exception):
     """Raised inside the task group to end its sibling tasks when the clock loop is done."""
 
 
-async def load_plant_scenario(bus: Bus, path: Path | None) -> Scenario:
+async def load_plant_scenario(bus: MessageBus, path: Path | None) -> Scenario:
     if path is not None:
         return load_scenario(path)
     got = await Blackboard(bus).get(bus.keys.scenario(), Scenario)

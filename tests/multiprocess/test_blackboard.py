@@ -137,10 +137,11 @@ def test_malformed_payloads_are_counted_and_good_keys_still_served(cell_bb: Cell
             assert await bb.get(w.keys.posture("R1"), Posture) is None
             # A wildcard put is refused; an invalid acknowledged put is refused with a reason.
             w.put("fab/test/order/*/state", order_state(3), block=True)
-            with pytest.raises(BlackboardError, match=r"schema|OrderState|refused"):
-                await bb.put_acked(w.keys.state("order", "O1"),
-                                   Posture(robot_id="R1", k=0, t_s=0, x_m=0, y_m=0, yaw_rad=0, v_mps=0,
-                                           omega_radps=0))
+            wrong = Posture(robot_id="R1", k=0, t_s=0, x_m=0, y_m=0, yaw_rad=0, v_mps=0, omega_radps=0)
+            with pytest.raises(TypeError, match="OrderState"):  # the typed key refuses it before it leaves
+                await bb.put_acked(w.keys.state("order", "O1"), wrong)
+            with pytest.raises(BlackboardError, match=r"schema|OrderState|refused"):  # the plain key: the server
+                await bb.put_acked(str(w.keys.state("order", "O1")), wrong)
             for _ in range(100):
                 s = await stats(w)
                 if s.refused >= 1:

@@ -73,14 +73,15 @@ def test_query_reaches_a_coroutine_handler_and_errors_become_error_replies() -> 
             a.serve(a.keys.bid("robot", "R2"), broken)
             await settle()
             cmd = RobotCmd(robot_id="R1", k=42, v_mps=0.0, omega_radps=0.0)
-            replies = await b.query(b.keys.bid("robot", "R1"), Posture, payload=cmd, timeout_s=2)
+            # str(): the plain key, which carries no model (a bid key's replies are BidReply)
+            replies = await b.query(str(b.keys.bid("robot", "R1")), Posture, payload=cmd, timeout_s=2)
             assert [r.v.k for r in replies] == [42]
             raw = await b.query_raw(b.keys.bid("robot", "R2"), payload=cmd, timeout_s=2)
             assert len(raw) == 1 and isinstance(raw[0], str) and "boom" in raw[0]
             # A malformed query payload is an error reply too; the queryable keeps serving.
             raw = await b.query_raw(b.keys.bid("robot", "R1"), payload=b"nope", timeout_s=2)
             assert isinstance(raw[0], str) and "invalid payload" in raw[0]
-            replies = await b.query(b.keys.bid("robot", "R1"), Posture, payload=cmd, timeout_s=2)
+            replies = await b.query(str(b.keys.bid("robot", "R1")), Posture, payload=cmd, timeout_s=2)
             assert len(replies) == 1
 
     run(main(), 60)
@@ -95,7 +96,7 @@ def test_query_returns_as_soon_as_every_queryable_answered() -> None:
             a.serve(a.keys.bid("robot", "R1"), answer)
             await settle()
             t0 = time.monotonic()
-            replies = await b.query(b.keys.all_bids("robot"), Posture, timeout_s=5.0)
+            replies = await b.query(str(b.keys.all_bids("robot")), Posture, timeout_s=5.0)
             assert len(replies) == 1
             assert time.monotonic() - t0 < 2.0, "the query waited for its timeout instead of finishing"
 

@@ -1,6 +1,9 @@
 from pathlib import Path
 
+import pytest
+
 from blackboard.store import Store
+from fabcore.errors import KeyExprError
 
 
 def ts(t: int, zid: str = "aa") -> str:
@@ -46,3 +49,20 @@ def test_match_wildcards(tmp_path: Path) -> None:
     assert len(s.match("fab/d/robot/*/posture")) == 3
     assert len(s.match("fab/d/**")) == 4
     assert [k for k, _ in s.match("fab/d/task/T1")] == ["fab/d/task/T1"]
+
+
+def test_match_refuses_a_malformed_key_expression_with_a_typed_error() -> None:
+    s = Store(None)
+    s.apply_put("fab/d/task/T1", b"{}", ts(1))
+    with pytest.raises(KeyExprError):
+        s.match("fab/d/**/**")
+    assert s.match("fab/d/@blackboard/*") == []  # a verbatim @ chunk matches only itself
+
+
+def test_a_memory_store_commits_but_keeps_nothing_after_close() -> None:
+    s = Store(None)
+    s.apply_put("k", b"v", ts(1))
+    s.commit()
+    assert not s.dirty and s.get("k") is not None and s.path is None
+    s.close()
+    assert len(Store(None)) == 0
