@@ -21,7 +21,7 @@ import logging
 import math
 import time
 from collections.abc import AsyncIterator, Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 from agents.base import AgentContext, AgentSettings, SimClock
@@ -51,7 +51,7 @@ class InProcessSettings:
     plant: PlantKind = "kinematic"
     max_rtf: float | None = 30.0
     max_sim_s: float = 1800.0
-    robot_params: RobotParams | None = None
+    robot_params: RobotParams | None = None  # default: the scenario's, solving inline (one loop for all)
 
 
 @dataclass
@@ -149,7 +149,8 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
                 if kind == "machine":
                     agent = MachineAgent(ctx=ctx, spec=scenario.machine(agent_id))
                 elif kind == "robot":
-                    agent = RobotAgent(ctx, scenario.robot(agent_id), params=st.robot_params)
+                    params = st.robot_params or replace(RobotParams.from_scenario(scenario), solve_off_loop=False)
+                    agent = RobotAgent(ctx, scenario.robot(agent_id), params=params)
                 else:
                     agent = OrderAgent(ctx=ctx, spec=scenario.order(agent_id))
                 agents.append((f"{kind}-{agent_id}", agent, ctx))

@@ -137,7 +137,10 @@ async def drive(leg: Leg, *, drivetrain: Drivetrain, world: World, publish: Publ
                 log.warning("%s: waited %.2f s at k=%d; no Q* of this tick from %s (their last: %s); going on "
                             "with what I have", leg.robot_id, loop.time() - t_tick, p.k, missing, last)
             nbs = world.neighbours(p.k, leg.priority, (p.x_m, p.y_m))
-            res = await asyncio.to_thread(leg.solve, p, nbs)  # (B, C/E)
+            if params.solve_off_loop:
+                res = await asyncio.to_thread(leg.solve, p, nbs)  # (B, C/E)
+            else:
+                res = leg.solve(p, nbs)
             publish(PredictionMsg(  # (D)
                 robot_id=leg.robot_id, priority=leg.priority, k=p.k, t0_s=p.t_s, dtau_s=dtau,
                 states=[(float(s[0]), float(s[1]), float(s[2])) for s in res.predicted_states],

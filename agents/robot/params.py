@@ -40,6 +40,11 @@ class RobotParams:
       ``obstacle_clearance_m`` — the chassis keeps this off a box's edge;
       ``max_neighbours`` — NMPC neighbour slots (nearest first);
       ``prediction_wait_s`` — wall-clock bound on waiting for this tick's higher-priority Q*.
+    Where the solve runs:
+      ``solve_off_loop`` — in a worker thread (the loop keeps serving bids and the bus meanwhile). CasADi 3.8
+      gives the GIL back and takes it again many times during one fatrop solve, so with other Python threads
+      busy a threaded solve costs several times an inline one (tests/unit/test_leg.py measures nothing; the
+      figures are in NOTES.md); the in-process tier, where every agent shares one loop, solves inline.
     """
 
     arrive_tol_m: float = 0.12
@@ -62,6 +67,7 @@ class RobotParams:
     max_neighbours: int = 3
     prediction_wait_s: float = 1.0
     slow_tick_warn_s: float = 1.0
+    solve_off_loop: bool = True
 
     def __post_init__(self) -> None:
         for name in ("arrive_tol_m", "replan_pause_s", "back_out_m", "stuck_s", "progress_m", "stop_speed_mps",

@@ -13,12 +13,16 @@ FORBIDDEN = {
     # layer modules -> packages that must not be imported as a consequence
     "agents.robot.navigation.grid agents.robot.navigation.astar agents.robot.navigation.mapf "
     "agents.robot.navigation.validate agents.robot.navigation.trajopt agents.robot.navigation.nmpc "
-    "agents.robot.navigation.unicycle agents.robot.navigation.twobot":
+    "agents.robot.navigation.unicycle":
         ["zenoh", "pydantic", "mujoco", "bus", "blackboard", "plant", "deploy", "fabcore.scenario"],
-    "bus.bridge bus.keys bus.messages bus.session bus.runtime": ["blackboard", "agents", "plant", "deploy"],
-    "blackboard.server blackboard.client blackboard.store": ["agents", "plant", "deploy"],
-    "plant.sim plant.scene plant.render plant.node": ["agents", "deploy"],
-    "agents.order agents.machine agents.robot.agent agents.protocol": ["plant", "deploy"],
+    "bus.bridge bus.keys bus.messages bus.session bus.runtime bus.memory bus.protocol bus.streams bus.samples "
+    "bus.keyexpr bus.waker": ["blackboard", "agents", "plant", "deploy"],
+    "blackboard.server blackboard.client blackboard.store blackboard.memory": ["agents", "plant", "deploy"],
+    "plant.sim plant.scene plant.render plant.node plant.kinematic": ["agents", "deploy"],
+    "agents.order agents.machine agents.robot.agent agents.protocol agents.robot.drivetrain agents.robot.leg "
+    "agents.robot.world agents.robot.bidding agents.robot.simrun": ["plant", "deploy"],
+    # Orders and machines need neither the solvers nor the physics (lean processes).
+    "agents.order agents.machine": ["casadi", "mujoco"],
 }
 
 
