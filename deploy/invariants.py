@@ -15,6 +15,7 @@ record (empty: all hold):
 
 from __future__ import annotations
 
+import itertools
 from collections import defaultdict
 from collections.abc import Mapping
 
@@ -36,7 +37,7 @@ def check_run(scenario: Scenario, tasks: Mapping[str, TaskRecord], orders: Mappi
         if t.status != final:
             bad.append(f"task {tid}: ended {t.status}, not {final} ({t.reason})")
         times = [h[0] for h in t.history]
-        if any(b < a for a, b in zip(times, times[1:], strict=False)):
+        if any(b < a for a, b in itertools.pairwise(times)):
             bad.append(f"task {tid}: history goes back in time: {times}")
         if t.kind == "transport":
             carriers = {who for _, st, who in t.history if st in ("picked_up", "delivered")}
