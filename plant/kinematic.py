@@ -14,9 +14,10 @@ import math
 
 import numpy as np
 
+from bus.messages import Posture
 from fabcore.errors import PlantError
 from fabcore.scenario import Scenario
-from plant.sim import Contact, RobotPosture
+from plant.sim import Contact
 
 
 class KinematicSim:
@@ -93,14 +94,14 @@ class KinematicSim:
         self._touching = now
         return started
 
-    def posture(self, robot_id: str) -> RobotPosture:
+    def posture(self, robot_id: str, *, k: int = 0) -> Posture:
         i = self._robot(robot_id)
         x, y, th = self._pose[i]
-        return RobotPosture(x_m=float(x), y_m=float(y), yaw_rad=float(th), v_mps=float(self._u[i, 0]),
-                            omega_radps=float(self._u[i, 1]), t_s=self._t)
+        return Posture(robot_id=robot_id, k=k, t_s=self._t, x_m=float(x), y_m=float(y), yaw_rad=float(th),
+                       v_mps=float(self._u[i, 0]), omega_radps=float(self._u[i, 1]), carrying=self._carrying[i])
 
-    def postures(self) -> dict[str, RobotPosture]:
-        return {rid: self.posture(rid) for rid in self.robot_ids}
+    def postures(self, *, k: int = 0) -> dict[str, Posture]:
+        return {rid: self.posture(rid, k=k) for rid in self.robot_ids}
 
     def attach_pallet(self, robot_id: str) -> None:
         self._carrying[self._robot(robot_id)] = True

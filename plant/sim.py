@@ -18,21 +18,10 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from bus.messages import Posture
 from fabcore.errors import PlantError
 from fabcore.scenario import Machine, Scenario, Station, Wall
 from plant.scene import SceneParams, build_spec, compile_spec, pallet_body, robot_part, wheel_speed_max_radps
-
-
-@dataclass(frozen=True, kw_only=True)
-class RobotPosture:
-    """A robot's measured posture: position of the axle midpoint, heading, and its body-frame velocities."""
-
-    x_m: float
-    y_m: float
-    yaw_rad: float
-    v_mps: float
-    omega_radps: float
-    t_s: float
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -304,14 +293,13 @@ class PlantSim:
         return self.step(round(duration_s / self.timestep_s))
 
     # Postures ---------------------------------------------------------------------------------------------
-    def posture(self, robot_id: str) -> RobotPosture:
-        """The measured posture of one robot.
-
-        v and ω are the chassis' body-frame velocities (measured, not the command).
+    def posture(self, robot_id: str, *, k: int = 0) -> Posture:
+        """The measured posture of one robot (the wire model; ``k``: the caller's tick index, the physics has
+        none). v and ω are the chassis' body-frame velocities (measured, not the command).
         """
-        return self._posture(self._robot(robot_id))
+        return self._posture(self._robot(robot_id), k)
 
-    def _posture(self, i: int) -> RobotPosture:
+    def _posture(self, i: int, k: int = 0) -> Posture:
         d = self.data
         a = self._qpos_adr[i]
         x, y = float(d.qpos[a]), float(d.qpos[a + 1])
@@ -325,11 +313,12 @@ class PlantSim:
         fz = 2.0 * (qx * qz - qw * qy)
         v = fx * vx + fy * vy + fz * vz
         omega = float(d.qvel[j + 5])
-        return RobotPosture(x_m=x, y_m=y, yaw_rad=yaw, v_mps=v, omega_radps=omega, t_s=float(d.time))
+        return Posture(robot_id=self.robot_ids[i], k=k, t_s=float(d.time), x_m=x, y_m=y, yaw_rad=yaw, v_mps=v,
+                       omega_radps=omega, carrying=bool(self._carrying[i]))
 
-    def postures(self) -> dict[str, RobotPosture]:
+    def postures(self, *, k: int = 0) -> dict[str, Posture]:
         """Postures of every robot, keyed by id."""
-        return {rid: self._posture(i) for i, rid in enumerate(self.robot_ids)}
+        return {rid: self._posture(i, k) for i, rid in enumerate(self.robot_ids)}
 
     def tilt_rad(self, robot_id: str) -> float:
         """Angle between the chassis' z axis and the world's vertical [rad] (0 upright; > π/2 tipped over)."""

@@ -21,6 +21,7 @@ import asyncio
 import logging
 import math
 import random
+from typing import Literal
 
 import numpy as np
 
@@ -44,7 +45,9 @@ from bus.messages import (
     PredictionMsg,
     Priority,
     RobotState,
+    RobotStatus,
     TaskRecord,
+    TaskStatus,
     TrajectoryMsg,
 )
 from fabcore.errors import GoalBlocked, PlanningError
@@ -53,6 +56,7 @@ from fabcore.scenario import Machine, Robot, Station
 log = logging.getLogger("microfab.robot")
 
 XY = tuple[float, float]
+LegPurpose = Literal["to_pickup", "to_dropoff", "parking"]
 
 
 class RobotAgent:
@@ -76,7 +80,7 @@ class RobotAgent:
         self.park_xy_m: XY = (spec.start.x_m, spec.start.y_m)
         self.queue: list[TaskRecord] = []
         self.current: TaskRecord | None = None
-        self.status: str = "idle"
+        self.status: RobotStatus = "idle"
         self.leg: Leg | None = None
         self.solve_ms: list[float] = []
         self._queue_changed = asyncio.Event()
@@ -109,20 +113,20 @@ class RobotAgent:
 
     # --- the bus view of the others ---------------------------------------------------------
     async def _follow_postures(self) -> None:
-        async for r in self.ctx.bus.subscribe(self.keys.all_robots("posture"), Posture, mode="latest"):
+        async for r in self.ctx.bus.subscribe(self.keys.all_robots("posture"), mode="latest"):
             if r.key == self.keys.posture(r.v.robot_id):
                 self.world.note_posture(r.v)
 
     async def _follow_paths(self) -> None:
-        async for r in self.ctx.bus.subscribe(self.keys.all_robots("path"), PathMsg, mode="latest"):
+        async for r in self.ctx.bus.subscribe(self.keys.all_robots("path"), mode="latest"):
             self.world.note_path(r.v)
 
     async def _follow_trajectories(self) -> None:
-        async for r in self.ctx.bus.subscribe(self.keys.all_robots("trajectory"), TrajectoryMsg, mode="latest"):
+        async for r in self.ctx.bus.subscribe(self.keys.all_robots("trajectory"), mode="latest"):
             self.world.note_trajectory(r.v)
 
     async def _follow_predictions(self) -> None:
-        async for r in self.ctx.bus.subscribe(self.keys.all_robots("prediction"), PredictionMsg, mode="latest"):
+        async for r in self.ctx.bus.subscribe(self.keys.all_robots("prediction"), mode="latest"):
             self.world.note_prediction(r.v)
 
     async def _follow_alive(self) -> None:
@@ -131,7 +135,7 @@ class RobotAgent:
 
     async def _follow_tasks(self) -> None:
         """Exactly-once: drop a queued task, or abort the way to a pick-up, once its record names another."""
-        async for r in self.ctx.bus.subscribe(self.keys.all_tasks(), TaskRecord, mode="fifo"):
+        async for r in self.ctx.bus.subscribe(self.keys.all_tasks(), mode="fifo"):
             rec = r.v
             if rec.assignee == self.rid or rec.kind != "transport":
                 continue
@@ -183,7 +187,7 @@ class RobotAgent:
 
     def publish_state(self) -> None:
         self.ctx.bb.put(self.keys.state("robot", self.rid), RobotState(
-            robot_id=self.rid, status=self.status, task_id=self.current.task_id if self.current else None,  # type: ignore[arg-type]
+            robot_id=self.rid, status=self.status, task_id=self.current.task_id if self.current else None,
             queue=[t.task_id for t in self.queue], t_s=self.ctx.clock.now_s, odometer_m=self.drivetrain.odometer_m))
 
     # --- legs ---------------------------------------------------------------------------------
@@ -207,7 +211,7 @@ class RobotAgent:
                                        t0_s=self.ctx.clock.now_s, higher=inputs.higher,
                                        static_robots_xy_m=inputs.static_robots_xy_m)
 
-    async def _plan_with_retries(self, goal_xy: XY, purpose: str, task_id: str | None,
+    async def _plan_with_retries(self, goal_xy: XY, purpose: LegPurpose, task_id: str | None,
                                  prio: Priority) -> LegPlan | None:
         """A plan for the leg, retried while the goal is busy or no path exists yet; None: given up."""
         for attempt in range(1, self.params.max_plan_attempts + 1):
@@ -231,7 +235,7 @@ class RobotAgent:
                       reason=f"no path after {self.params.max_plan_attempts} attempts")
         return None
 
-    async def drive_to(self, goal_xy: XY, purpose: str, task_id: str | None, *, then: Pallet = "keep",
+    async def drive_to(self, goal_xy: XY, purpose: LegPurpose, task_id: str | None, *, then: Pallet = "keep",
                        priority: Priority | None = None) -> LegOutcome | None:
         """Plan and drive one leg; replans (keeping its priority) when stuck. None: no path (given up)."""
         prio = priority or self._priority()
@@ -272,15 +276,14 @@ class RobotAgent:
             return outcome
 
     # --- tasks ---------------------------------------------------------------------------------
-    async def _record(self, task: TaskRecord, status: str, reason: str = "") -> TaskRecord:
-        rec = task.model_copy(update={"status": status, "assignee": self.rid, "reason": reason,
-                                      "history": [*task.history, (self.ctx.clock.now_s, status, self.rid)]})
+    async def _record(self, task: TaskRecord, status: TaskStatus, reason: str = "") -> TaskRecord:
+        rec = task.transition(status, t_s=self.ctx.clock.now_s, assignee=self.rid, reason=reason)
         await self.ctx.bb.put_acked(self.keys.task(task.task_id), rec)
         return rec
 
     async def _still_mine(self, task: TaskRecord) -> TaskRecord | None:
         """The stored record if it still names this robot (exactly-once), else None."""
-        got = await self.ctx.bb.get(self.keys.task(task.task_id), TaskRecord)
+        got = await self.ctx.bb.get(self.keys.task(task.task_id))
         if got is not None and got.v.assignee == self.rid and got.v.status in ("awarded", "picked_up"):
             return got.v
         return None

@@ -21,7 +21,6 @@ import abc
 import asyncio
 import math
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
@@ -115,15 +114,6 @@ class BusDrivetrain(Drivetrain):
 
 
 # --- in-process plants -------------------------------------------------------------------------
-@dataclass(frozen=True, kw_only=True)
-class BodyState:
-    x_m: float
-    y_m: float
-    yaw_rad: float
-    v_mps: float
-    omega_radps: float
-
-
 class Bodies(Protocol):
     """What ``SimFloor`` moves: robots commanded per control period."""
 
@@ -133,7 +123,9 @@ class Bodies(Protocol):
         """Move every body; returns the contacts seen (plant-specific objects)."""
         ...
 
-    def state(self, robot_id: str) -> BodyState: ...
+    def state(self, robot_id: str) -> Posture:
+        """The body's measured posture (its ``k`` is the caller's to set)."""
+        ...
 
     def set_carrying(self, robot_id: str, carrying: bool) -> None: ...
 
@@ -155,6 +147,7 @@ class KinematicBodies:
         self._q = {rid: np.array([x, y, yaw, 0.0, 0.0]) for rid, (x, y, yaw) in starts.items()}
         self._u = {rid: np.zeros(2) for rid in starts}
         self._carrying: dict[str, bool] = dict.fromkeys(starts, False)
+        self._t = 0.0
 
     def set_command(self, robot_id: str, v_mps: float, omega_radps: float) -> None:
         if robot_id not in self._q:
@@ -167,12 +160,14 @@ class KinematicBodies:
             for _ in range(self._substeps):
                 q = self._model.step_np(q, self._u[rid], 0.0, h)
             self._q[rid] = q
+        self._t += duration_s
         return []
 
-    def state(self, robot_id: str) -> BodyState:
+    def state(self, robot_id: str) -> Posture:
         q, u = self._q[robot_id], self._u[robot_id]
-        return BodyState(x_m=float(q[0]), y_m=float(q[1]), yaw_rad=math.atan2(math.sin(q[2]), math.cos(q[2])),
-                         v_mps=float(u[0]), omega_radps=float(u[1]))
+        return Posture(robot_id=robot_id, k=0, t_s=self._t, x_m=float(q[0]), y_m=float(q[1]),
+                       yaw_rad=math.atan2(math.sin(q[2]), math.cos(q[2])), v_mps=float(u[0]), omega_radps=float(u[1]),
+                       carrying=self._carrying[robot_id])
 
     def set_carrying(self, robot_id: str, carrying: bool) -> None:
         self._carrying[robot_id] = carrying
@@ -196,10 +191,9 @@ class SimBodies:
         self.contacts.extend(seen)
         return seen
 
-    def state(self, robot_id: str) -> BodyState:
-        p = self.sim.posture(robot_id)
-        return BodyState(x_m=float(p.x_m), y_m=float(p.y_m), yaw_rad=float(p.yaw_rad), v_mps=float(p.v_mps),
-                         omega_radps=float(p.omega_radps))
+    def state(self, robot_id: str) -> Posture:
+        p: Posture = self.sim.posture(robot_id)
+        return p
 
     def set_carrying(self, robot_id: str, carrying: bool) -> None:
         if carrying and not self.sim.carrying(robot_id):
@@ -250,9 +244,7 @@ class SimFloor:
         self._listeners.append(fn)
 
     def posture(self, robot_id: str) -> Posture:
-        s = self.bodies.state(robot_id)
-        return Posture(robot_id=robot_id, k=self.k, t_s=self.t_s, x_m=s.x_m, y_m=s.y_m, yaw_rad=s.yaw_rad,
-                       v_mps=s.v_mps, omega_radps=s.omega_radps, carrying=self.bodies.carrying(robot_id))
+        return self.bodies.state(robot_id).model_copy(update={"k": self.k, "t_s": self.t_s})
 
     def offer(self, cmd: RobotCmd) -> None:
         rid = cmd.robot_id

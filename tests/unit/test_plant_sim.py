@@ -13,7 +13,8 @@ import pytest
 from fabcore.errors import PlantError
 from fabcore.scenario import Scenario, load_scenario, parse_scenario
 from plant.scene import robot_part
-from plant.sim import Contact, PlantSim, RobotPosture, SimParams
+from bus.messages import Posture
+from plant.sim import Contact, PlantSim, SimParams
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -28,7 +29,7 @@ def open_floor(*robots: dict[str, Any], **extra: Any) -> Scenario:
 
 def run(
     sim: PlantSim, robot_id: str, v: float, w: float, seconds: float, *, every_s: float = 0.02
-) -> list[RobotPosture]:
+) -> list[Posture]:
     """Hold a command for ``seconds``; postures sampled every ``every_s``."""
     sim.set_command(robot_id, v, w)
     out = []
@@ -104,7 +105,7 @@ def test_castor_straight_turn_reverse_no_tipping_no_drift(timestep_s: float | No
     sim = PlantSim(open_floor(), timestep_s=timestep_s)
     tilt: list[float] = []
 
-    def hold(v: float, w: float, seconds: float) -> RobotPosture:
+    def hold(v: float, w: float, seconds: float) -> Posture:
         sim.set_command("R1", v, w)
         for _ in range(round(seconds / 0.02)):
             sim.step_for(0.02)
