@@ -5,11 +5,13 @@ reads and acknowledged writes, a running blackboard (its own process, or ``black
 in-process). Provides ``Blackboard``:
 
 - ``get(key)`` / ``get_many(selector)``: the stored values (with their stored timestamps),
-  decoded with the typed key's model (or the model passed, which must be the key's);
+  decoded with the typed key's model (or the model passed, which must be the key's); ``get`` tells
+  an absent key (None) from a blackboard that did not answer (``BlackboardUnavailable``);
 - ``put``: a plain timestamped put (state streams: latest value wins, may drop);
-- ``put_acked``: returns only after the blackboard committed the value to disk; retries with
-  the *same* timestamp until it does (idempotent), raises ``BusTimeout`` after ``deadline_s``
-  and ``BlackboardError`` if the blackboard refused the value;
+- ``put_acked``: returns only after the blackboard committed the value to disk; retries the
+  same write until it does (idempotent), raises ``BusTimeout`` after ``deadline_s``,
+  ``BlackboardError`` if the blackboard refused the value, ``StaleWrite`` when a compare-and-set
+  (``expect=``) finds another version stored;
 - ``delete``;
 - ``watch(selector)``: the current values, then every change, with no gap: the
   subscription is declared before the get, and anything not newer than what was already
@@ -29,10 +31,10 @@ from typing import TypeVar, overload
 from pydantic import BaseModel
 
 from bus.keys import Key, check_value, resolve_model
-from bus.messages import BlackboardAck, BlackboardPut, encode
+from bus.messages import BlackboardAck, BlackboardPut, decode, encode
 from bus.protocol import MessageBus
 from bus.samples import Received, ts_order
-from fabcore.errors import BlackboardError, BusTimeout
+from fabcore.errors import BlackboardError, BlackboardUnavailable, BusTimeout, PayloadError, StaleWrite
 
 log = logging.getLogger("microfab.blackboard.client")
 
@@ -50,9 +52,29 @@ class Blackboard:
     @overload
     async def get(self, key: str, model: type[M]) -> Received[M] | None: ...
     async def get(self, key: str, model: type[M] | None = None) -> Received[M] | None:
-        """The stored value of ``key``, or None."""
-        got = await self.get_many(key, resolve_model(key, model))
-        return got.get(key)
+        """The stored value of ``key``, or None if the blackboard says it holds none.
+
+        ``BlackboardUnavailable`` (a ``BusTimeout``) if no blackboard answered within ``get_timeout_s``:
+        absence is never guessed from silence — retry, or treat the value as unknown."""
+        resolved = resolve_model(key, model)
+        best: Received[M] | None = None
+        answered = False
+        for r in await self.bus.query_raw(str(key), timeout_s=self.get_timeout_s):
+            if isinstance(r, str):
+                continue  # an error reply (e.g. zenoh's "Timeout"): no answer
+            answered = True
+            if r.deleted or r.key != key:
+                continue
+            try:
+                got = Received(r.key, decode(r.key, r.payload, resolved), r.timestamp)
+            except PayloadError as err:
+                self.bus.count_invalid(err)
+                continue
+            if best is None or _newer(got.timestamp, best.timestamp):
+                best = got
+        if not answered:
+            raise BlackboardUnavailable(f"get {key!r}: no blackboard answered within {self.get_timeout_s} s")
+        return best
 
     @overload
     async def get_many(self, selector: Key[M], model: None = None) -> dict[str, Received[M]]: ...
@@ -77,11 +99,20 @@ class Blackboard:
         self.bus.delete(key)
 
     async def put_acked(
-        self, key: str, msg: BaseModel, *, attempt_timeout_s: float = 0.5, deadline_s: float = 30.0
+        self, key: str, msg: BaseModel, *, expect: str | None = "any", attempt_timeout_s: float = 0.5,
+        deadline_s: float = 30.0,
     ) -> str:
-        """Write ``msg`` and wait until it is committed; returns the stored timestamp."""
+        """Write ``msg`` and wait until it is committed; returns the stored version (its timestamp).
+
+        ``expect`` makes it a compare-and-set: "any" (default) writes unconditionally; None writes only if
+        the key holds no value (never overwrite a live record with a fresh one); a version (the
+        ``Received.timestamp`` of the value read) writes only if that is still the stored one — otherwise
+        ``StaleWrite`` names the stored version (fencing: someone else wrote since). Unanswered attempts are
+        retried with the same write until ``deadline_s`` (a retry of a write that was committed is answered
+        as committed), then ``BusTimeout``; ``BlackboardError`` if the blackboard refused the value."""
         check_value(key, msg)
-        req = BlackboardPut(key=key, value=msg.model_dump_json(), timestamp=self.bus.new_timestamp())
+        want = "absent" if expect is None else expect
+        req = BlackboardPut(key=key, value=msg.model_dump_json(), timestamp=self.bus.new_timestamp(), expect=want)
         body = encode(req)
         t_end = time.monotonic() + deadline_s
         attempt = 0
@@ -93,6 +124,8 @@ class Blackboard:
                 ack = r.v
                 if ack.key != key:
                     continue
+                if ack.outcome == "conflict":
+                    raise StaleWrite(key, expect if expect not in (None, "any") else None, ack.current or None)
                 if not ack.committed:
                     raise BlackboardError(f"blackboard refused {key!r}: {ack.reason}")
                 return ack.timestamp

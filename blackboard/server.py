@@ -10,7 +10,13 @@ memory bus in-process, see ``blackboard.memory``) and a ``Store``. Provides, on 
   values (the stored timestamp rides along as a ``ts=`` attachment), so
   ``zenoh get -s 'fab/demo/**'`` lists the blackboard;
 - ``fab/<site>/@blackboard/put``: acknowledged puts — the reply comes only after the
-  value is committed to SQLite; the committed value is then re-published to subscribers;
+  value is committed to SQLite; the committed value is then re-published to subscribers. The
+  blackboard stamps acknowledged writes itself (always newer than what it stores) and honours
+  compare-and-set (``BlackboardPut.expect``: "any", "absent", or the stored version the writer
+  read); a conflict is answered with the stored version. Plain puts stamped more than
+  ``MAX_FUTURE_S`` ahead of its clock are refused;
+- a get of one stored key that holds no value is answered with a delete ("known absent"), so
+  readers can tell an absent record from an unavailable blackboard;
 - ``fab/<site>/@blackboard/stats``: counters (``BlackboardStats``);
 - a liveliness token ``fab/<site>/alive/blackboard/<id>``.
 
@@ -27,15 +33,17 @@ from pathlib import Path
 
 from blackboard.store import Store
 from bus.bridge import Bus
+from bus.keyexpr import is_wildcard
 from bus.messages import BlackboardAck, BlackboardPut, BlackboardStats, decode
 from bus.protocol import LivelinessToken, MessageBus, RawSubscription, Request
-from bus.samples import RawSample
+from bus.samples import RawSample, ts_order
 from bus.session import BusSettings
 from fabcore.errors import BlackboardError, KeyExprError, PayloadError
 
 log = logging.getLogger("microfab.blackboard")
 
 MAX_VALUE_BYTES = 512 * 1024
+MAX_FUTURE_S = 2.0  # a plain put stamped further ahead of the blackboard's clock is refused
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -110,6 +118,11 @@ class BlackboardServer:
         refusal = self._check(raw.key, raw.payload)
         if refusal is not None:
             return
+        if self._from_the_future(raw.timestamp):
+            self.counts["refused"] += 1
+            self._invalid(raw.key, "future_timestamp", f"timestamp {raw.timestamp} is more than "
+                                                       f"{MAX_FUTURE_S} s ahead of the blackboard's clock")
+            return
         if self.store.apply_put(raw.key, raw.payload, raw.timestamp) == "stored":
             self.counts["puts"] += 1
         else:
@@ -117,29 +130,65 @@ class BlackboardServer:
 
     async def on_get(self, req: Request) -> None:
         self.counts["gets"] += 1
-        for key, entry in self.store.match(req.key_expr):
+        found = self.store.match(req.key_expr)
+        for key, entry in found:
             assert entry.value is not None
             req.reply(key, entry.value, timestamp=entry.ts)
+        if not found and not is_wildcard(req.key_expr) and self._stores(req.key_expr):
+            # "Known absent": a get of one stored key that holds no value is answered with a delete, so a
+            # reader can tell an absent record from a blackboard that did not answer.
+            req.reply_delete(req.key_expr)
+
+    def _stores(self, key: str) -> bool:
+        try:
+            return self.keys.spec(key).stored
+        except KeyExprError:
+            return False
+
+    def _next_ts(self, current: str | None) -> str:
+        """A fresh timestamp of this blackboard, newer than ``current`` (the stored version) in any case."""
+        ts = self.bus.new_timestamp()
+        if current is not None and ts_order(ts) <= ts_order(current):
+            _, _, ident = ts.partition("/")
+            ts = f"{ts_order(current)[0] + 1}/{ident}"
+        return ts
+
+    def _from_the_future(self, ts: str) -> bool:
+        ahead = ts_order(ts)[0] - ts_order(self.bus.new_timestamp())[0]
+        return ahead > MAX_FUTURE_S * 2**32
 
     async def on_acked_put(self, req: Request) -> None:
+        """Commit, then reply, then re-publish. The blackboard stamps the value itself (newer than what it
+        stores: no writer can freeze a record with a far-future timestamp) and honours compare-and-set."""
         put = req.decode(BlackboardPut)
         value = put.value.encode()
+        ack_key = self.keys.blackboard_put()
         refusal = self._check(put.key, value)
         if refusal is not None:
             reason = "key is not stored by the blackboard" if refusal == "not_stored" else refusal
-            req.reply(self.keys.blackboard_put(), BlackboardAck(key=put.key, timestamp=put.timestamp,
-                                                                committed=False, reason=reason))
+            req.reply(ack_key, BlackboardAck(key=put.key, timestamp=put.timestamp, committed=False,
+                                             outcome="refused", reason=reason))
             return
-        outcome = self.store.apply_put(put.key, value, put.timestamp)
+        cur = self.store.get(put.key)
+        expected = put.expect
+        matches = (expected == "any" or (expected == "absent" and cur is None)
+                   or (cur is not None and cur.ts == expected))
+        if not matches:
+            if cur is not None and cur.value == value:
+                # A retry of a write that was committed (its reply was lost): the same bytes are stored.
+                req.reply(ack_key, BlackboardAck(key=put.key, timestamp=cur.ts, committed=True))
+                return
+            self.counts["conflicts"] += 1
+            req.reply(ack_key, BlackboardAck(key=put.key, timestamp=put.timestamp, committed=False,
+                                             outcome="conflict", current=cur.ts if cur is not None else "",
+                                             reason=f"expected {expected}"))
+            return
+        ts = self._next_ts(cur.ts if cur is not None else None)
+        self.store.apply_put(put.key, value, ts)
         self.store.commit()
         self.counts["acked_puts"] += 1
-        stored = self.store.get(put.key)
-        ts = stored.ts if stored is not None else put.timestamp
-        ack = BlackboardAck(key=put.key, timestamp=ts, committed=True,
-                            reason="" if outcome == "stored" else "superseded")
-        req.reply(self.keys.blackboard_put(), ack)
-        if outcome == "stored":
-            self.bus.put(put.key, value, stored_timestamp=put.timestamp, remote_only=True)
+        req.reply(ack_key, BlackboardAck(key=put.key, timestamp=ts, committed=True))
+        self.bus.put(put.key, value, stored_timestamp=ts, remote_only=True)
 
     async def on_stats(self, req: Request) -> None:
         req.reply(self.keys.blackboard_stats(), self.stats())
@@ -149,7 +198,7 @@ class BlackboardServer:
         return BlackboardStats(
             keys=len(self.store), puts=c["puts"], acked_puts=c["acked_puts"], deletes=c["deletes"],
             invalid=c["invalid"], invalid_by_reason=dict(self.invalid_by_reason), stale=c["stale"],
-            refused=c["refused"], gets=c["gets"],
+            refused=c["refused"], gets=c["gets"], conflicts=c["conflicts"],
         )
 
     # --- lifecycle ------------------------------------------------------------------

@@ -334,17 +334,30 @@ class AwardReply(Message):
 
 
 class BlackboardPut(Message):
-    """Payload of an acknowledged put: the key, the JSON value and the writer's timestamp."""
+    """Payload of an acknowledged put: the key, the JSON value and the writer's timestamp (its write id;
+    the blackboard stamps the stored value itself). ``expect``: compare-and-set — "any" writes
+    unconditionally, "absent" only if the key holds no value, anything else only if the stored
+    timestamp (the version the writer read) is exactly this."""
 
     key: str
     value: str
     timestamp: str
+    expect: str = "any"
+
+
+AckOutcome = Literal["committed", "conflict", "refused"]
 
 
 class BlackboardAck(Message):
+    """``committed``: stored (``timestamp`` is the stored version); ``conflict``: a compare-and-set whose
+    expected version is not the stored one (``current`` is the stored version, "" if absent); ``refused``:
+    the value may not be stored (``reason``)."""
+
     key: str
     timestamp: str
     committed: bool
+    outcome: AckOutcome = "committed"
+    current: str = ""
     reason: str = ""
 
 
@@ -358,6 +371,7 @@ class BlackboardStats(Message):
     stale: int
     refused: int
     gets: int
+    conflicts: int = 0
 
 
 # --- encoding ----------------------------------------------------------------------------

@@ -9,6 +9,9 @@
     │   ├── BusTimeout           a query or acknowledged write that got no answer in time
     │   └── BusClosed            a put, query or declaration on a bus that was closed
     ├── BlackboardError          the storage refused or could not commit a write
+    │   ├── StaleWrite           a compare-and-set write whose expected version is no longer the stored
+    │   │                        one (fencing: someone wrote the record since it was read)
+    │   └── BlackboardUnavailable  no blackboard answered a read in time (not the same as "absent")
     ├── IllegalTransition        a task record asked to move to a status its lifecycle does not allow
     ├── PlantError               the MuJoCo plant could not be built or stepped
     ├── PlanningError            grid planning failed
@@ -60,6 +63,23 @@ class BusClosed(BusError):
 
 class BlackboardError(MicrofabError):
     """The blackboard refused or could not commit a write."""
+
+
+class StaleWrite(BlackboardError):
+    """A compare-and-set write refused: the stored version is not the one the writer read (names the key,
+    the version expected and the one stored; ``current_ts`` is None when the key is absent)."""
+
+    def __init__(self, key: str, expected_ts: str | None, current_ts: str | None) -> None:
+        want = "absent" if expected_ts is None else expected_ts
+        have = "absent" if current_ts is None else current_ts
+        super().__init__(f"stale write to {key!r}: expected version {want}, stored {have}")
+        self.key = key
+        self.expected_ts = expected_ts
+        self.current_ts = current_ts
+
+
+class BlackboardUnavailable(BlackboardError, BusTimeout):
+    """No blackboard answered a read within its timeout: the value's presence is unknown (retry)."""
 
 
 class IllegalTransition(MicrofabError):

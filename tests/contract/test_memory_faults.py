@@ -13,7 +13,7 @@ from blackboard.memory import memory_blackboard
 from bus.memory import MemoryBus, MemoryNetwork
 from bus.messages import Posture, TaskRecord
 from bus.protocol import Request
-from fabcore.errors import BusClosed, BusError, BusTimeout
+from fabcore.errors import BlackboardUnavailable, BusClosed, BusError, BusTimeout
 from tests.conftest import run
 
 
@@ -117,7 +117,8 @@ def test_a_blackboard_cut_off_times_out_acknowledged_writes_and_serves_again_aft
             server.bus.disconnect()
             with pytest.raises(BusTimeout):
                 await bb.put_acked(w.keys.task("T1"), rec, attempt_timeout_s=0.05, deadline_s=0.2)
-            assert await bb.get(w.keys.task("T1")) is None  # nobody answers the get
+            with pytest.raises(BlackboardUnavailable):  # nobody answers the get: unknown, not absent
+                await bb.get(w.keys.task("T1"))
             server.bus.reconnect()
             got = await bb.get(w.keys.task("T1"))
             assert got is not None and got.v == rec

@@ -15,6 +15,7 @@ import pytest
 from blackboard.client import Blackboard
 from bus.bridge import Bus
 from bus.messages import BlackboardStats, OrderState, Posture, TaskRecord
+from bus.samples import ts_order
 from fabcore.errors import BlackboardError
 from tests.conftest import REPO, Cell, run
 
@@ -88,21 +89,19 @@ def test_watch_gives_current_values_then_changes_without_gap(cell_bb: Cell) -> N
 
 
 def test_older_write_never_replaces_a_newer_one(cell_bb: Cell) -> None:
+    """Acknowledged writes are stamped by the blackboard (so they are ordered by their arrival there); a plain
+    put replayed with an older timestamp never replaces what is stored."""
     async def main() -> None:
         async with Bus.open(cell_bb.settings()) as w:
             bb = Blackboard(w)
             key = w.keys.state("order", "O5")
             old_ts = w.new_timestamp()
-            await bb.put_acked(key, order_state(5, "done"))
-            # Replay an older write with its original (older) timestamp.
-            from bus.messages import BlackboardAck, BlackboardPut, encode
-
-            body = encode(BlackboardPut(key=key, value=order_state(5, "waiting").model_dump_json(),
-                                        timestamp=old_ts))
-            (ack,) = await w.query(w.keys.blackboard_put(), BlackboardAck, payload=body, timeout_s=2)
-            assert ack.v.committed and ack.v.reason == "superseded"
+            v_done = await bb.put_acked(key, order_state(5, "done"))
+            assert ts_order(v_done) > ts_order(old_ts)
+            w.put(key, order_state(5, "waiting"), stored_timestamp=old_ts)  # the replay
+            await asyncio.sleep(0.5)
             got = await bb.get(key, OrderState)
-            assert got is not None and got.v.status == "done"
+            assert got is not None and got.v.status == "done" and got.timestamp == v_done
 
     run(main())
 
