@@ -113,7 +113,8 @@ class Recorder:
 
 
 async def run_cell(settings: RunSettings) -> int:
-    from deploy.report import RunFiles, write_report
+    from deploy.report import write_report
+    from deploy.rundir import RunDir
 
     scenario: Scenario = load_scenario(settings.scenario_path)
     out = settings.out_dir
@@ -124,7 +125,8 @@ async def run_cell(settings: RunSettings) -> int:
     scen = str(settings.scenario_path)
     common = ["--connect", endpoint, "--site", site]
     launcher = Launcher(None)
-    files = RunFiles(out)
+    run_dir = RunDir(out)
+    files = run_dir.writer()
     files.write_scenario(scenario)
     ok = True
     t_wall0 = time.monotonic()
@@ -138,7 +140,7 @@ async def run_cell(settings: RunSettings) -> int:
             await bus.wait_alive([k.alive("router", "router")], timeout_s=30)
             await launcher.start(ProcSpec(
                 name="blackboard", ready_key=k.alive("blackboard", "bb"), infrastructure=True,
-                argv=python_module_argv("blackboard", *common, "--db", str(out / "blackboard.sqlite3"))))
+                argv=python_module_argv("blackboard", *common, "--db", str(run_dir.blackboard_db))))
             bb = Blackboard(bus)
             await bb.put_acked(k.scenario(), scenario)
             recorder = Recorder(bus, files, tick_s=scenario.plant.control_period_s)
@@ -169,8 +171,8 @@ async def run_cell(settings: RunSettings) -> int:
             failure = await _supervise(launcher, bus, bb, recorder, orders, settings, t_wall0)
             tasks = await bb.get_many(k.all_tasks(), TaskRecord)
             order_states = await bb.get_many(k.all_states("order"), OrderState)
-            files.write_tasks([r.v.model_dump(mode="json") for r in tasks.values()])
-            files.write_orders([r.v.model_dump(mode="json") for r in order_states.values()])
+            files.write_tasks([r.v for r in tasks.values()])
+            files.write_orders([r.v for r in order_states.values()])
             ok = not failure and all(r.v.status == "done" for r in order_states.values()) and \
                 len(order_states) == len(orders)
             rec_task.cancel()

@@ -50,7 +50,8 @@ from bus.messages import (
     TaskStatus,
     TrajectoryMsg,
 )
-from fabcore.errors import GoalBlocked, PlanningError
+from bus.samples import Received
+from fabcore.errors import BlackboardUnavailable, GoalBlocked, PlanningError, StaleWrite
 from fabcore.scenario import Machine, Robot, Station
 
 log = logging.getLogger("microfab.robot")
@@ -276,17 +277,41 @@ class RobotAgent:
             return outcome
 
     # --- tasks ---------------------------------------------------------------------------------
-    async def _record(self, task: TaskRecord, status: TaskStatus, reason: str = "") -> TaskRecord:
-        rec = task.transition(status, t_s=self.ctx.clock.now_s, assignee=self.rid, reason=reason)
-        await self.ctx.bb.put_acked(self.keys.task(task.task_id), rec)
-        return rec
+    async def _read_task(self, task_id: str) -> Received[TaskRecord] | None:
+        """The stored record (with its version), waiting out a blackboard that does not answer: a record
+        that cannot be read is unknown, never "not mine"."""
+        key = self.keys.task(task_id)
+        delay_s = 0.1
+        while True:
+            try:
+                return await self.ctx.bb.get(key)
+            except BlackboardUnavailable as err:
+                log.warning("%s: cannot read %s (%s); retrying", self.rid, task_id, err)
+                await asyncio.sleep(delay_s)  # the blackboard's absence is a wall-clock matter
+                delay_s = min(2 * delay_s, 2.0)
 
-    async def _still_mine(self, task: TaskRecord) -> TaskRecord | None:
-        """The stored record if it still names this robot (exactly-once), else None."""
-        got = await self.ctx.bb.get(self.keys.task(task.task_id))
+    async def _mine(self, task_id: str) -> Received[TaskRecord] | None:
+        """The stored record and its version if it still names this robot and is unfinished, else None."""
+        got = await self._read_task(task_id)
         if got is not None and got.v.assignee == self.rid and got.v.status in ("awarded", "picked_up"):
-            return got.v
+            return got
         return None
+
+    async def _record(self, held: Received[TaskRecord], status: TaskStatus,
+                      reason: str = "") -> Received[TaskRecord]:
+        """Move the record on, only if it is still the version this robot read (fencing): ``StaleWrite`` if
+        someone — the order, re-awarding it — wrote it since."""
+        rec = held.v.transition(status, t_s=self.ctx.clock.now_s, assignee=self.rid, reason=reason)
+        version = await self.ctx.bb.put_acked(self.keys.task(rec.task_id), rec, expect=held.timestamp or "any")
+        return Received(held.key, rec, version)
+
+    def _fenced(self, task_id: str, err: StaleWrite, *, carrying: bool) -> None:
+        p = self.drivetrain.posture
+        where = (round(p.x_m, 3), round(p.y_m, 3)) if p is not None else None
+        log.warning("%s: fenced off %s (%s); I stop working on it%s", self.rid, task_id, err,
+                    f", its part is on me at {where}" if carrying else "")
+        self.ctx.emit("fenced", robot_id=self.rid, task_id=task_id, carrying=carrying,
+                      x_m=where[0] if where else None, y_m=where[1] if where else None)
 
     async def _hold(self, pallet: Pallet) -> None:
         """Load or unload: stand still (out of the lock-step wait) for ``handling_s``."""
@@ -310,40 +335,67 @@ class RobotAgent:
         return True
 
     async def _carry(self, task: TaskRecord) -> None:
-        """Execute one transport task, if it is (still) mine."""
-        if not await self._still_mine(task):
+        """Execute one transport task while its stored record names this robot (exactly-once, fenced)."""
+        held = await self._mine(task.task_id)
+        if held is None:
             log.warning("%s: %s is no longer mine; skipping", self.rid, task.task_id)
             return
         src = self.ctx.scenario.dock(task.source or "")
         dst = self.ctx.scenario.dock(task.target or "")
-        outcome = await self.drive_to((src.x_m, src.y_m), "to_pickup", task.task_id)
-        if outcome is None:
-            await self._record(task, "failed", reason=f"{self.rid}: no path to the pick-up {task.source}")
-            return
-        if outcome is LegOutcome.ABORTED:
-            return
-        stored = await self._still_mine(task)
-        if stored is None:
-            log.warning("%s: %s was reassigned while I drove to it; dropping it", self.rid, task.task_id)
-            return
-        self.status = "loading"
-        self.publish_state()
-        await self._hold("attach")
-        task = await self._record(stored, "picked_up")
-        outcome = await self.drive_to((dst.x_m, dst.y_m), "to_dropoff", task.task_id)
-        if outcome is None:
-            await self._record(task, "failed", reason=f"{self.rid}: no path to the drop-off {task.target}")
-            return
-        self.status = "unloading"
-        self.publish_state()
-        await self._hold("detach")
-        await self._record(task, "delivered")
+        try:
+            if held.v.status == "awarded":
+                outcome = await self.drive_to((src.x_m, src.y_m), "to_pickup", task.task_id)
+                if outcome is None:
+                    await self._record(held, "failed", reason=f"{self.rid}: no path to the pick-up {task.source}")
+                    return
+                if outcome is LegOutcome.ABORTED:
+                    return
+                held_now = await self._mine(task.task_id)
+                if held_now is None:
+                    log.warning("%s: %s was reassigned while I drove to it; dropping it", self.rid, task.task_id)
+                    return
+                self.status = "loading"
+                self.publish_state()
+                await self._hold("attach")
+                held = await self._record(held_now, "picked_up")
+            outcome = await self.drive_to((dst.x_m, dst.y_m), "to_dropoff", task.task_id)
+            if outcome is None:
+                await self._record(held, "failed", reason=f"{self.rid}: no path to the drop-off {task.target}")
+                return
+            self.status = "unloading"
+            self.publish_state()
+            await self._hold("detach")
+            await self._record(held, "delivered")
+        except StaleWrite as err:
+            p = self.drivetrain.posture
+            self._fenced(task.task_id, err, carrying=bool(p is not None and p.carrying))
+
+    async def _resume(self) -> None:
+        """Crash-only: the transport tasks the blackboard says this robot holds become its queue again (a
+        part already picked up first)."""
+        while True:
+            try:
+                stored = await self.ctx.bb.get_many(self.keys.all_tasks())
+                break
+            except BlackboardUnavailable:
+                await asyncio.sleep(0.5)
+        mine = [r.v for r in stored.values() if r.v.kind == "transport" and r.v.assignee == self.rid
+                and r.v.status in ("awarded", "picked_up")]
+        mine.sort(key=lambda t: (t.status != "picked_up", t.history[-1][0] if t.history else 0.0))
+        known = {t.task_id for t in self._held()}
+        for t in mine:
+            if t.task_id not in known:
+                log.info("%s: resuming %s (%s) from the blackboard", self.rid, t.task_id, t.status)
+                self.queue.append(t)
+        if mine:
+            self._queue_changed.set()
 
     async def execute(self) -> None:
         await self.ctx.clock.wait_started()
         while self.drivetrain.posture is None:
             await self.ctx.clock.wait_tick()
         self._publish_idle_path()
+        await self._resume()
         # A robot (re)starting on a dock — e.g. restarted after a crash — clears it first.
         parked = not self._on_a_dock()
         while True:

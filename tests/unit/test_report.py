@@ -1,4 +1,4 @@
-"""The run report: a synthetic run directory written with RunFiles, read back by write_report.
+"""The run report: a synthetic run directory written with RunDir.writer(), read back by write_report.
 
 Two robots cross (R1 along y = 2 to +x, R2 along x = 3 to +y, R2 dropped at t = 8 s), two machines,
 one order with two parts, one contact, a few NMPC rows and auctions. Limits are exceeded on purpose
@@ -7,6 +7,7 @@ one order with two parts, one contact, a few NMPC rows and auctions. Limits are 
 
 from __future__ import annotations
 
+import io
 import json
 import math
 from pathlib import Path
@@ -16,23 +17,12 @@ import pytest
 from matplotlib.image import imread
 
 from bus.messages import AgentEvent, ContactEvent, OrderState, RobotDropped, TaskRecord
-from deploy.report import (
-    CMDS_FILE,
-    GANTT_PNG,
-    INPUTS_PNG,
-    METRICS_FILE,
-    NMPC_FILE,
-    POSTURES_FILE,
-    SEPARATION_PNG,
-    TRAJECTORIES_PNG,
-    RunFiles,
-    _segments,
-    report_main,
-    write_report,
-)
+from deploy.metrics import Metrics, gantt_segments
+from deploy.report import report_main, write_report
+from deploy.rundir import RunDir
 from fabcore.scenario import Scenario, parse_scenario
 
-PNGS = (GANTT_PNG, TRAJECTORIES_PNG, SEPARATION_PNG, INPUTS_PNG)
+PNGS = ("gantt.png", "trajectories.png", "separation.png", "inputs.png")
 TICK_S = 0.1
 SPEED_MPS = 0.4
 
@@ -87,7 +77,7 @@ TASKS = [
 
 
 def write_synthetic_run(run: Path, *, exit_codes: dict[str, int | None] | None = None) -> None:
-    with RunFiles(run) as rf:
+    with RunDir(run).writer() as rf:
         rf.write_scenario(scenario())
         for k in range(101):
             t = round(k * TICK_S, 10)
@@ -131,70 +121,86 @@ def run_dir(tmp_path: Path) -> Path:
     return run
 
 
-def test_run_files_format(run_dir: Path) -> None:
-    assert (run_dir / POSTURES_FILE).read_text().splitlines()[0] == \
-        "t_s,robot_id,x_m,y_m,yaw_rad,v_mps,omega_radps,carrying"
-    assert (run_dir / CMDS_FILE).read_text().splitlines()[0] == "t_s,robot_id,v_mps,omega_radps"
-    assert (run_dir / NMPC_FILE).read_text().splitlines()[0] == "t_s,robot_id,solve_ms,solver_status"
-    assert len((run_dir / POSTURES_FILE).read_text().splitlines()) == 1 + 101 + 81
-    lines = (run_dir / "events.jsonl").read_text().splitlines()
-    first = json.loads(lines[0])
+
+def test_run_dir_format(run_dir: Path) -> None:
+    rd = RunDir(run_dir)
+    assert rd.postures.read_text().splitlines()[0] == "t_s,robot_id,x_m,y_m,yaw_rad,v_mps,omega_radps,carrying"
+    assert rd.cmds.read_text().splitlines()[0] == "t_s,robot_id,v_mps,omega_radps"
+    assert rd.nmpc.read_text().splitlines()[0] == "t_s,robot_id,solve_ms,solver_status"
+    assert len(rd.postures.read_text().splitlines()) == 1 + 101 + 81
+    first = json.loads(rd.events.read_text().splitlines()[0])
     assert first["key"] == "fab/demo/events/plant" and first["event"]["kind"] == "contact"
-    tasks = json.loads((run_dir / "tasks.json").read_text())
-    assert [TaskRecord.model_validate(t) for t in tasks] == TASKS
-    assert Scenario.model_validate_json((run_dir / "scenario.json").read_text()) == scenario()
+    assert [TaskRecord.model_validate(t) for t in json.loads(rd.tasks.read_text())] == TASKS
+    assert Scenario.model_validate_json(rd.scenario.read_text()) == scenario()
+    assert {p.name for p in rd.recorded} == {p.name for p in run_dir.iterdir()}
+
+
+def test_run_dir_reads_back_typed(run_dir: Path) -> None:
+    c = RunDir(run_dir).read()
+    assert c.notes == () and c.missing == () and c.malformed_event_lines == 0
+    assert c.scenario == scenario() and list(c.tasks) == TASKS
+    assert c.orders[0].status == "done" and c.exit_codes["robot-R2"] == -15
+    assert len(c.postures) == 101 + 81 and len(c.cmds) == 101 + 81 and len(c.nmpc) == 6
+    r1 = [p for p in c.postures if p.robot_id == "R1"]
+    assert r1[50].v_mps == 0.8 and r1[10].carrying and not r1[40].carrying
+    kinds = [type(e.event) for e in c.events]
+    assert kinds == [ContactEvent, RobotDropped, AgentEvent, AgentEvent, AgentEvent, AgentEvent]
+    dropped = c.events[1].event
+    assert isinstance(dropped, RobotDropped) and dropped.reason == "killed" and c.events[1].wall_s == 101.0
 
 
 def test_report_metrics_and_plots(run_dir: Path) -> None:
     m = write_report(run_dir)
-    on_disk = json.loads((run_dir / METRICS_FILE).read_text())
-    assert on_disk == m.data
+    assert Metrics.model_validate_json(RunDir(run_dir).metrics.read_text()) == m
     for name in PNGS:
-        assert m["plots"][name] == "written"
+        assert m.plots[name].status == "written"
         assert_not_blank(run_dir / name)
 
     assert m.ok, m.notes
-    assert m["makespan_s"] == pytest.approx(9.5)
-    assert m["tasks"]["total"] == 6
-    assert m["tasks"]["by_kind"] == {"process": {"done": 2}, "transport": {"delivered": 4}}
-    assert m["tasks"]["awarded_once"] is True
+    assert m.makespan_s == pytest.approx(9.5)
+    assert m.tasks.total == 6
+    assert m.tasks.by_kind == {"process": {"done": 2}, "transport": {"delivered": 4}}
+    assert m.tasks.awarded_once is True
 
     # R1 drives 100 ticks of 0.04 m, R2 80 ticks (dropped at 8 s).
-    assert m["distance_m"] == {"R1": pytest.approx(4.0), "R2": pytest.approx(3.2)}
+    assert m.distance_m == {"R1": pytest.approx(4.0), "R2": pytest.approx(3.2)}
 
     # R² = (0.4t − 2)² + (0.4t − 1.8)²: smallest on the tick grid at t = 4.7 and 4.8 s,
     # where (±0.08, ∓0.12) gives R = sqrt(0.0208).
-    assert m["min_separation_m"] == pytest.approx(math.sqrt(0.0208), abs=1e-4)
-    pair = m["separation"]["per_pair"]["R1|R2"]
-    assert pair["samples"] == 81 and pair["t_s"] in (pytest.approx(4.7), pytest.approx(4.8))
-    assert pair["below_delta_samples"] > 0
-    assert m["separation"]["plotted_pairs"] == ["R1|R2"]
+    assert m.min_separation_m == pytest.approx(math.sqrt(0.0208), abs=1e-4)
+    pair = m.separation.per_pair["R1|R2"]
+    assert pair.samples == 81 and pair.min_at_t_s in (pytest.approx(4.7), pytest.approx(4.8))
+    assert pair.below_delta_samples is not None and pair.below_delta_samples > 0
+    assert m.separation.closest_pairs == ["R1|R2"]
 
-    assert m["contacts"] == {"count": 1, "robot_robot": 1, "by_pair": {"R1|R2": 1}}
+    assert m.contacts.model_dump() == {"count": 1, "robot_robot": 1, "by_pair": {"R1|R2": 1}}
 
     # v: 0.8 > 0.5·1.1 + 0.02 at 2 ticks. a_x: dv/dt = +4 then −4 m/s² two intervals apart; the
     # 3-sample moving average gives ±4/3 on 2 intervals each side (the middle one cancels) -> 4.
     # ω: 2.0 > 1.5·1.1 + 0.05 once; a_y = 0.4·2.0 = 0.8 > 0.5·1.1 + 0.05 once.
-    cv = m["constraint_violations"]
-    assert cv["total"] == {"v": 2, "omega": 1, "a_x": 4, "a_y": 1}
-    assert cv["per_robot"]["R1"]["counts"] == {"v": 2, "omega": 0, "a_x": 4, "a_y": 0}
-    assert cv["per_robot"]["R2"]["counts"] == {"v": 0, "omega": 1, "a_x": 0, "a_y": 1}
-    assert cv["tolerance"]["rel"] == 0.10 and "rule" in cv["tolerance"]
+    cv = m.constraint_violations
+    assert cv.total.model_dump() == {"v": 2, "omega": 1, "a_x": 4, "a_y": 1}
+    assert cv.per_robot["R1"].counts.model_dump() == {"v": 2, "omega": 0, "a_x": 4, "a_y": 0}
+    assert cv.per_robot["R2"].counts.model_dump() == {"v": 0, "omega": 1, "a_x": 0, "a_y": 1}
+    assert cv.per_robot["R1"].peak_abs.v_mps == 0.8 and cv.per_robot["R2"].peak_abs.omega_radps == 2.0
+    assert cv.tolerance.rel == 0.10 and cv.rule
 
-    nm = m["nmpc_solve_ms"]
-    assert nm["overall"] == {"p50": 3.5, "p95": pytest.approx(5.75), "max": 6.0, "n": 6}
-    assert nm["per_robot"]["R1"]["n"] == 4 and nm["per_robot"]["R2"]["max"] == 6.0
-    assert m["solver_failures"]["steps"] == 1 and m["solver_failures"]["per_robot"] == {"R2": 1}
-    assert m["auctions"]["wall_ms"] == {"p50": 4.0, "p95": pytest.approx(5.8), "max": 6.0, "n": 3}
-    assert m["budget"]["O1"] | {} == {"status": "done", "parts_done": 2, "quantity": 2, "spent": 50.0,
-                                      "budget": 200.0, "reason": "", "finish_s": 9.5}
-    assert m["events"]["robots_dropped"][0]["robot_id"] == "R2"
-    assert m["processes"]["crashed"] == {}
-    assert m["missing"] == []
+    nm = m.nmpc_solve_time
+    assert nm.overall.model_dump() == {"p50_ms": 3.5, "p95_ms": pytest.approx(5.75), "max_ms": 6.0, "n": 6}
+    assert nm.per_robot["R1"].n == 4 and nm.per_robot["R2"].max_ms == 6.0
+    assert m.solver_failures.steps == 1 and m.solver_failures.per_robot == {"R2": 1}
+    assert m.auctions.wall_time.model_dump() == {"p50_ms": 4.0, "p95_ms": pytest.approx(5.8), "max_ms": 6.0, "n": 3}
+    assert m.auctions.bids_per_auction.max == 2.0
+    assert m.orders["O1"].model_dump() == {"status": "done", "parts_done": 2, "quantity": 2, "spent": 50.0,
+                                           "budget": 200.0, "reason": "", "finish_s": 9.5}
+    assert m.events.robots_dropped[0].robot_id == "R2"
+    assert m.events.by_kind == {"agent": 4, "contact": 1, "robot_dropped": 1}
+    assert m.processes.crashed == {}
+    assert m.missing == []
 
 
 def test_gantt_segments() -> None:
-    segs = {(s.row, s.phase, s.t0_s, s.t1_s, s.complete) for s in _segments([t.model_dump() for t in TASKS], 10)}
+    segs = {(s.row, s.phase, s.t0_s, s.t1_s, s.complete) for s in gantt_segments(TASKS, 10)}
     assert ("R1", "travel", 0.1, 1.0, True) in segs
     assert ("R1", "carry", 1.0, 3.0, True) in segs
     assert ("M2", "process", 4.0, 7.0, True) in segs
@@ -209,28 +215,28 @@ def test_reassigned_task_is_not_awarded_once_and_crash_is_not_ok(tmp_path: Path)
                            [2.5, "picked_up", "R2"], [3.0, "delivered", "R2"]]
     (run / "tasks.json").write_text(json.dumps(tasks))
     m = write_report(run)
-    assert m["tasks"]["awarded_once"] is False
-    assert m["tasks"]["held_by_several"] == ["T0"]
-    assert m["tasks"]["reawarded"] == ["T0"]
-    assert m["processes"]["crashed"] == {"robot-R1": -9}
+    assert m.tasks.awarded_once is False
+    assert m.tasks.held_by_several == ["T0"]
+    assert m.tasks.reawarded == ["T0"]
+    assert m.processes.crashed == {"robot-R1": -9}
     assert not m.ok
-    segs = _segments(tasks, 10.0)
+    segs = gantt_segments([TaskRecord.model_validate(t) for t in tasks], 10.0)
     assert any(s.row == "R1" and s.phase == "carry" and not s.complete for s in segs)
 
 
 def test_missing_files_give_metrics_with_notes(tmp_path: Path) -> None:
     m = write_report(tmp_path / "nothing")
-    assert m["ok"] is False and m.notes
-    assert set(m["missing"]) >= {"scenario.json", POSTURES_FILE, "tasks.json", "orders.json",
-                                 "processes.json", "events.jsonl"}
-    assert m["makespan_s"] is None and m["min_separation_m"] is None and m["distance_m"] == {}
-    assert all(v.startswith("skipped") for v in m["plots"].values())
-    assert json.loads((tmp_path / "nothing" / METRICS_FILE).read_text())["ok"] is False
+    assert m.ok is False and m.notes
+    assert set(m.missing) >= {"scenario.json", "postures.csv", "tasks.json", "orders.json", "processes.json",
+                              "events.jsonl"}
+    assert m.makespan_s is None and m.min_separation_m is None and m.distance_m == {}
+    assert all(o.status == "skipped" for o in m.plots.values()) and len(m.plots) == len(PNGS)
+    assert json.loads((tmp_path / "nothing" / "metrics.json").read_text())["ok"] is False
 
 
 def test_empty_files_and_a_failed_order(tmp_path: Path) -> None:
     run = tmp_path / "run"
-    with RunFiles(run) as rf:  # headers only: no motion at all
+    with RunDir(run).writer() as rf:  # headers only: no motion at all
         rf.write_scenario(scenario())
         rf.write_tasks([])
         rf.write_orders([OrderState(order_id="O1", status="failed", quantity=2, budget=1.0, t_s=3.0,
@@ -238,21 +244,26 @@ def test_empty_files_and_a_failed_order(tmp_path: Path) -> None:
         rf.write_processes({"plant": 0})
     (run / "nmpc.csv").write_text("")  # an entirely empty CSV, not even a header
     (run / "events.jsonl").write_text("not json\n")
+    (run / "gantt.png").write_bytes(b"stale")  # a picture of an earlier report with nothing to draw now
     m = write_report(run)
-    assert m["ok"] is False and m["all_orders_done"] is False
-    assert m["budget"]["O1"]["status"] == "failed" and "exceeds" in m["budget"]["O1"]["reason"]
-    assert m["makespan_s"] is None
+    assert m.ok is False and m.all_orders_done is False
+    assert m.orders["O1"].status == "failed" and "exceeds" in m.orders["O1"].reason
+    assert m.makespan_s is None
     assert any("postures.csv has no data rows" in n for n in m.notes)
     assert any("nmpc.csv is empty" in n for n in m.notes)
-    assert any("malformed" in n for n in m.notes)
-    assert m["plots"][TRAJECTORIES_PNG] == "written"  # the layout alone is still worth drawing
-    assert_not_blank(run / TRAJECTORIES_PNG)
-    assert m["plots"][GANTT_PNG].startswith("skipped")
-    assert not (run / GANTT_PNG).exists()
+    assert any("events.jsonl: 1 malformed lines skipped (line 1: not JSON" in n for n in m.notes), m.notes
+    assert m.events.malformed_lines == 1
+    assert m.plots["trajectories.png"].status == "written"  # the layout alone is still worth drawing
+    assert_not_blank(run / "trajectories.png")
+    assert m.plots["gantt.png"].status == "skipped" and m.plots["gantt.png"].reason
+    assert not (run / "gantt.png").exists()
 
 
-def test_report_main(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert report_main([str(run_dir)]) == 0
-    out = capsys.readouterr().out
-    assert "OK" in out and "makespan_s: 9.50" in out
-    assert report_main([str(run_dir / "absent")]) == 2
+def test_report_main(run_dir: Path) -> None:
+    out, err = io.StringIO(), io.StringIO()
+    assert report_main([str(run_dir)], out=out, err=err) == 0
+    text = out.getvalue()
+    assert "OK" in text and "makespan_s: 9.50" in text and "nmpc solve time: p50 3.5 ms" in text
+    assert str(RunDir(run_dir).metrics) in text
+    assert report_main([str(run_dir / "absent")], out=out, err=err) == 2
+    assert "absent is not a directory" in err.getvalue()
