@@ -12,6 +12,7 @@ from tests.cell.conftest import assert_cell_ok, run_cell
 ROOT = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.timeout(660)  # run_cell's own bound is 600 s
 def test_paper_scenario_completes_in_process() -> None:
     res = run_cell(load_scenario(ROOT / "scenarios" / "paper.toml"))
     assert_cell_ok(res)
@@ -21,6 +22,7 @@ def test_paper_scenario_completes_in_process() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(660)  # run_cell's own bound is 600 s
 def test_cell_scenario_completes_in_process() -> None:
     res = run_cell(load_scenario(ROOT / "scenarios" / "cell.toml"))
     assert_cell_ok(res)

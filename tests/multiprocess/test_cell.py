@@ -41,6 +41,7 @@ def check_capabilities(scenario_path: Path, tasks: list[dict[str, Any]]) -> None
             assert t["step"] in scen.machine(t["assignee"]).capabilities, t
 
 
+@pytest.mark.timeout(960)  # the run's own limit (microfab_run: 900 s) plus the report
 def test_paper_scenario_completes_safely(tmp_path: Path) -> None:
     scen = REPO / "scenarios" / "paper.toml"
     out = tmp_path / "paper"
@@ -63,6 +64,7 @@ def test_paper_scenario_completes_safely(tmp_path: Path) -> None:
         assert (out / png).stat().st_size > 10_000
 
 
+@pytest.mark.timeout(1560)  # the run's own limit (1500 s) plus the report
 def test_cell_scenario_completes(tmp_path: Path) -> None:
     scen = REPO / "scenarios" / "cell.toml"
     out = tmp_path / "cell"
@@ -74,6 +76,7 @@ def test_cell_scenario_completes(tmp_path: Path) -> None:
     check_capabilities(scen, load(out, "tasks.json"))
 
 
+@pytest.mark.timeout(960)
 def test_over_budget_order_fails_with_a_clear_reason(tmp_path: Path) -> None:
     text = (REPO / "scenarios" / "paper.toml").read_text().replace("budget = 200.0", "budget = 15.0")
     scen = tmp_path / "poor.toml"
@@ -102,6 +105,7 @@ def _children(pid: int) -> dict[str, int]:
     return roles
 
 
+@pytest.mark.timeout(960)  # up to 300 s to the kill, then the run's 600 s
 def test_killed_robot_task_is_reauctioned_and_the_order_completes(tmp_path: Path) -> None:
     scen = REPO / "scenarios" / "paper.toml"
     out = tmp_path / "kill"
