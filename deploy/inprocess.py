@@ -20,8 +20,9 @@ import itertools
 import logging
 import math
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any, Literal
 
 from agents.base import AgentContext, AgentSettings, SimClock
@@ -30,7 +31,8 @@ from agents.order import OrderAgent
 from agents.robot.agent import RobotAgent
 from agents.robot.params import RobotParams
 from blackboard.client import Blackboard
-from blackboard.memory import memory_blackboard
+from blackboard.memory import serving_blackboard
+from blackboard.store import Store
 from bus.memory import MemoryBus, MemoryNetwork
 from bus.messages import OrderState, TaskRecord
 from bus.session import BusSettings
@@ -66,6 +68,7 @@ class InProcessResult:
     wall_s: float
     timed_out: bool
     failed_agents: dict[str, str] = field(default_factory=dict)
+    faults: list[FaultRecord] = field(default_factory=list)
 
     @property
     def all_orders_done(self) -> bool:
@@ -110,67 +113,148 @@ def _make_sim(scenario: Scenario, kind: PlantKind) -> Any:
     return KinematicSim(scenario)
 
 
-@contextlib.asynccontextmanager
-async def _agent_bus(net: MemoryNetwork, site: str) -> AsyncIterator[MemoryBus]:
-    bus = net.open(site)
-    try:
-        yield bus
-    finally:
-        await bus.close()
+FaultAction = Literal["kill", "restart", "cut"]
 
 
-async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | None = None,
-                         on_ready: Callable[[MemoryNetwork], Any] | None = None) -> InProcessResult:
-    """Run ``scenario`` in this event loop (see the module docstring)."""
-    st = settings or InProcessSettings()
-    site = scenario.site
-    net = MemoryNetwork()
-    t_wall = time.perf_counter()
-    sim = _Separation(_make_sim(scenario, st.plant))
-    failed: dict[str, str] = {}
-    async with contextlib.AsyncExitStack() as stack:
-        await stack.enter_async_context(memory_blackboard(net, site))
-        observer = await stack.enter_async_context(_agent_bus(net, site))
-        plant_bus = await stack.enter_async_context(_agent_bus(net, site))
-        node = PlantNode(plant_bus, sim, scenario, settings=PlantNodeSettings(
-            bus=BusSettings(site=site), mode="lockstep", max_rtf=st.max_rtf, max_sim_s=st.max_sim_s,
-            wait_for_robots_s=60.0))
-        bb = Blackboard(observer)
-        orders_sub = observer.subscribe(observer.keys.all_states("order"), OrderState, mode="latest")
-        agents: list[tuple[str, Any, AgentContext]] = []
+@dataclass(frozen=True, kw_only=True)
+class Fault:
+    """One fault: at simulated time ``at_sim_s``, ``target`` ("robot-R1", "machine-M2", "order-O1" or
+    "blackboard") is killed (``kill``: its task cancelled and its bus closed, as kill -9 does; it stays dead),
+    killed and started again with the same id after ``duration_s`` of wall time (``restart``), or cut off the
+    network for ``duration_s`` of wall time and joined again (``cut``: its liveliness tokens vanish and
+    come back; nothing passes either way meanwhile — a paused process or a lost link)."""
+
+    at_sim_s: float
+    target: str
+    action: FaultAction
+    duration_s: float = 3.0
+
+
+@dataclass
+class FaultRecord:
+    fault: Fault
+    applied_sim_s: float
+    applied_wall_s: float
+    ended_wall_s: float | None = None
+
+
+class _Slot:
+    """One agent (or the blackboard) of the cell: what ``Fault`` acts on. Its memory is a cache: a restart
+    builds a new instance with the same id, which resumes from the blackboard."""
+
+    def __init__(self, cell: _Cell, name: str, kind: str, agent_id: str) -> None:
+        self.cell = cell
+        self.name = name
+        self.kind = kind
+        self.agent_id = agent_id
+        self.bus: MemoryBus | None = None
+        self.task: asyncio.Task[None] | None = None
+        self.starts = 0
+
+    def start(self, tg: asyncio.TaskGroup) -> None:
+        self.starts += 1
+        self.bus = self.cell.net.open(self.cell.site)
+        self.task = tg.create_task(self._run(self.bus), name=self.name)
+
+    async def _run(self, bus: MemoryBus) -> None:
+        try:
+            if self.kind == "blackboard":
+                async with serving_blackboard(bus, store=Store(self.cell.db_path)):
+                    await asyncio.Event().wait()
+            agent, ctx = self.cell.make_agent(self.kind, self.agent_id, bus)
+            bus.declare_token(bus.keys.alive(self.kind, self.agent_id))
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(ctx.clock.run())
+                await agent.run()
+                raise _Done
+        except* _Done:
+            pass
+        except* Exception as eg:  # an agent that dies is a finding, not the harness's crash
+            self.cell.failed[self.name] = "; ".join(repr(e) for e in eg.exceptions)
+            log.error("%s died: %s", self.name, self.cell.failed[self.name])
+
+    async def kill(self) -> None:
+        task, bus = self.task, self.bus
+        self.task = self.bus = None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        if bus is not None:
+            await bus.close()
+
+
+class _Cell:
+    def __init__(self, scenario: Scenario, settings: InProcessSettings, db_path: Path | None) -> None:
+        self.scenario = scenario
+        self.settings = settings
+        self.site = scenario.site
+        self.net = MemoryNetwork()
+        self.db_path = db_path
+        self.failed: dict[str, str] = {}
+        self.slots: dict[str, _Slot] = {"blackboard": _Slot(self, "blackboard", "blackboard", "bb")}
         for kind, ids in (("machine", [m.id for m in scenario.machines]), ("robot", [r.id for r in scenario.robots]),
                           ("order", [o.id for o in scenario.orders])):
             for agent_id in ids:
-                bus = await stack.enter_async_context(_agent_bus(net, site))
-                ctx = AgentContext(settings=AgentSettings(kind=kind, agent_id=agent_id,  # type: ignore[arg-type]
-                                                          bus=BusSettings(site=site), seed=st.seed),
-                                   bus=bus, bb=Blackboard(bus), scenario=scenario, clock=SimClock(bus))
-                agent: Any
-                if kind == "machine":
-                    agent = MachineAgent(ctx=ctx, spec=scenario.machine(agent_id))
-                elif kind == "robot":
-                    params = st.robot_params or replace(RobotParams.from_scenario(scenario), solve_off_loop=False)
-                    agent = RobotAgent(ctx, scenario.robot(agent_id), params=params)
-                else:
-                    agent = OrderAgent(ctx=ctx, spec=scenario.order(agent_id))
-                agents.append((f"{kind}-{agent_id}", agent, ctx))
-        if on_ready is not None:
-            on_ready(net)
+                self.slots[f"{kind}-{agent_id}"] = _Slot(self, f"{kind}-{agent_id}", kind, agent_id)
 
-        async def run_agent(name: str, agent: Any, ctx: AgentContext) -> None:
-            ctx.bus.declare_token(ctx.bus.keys.alive(ctx.settings.kind, ctx.settings.agent_id))
-            try:
-                async with asyncio.TaskGroup() as tg:
-                    tg.create_task(ctx.clock.run())
-                    await agent.run()
-                    raise _Done
-            except* _Done:
-                pass
-            except* Exception as eg:  # an agent that dies is a finding, not the harness's crash
-                failed[name] = "; ".join(repr(e) for e in eg.exceptions)
-                log.error("%s died: %s", name, failed[name])
+    def make_agent(self, kind: str, agent_id: str, bus: MemoryBus) -> tuple[Any, AgentContext]:
+        sc, st = self.scenario, self.settings
+        ctx = AgentContext(settings=AgentSettings(kind=kind, agent_id=agent_id,  # type: ignore[arg-type]
+                                                  bus=BusSettings(site=self.site), seed=st.seed),
+                           bus=bus, bb=Blackboard(bus), scenario=sc, clock=SimClock(bus))
+        agent: Any
+        if kind == "machine":
+            agent = MachineAgent(ctx=ctx, spec=sc.machine(agent_id))
+        elif kind == "robot":
+            params = st.robot_params or replace(RobotParams.from_scenario(sc), solve_off_loop=False)
+            agent = RobotAgent(ctx, sc.robot(agent_id), params=params)
+        else:
+            agent = OrderAgent(ctx=ctx, spec=sc.order(agent_id))
+        return agent, ctx
 
-        orders: dict[str, OrderState] = {}
+    async def apply(self, fault: Fault, tg: asyncio.TaskGroup, record: FaultRecord) -> None:
+        slot = self.slots.get(fault.target)
+        if slot is None:
+            raise ValueError(f"fault target {fault.target!r} is not in the cell (one of: {', '.join(self.slots)})")
+        log.warning("fault: %s %s at t=%.1f s", fault.action, fault.target, record.applied_sim_s)
+        if fault.action == "cut":
+            assert slot.bus is not None
+            bus = slot.bus
+            bus.disconnect()
+            await asyncio.sleep(fault.duration_s)
+            if not bus.closed:
+                bus.reconnect()
+        else:
+            await slot.kill()
+            if fault.action == "restart":
+                await asyncio.sleep(fault.duration_s)
+                slot.start(tg)
+        record.ended_wall_s = time.perf_counter()
+
+
+async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | None = None,
+                         faults: Sequence[Fault] = (), db_path: Path | None = None) -> InProcessResult:
+    """Run ``scenario`` in this event loop (see the module docstring), injecting ``faults``. ``db_path``: the
+    blackboard's SQLite file (default ``:memory:``; a blackboard restart needs a file to come back from)."""
+    st = settings or InProcessSettings()
+    if any(f.target == "blackboard" and f.action == "restart" for f in faults) and db_path is None:
+        raise ValueError("a blackboard restart needs db_path (its store must outlive the process)")
+    cell = _Cell(scenario, st, db_path)
+    site = scenario.site
+    t_wall = time.perf_counter()
+    sim = _Separation(_make_sim(scenario, st.plant))
+    records: list[FaultRecord] = []
+    orders: dict[str, OrderState] = {}
+    timed_out = False
+    observer = cell.net.open(site)
+    plant_bus = cell.net.open(site)
+    try:
+        node = PlantNode(plant_bus, sim, scenario, settings=PlantNodeSettings(
+            bus=BusSettings(site=site), mode="lockstep", max_rtf=st.max_rtf, max_sim_s=st.max_sim_s,
+            wait_for_robots_s=60.0))
+        orders_sub = observer.subscribe(observer.keys.all_states("order"), OrderState, mode="latest")
+        clock_sub = observer.subscribe(observer.keys.clock(), mode="latest")
 
         async def until_orders_end() -> None:
             async for r in orders_sub:
@@ -179,26 +263,47 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
                                                                for o in orders.values()):
                     return
 
-        timed_out = False
-        try:
-            async with asyncio.TaskGroup() as tg:
-                plant_task = tg.create_task(node.run())
-                runners = [tg.create_task(run_agent(n, a, c)) for n, a, c in agents]
-                waiter = tg.create_task(until_orders_end())
-                done, _ = await asyncio.wait({plant_task, waiter}, return_when=asyncio.FIRST_COMPLETED)
-                timed_out = waiter not in done
-                for t in [plant_task, waiter, *runners]:
-                    t.cancel()
-        except* asyncio.CancelledError:
-            pass
-        tasks = {k.rsplit("/", 1)[-1]: v.v for k, v in (await bb.get_many(observer.keys.all_tasks(),
-                                                                            TaskRecord)).items()}
-        stored = await bb.get_many(observer.keys.all_states("order"), OrderState)
-        for r in stored.values():
-            orders[r.v.order_id] = r.v
+        async def inject(tg: asyncio.TaskGroup) -> None:
+            pending = sorted(faults, key=lambda f: f.at_sim_s)
+            async for r in clock_sub:
+                while pending and r.v.t_s >= pending[0].at_sim_s:
+                    f = pending.pop(0)
+                    rec = FaultRecord(fault=f, applied_sim_s=r.v.t_s, applied_wall_s=time.perf_counter())
+                    records.append(rec)
+                    tg.create_task(cell.apply(f, tg, rec))
+                if not pending:
+                    return
+
+        async with asyncio.TaskGroup() as tg:
+            cell.slots["blackboard"].start(tg)
+            await observer.wait_alive([observer.keys.alive("blackboard", "bb")], timeout_s=10)
+            for name, slot in cell.slots.items():
+                if name != "blackboard":
+                    slot.start(tg)
+            plant_task = tg.create_task(node.run())
+            waiter = tg.create_task(until_orders_end())
+            injector = tg.create_task(inject(tg))
+            done, _ = await asyncio.wait({plant_task, waiter}, return_when=asyncio.FIRST_COMPLETED)
+            timed_out = waiter not in done
+            injector.cancel()
+            plant_task.cancel()
+            waiter.cancel()
+            if cell.slots["blackboard"].task is None:  # the blackboard is down: bring it back to read it out
+                cell.slots["blackboard"].start(tg)
+                await observer.wait_alive([observer.keys.alive("blackboard", "bb")], timeout_s=10)
+            bb = Blackboard(observer)
+            tasks = {k.rsplit("/", 1)[-1]: v.v for k, v in (await bb.get_many(observer.keys.all_tasks())).items()}
+            for r in (await bb.get_many(observer.keys.all_states("order"))).values():
+                orders[r.v.order_id] = r.v
+            for slot in cell.slots.values():
+                await slot.kill()
+    finally:
+        await observer.close()
+        await plant_bus.close()
     return InProcessResult(scenario=scenario, orders=orders, tasks=tasks, min_separation_m=sim.min_m,
                            min_separation_pair=sim.pair, contacts=sim.contacts, sim_s=float(sim.time_s),
-                           wall_s=time.perf_counter() - t_wall, timed_out=timed_out, failed_agents=failed)
+                           wall_s=time.perf_counter() - t_wall, timed_out=timed_out, failed_agents=cell.failed,
+                           faults=records)
 
 
 class _Done(Exception):

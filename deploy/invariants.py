@@ -6,7 +6,9 @@ record (empty: all hold):
 
 - every order of the scenario is done;
 - every task ended done (process) or delivered (transport);
-- one carrier per transport: the robot that picked the part up delivered it, and nobody else did either;
+- one holder per award: between one award of a transport and the next, only the robot it was awarded to
+  picks the part up or delivers it, and the delivery is by the robot that picked it up under the same
+  award (a part on a robot that was replaced is written off; its late writes must have been fenced);
 - every process step went to a machine that offers it;
 - each task record's history runs forward in simulated time;
 - each part's transports chain: a transport starts where the part was (its input station or the machine
@@ -40,9 +42,7 @@ def check_run(scenario: Scenario, tasks: Mapping[str, TaskRecord], orders: Mappi
         if any(b < a for a, b in itertools.pairwise(times)):
             bad.append(f"task {tid}: history goes back in time: {times}")
         if t.kind == "transport":
-            carriers = {who for _, st, who in t.history if st in ("picked_up", "delivered")}
-            if len(carriers) != 1:
-                bad.append(f"task {tid}: carried by {sorted(c or '?' for c in carriers)}, not exactly one robot")
+            bad.extend(_one_holder_per_award(t))
             by_part[(t.order_id, t.part)].append(t)
         elif t.assignee is not None and t.step is not None:
             caps = scenario.machine(t.assignee).capabilities if t.assignee in {m.id for m in scenario.machines} else {}
@@ -60,4 +60,23 @@ def check_run(scenario: Scenario, tasks: Mapping[str, TaskRecord], orders: Mappi
                 where = t.target or where
             if orders.get(o.id) is not None and orders[o.id].status == "done" and where != o.output:
                 bad.append(f"order {o.id} part {part}: last transport ends at {where}, not the output {o.output}")
+    return bad
+
+
+def _one_holder_per_award(t: TaskRecord) -> list[str]:
+    bad = []
+    holder: str | None = None
+    picked_by: str | None = None
+    for t_s, st, who in t.history:
+        if st == "awarded":
+            holder, picked_by = who, None
+        elif st == "open":
+            holder, picked_by = None, None
+        elif st in ("picked_up", "delivered"):
+            if who != holder:
+                bad.append(f"task {t.task_id}: {st} by {who} at t={t_s:.1f} s while awarded to {holder}")
+            if st == "picked_up":
+                picked_by = who
+            elif picked_by != who:
+                bad.append(f"task {t.task_id}: delivered by {who} at t={t_s:.1f} s, picked up by {picked_by}")
     return bad
