@@ -84,6 +84,7 @@ class RobotAgent:
         self.status: RobotStatus = "idle"
         self.leg: Leg | None = None
         self.solve_ms: list[float] = []
+        self.failure = ""  # why the last leg was given up
         self._queue_changed = asyncio.Event()
 
     # --- bidding ------------------------------------------------------------------------
@@ -214,13 +215,26 @@ class RobotAgent:
 
     async def _plan_with_retries(self, goal_xy: XY, purpose: LegPurpose, task_id: str | None,
                                  prio: Priority) -> LegPlan | None:
-        """A plan for the leg, retried while the goal is busy or no path exists yet; None: given up."""
+        """A plan for the leg, retried while the goal is busy or no path exists yet; None: given up (the
+        reason in ``self.failure``). A goal blocked by a robot that is not alive (a dead robot's body) is given
+        up after ``dead_block_wall_s`` of wall time — long enough for a restarted robot to come back."""
+        dead_since: float | None = None
+        loop = asyncio.get_running_loop()
         for attempt in range(1, self.params.max_plan_attempts + 1):
             try:
                 return await self._plan(goal_xy, prio)
             except PlanningError as err:
                 if attempt == 1 or attempt % 10 == 0:
                     log.warning("%s: no path to %s yet (%s); retrying", self.rid, goal_xy, err)
+                dead = self.world.dead_near(goal_xy)
+                if dead is None:
+                    dead_since = None
+                elif dead_since is None:
+                    dead_since = loop.time()
+                elif loop.time() - dead_since >= self.params.dead_block_wall_s:
+                    self.failure = (f"goal {self._place_at(goal_xy)} is blocked by robot {dead}, which stands there "
+                                    f"without liveliness for {self.params.dead_block_wall_s:.0f} s")
+                    break
                 if (isinstance(err, GoalBlocked) and attempt == self.params.give_way_after and purpose != "parking"
                         and (self._on_a_dock() or self._near(goal_xy, self.params.wait_away_m))):
                     # The dock I want is taken and I stand on a dock someone may want, or close to the one I
@@ -230,11 +244,19 @@ class RobotAgent:
                     await self.drive_to(self.park_xy_m, "parking", task_id)
                     self.status = purpose
                 await self.ctx.clock.sleep(self.params.replan_pause_s)
-        log.error("%s: no path to %s after %d attempts; giving the leg up", self.rid, goal_xy,
-                  self.params.max_plan_attempts)
-        self.ctx.emit("leg_failed", robot_id=self.rid, purpose=purpose, task_id=task_id or "",
-                      reason=f"no path after {self.params.max_plan_attempts} attempts")
+        else:
+            self.failure = f"no path to {self._place_at(goal_xy)} after {self.params.max_plan_attempts} attempts"
+        log.error("%s: giving the leg to %s up: %s", self.rid, goal_xy, self.failure)
+        self.ctx.emit("leg_failed", robot_id=self.rid, purpose=purpose, task_id=task_id or "", reason=self.failure)
         return None
+
+    def _place_at(self, xy: XY) -> str:
+        """The id of the machine or station whose dock is at ``xy`` (else the coordinates)."""
+        places: list[Machine | Station] = [*self.ctx.scenario.machines, *self.ctx.scenario.stations]
+        for pl in places:
+            if math.hypot(pl.dock.x_m - xy[0], pl.dock.y_m - xy[1]) < 1e-6:
+                return f"{pl.id}'s dock"
+        return f"({xy[0]:.2f}, {xy[1]:.2f})"
 
     async def drive_to(self, goal_xy: XY, purpose: LegPurpose, task_id: str | None, *, then: Pallet = "keep",
                        priority: Priority | None = None) -> LegOutcome | None:
@@ -346,7 +368,7 @@ class RobotAgent:
             if held.v.status == "awarded":
                 outcome = await self.drive_to((src.x_m, src.y_m), "to_pickup", task.task_id)
                 if outcome is None:
-                    await self._record(held, "failed", reason=f"{self.rid}: no path to the pick-up {task.source}")
+                    await self._record(held, "failed", reason=f"{self.rid}: {self.failure}")
                     return
                 if outcome is LegOutcome.ABORTED:
                     return
@@ -360,7 +382,7 @@ class RobotAgent:
                 held = await self._record(held_now, "picked_up")
             outcome = await self.drive_to((dst.x_m, dst.y_m), "to_dropoff", task.task_id)
             if outcome is None:
-                await self._record(held, "failed", reason=f"{self.rid}: no path to the drop-off {task.target}")
+                await self._record(held, "failed", reason=f"{self.rid}: {self.failure}")
                 return
             self.status = "unloading"
             self.publish_state()

@@ -22,7 +22,9 @@ class RobotParams:
       ``arrive_tol_m`` — within this of the goal, slow and commanded to stop, the leg is done;
       ``handling_s`` — simulated seconds to load or unload a pallet at a dock;
       ``replan_pause_s`` — simulated seconds between planning attempts (a busy dock, no path yet);
-      ``max_plan_attempts`` — attempts before the leg is given up (the task goes back with a reason).
+      ``max_plan_attempts`` — attempts before the leg is given up (the task goes back with a reason);
+      ``dead_block_wall_s`` — a goal blocked by a robot without liveliness is given up after this much wall
+      time (a restarted robot comes back within it; a dead one does not).
     Bidding:
       ``max_queue`` — tasks a robot holds at most (the current one included);
       ``queue_price_per_s`` — price of a second of work already queued ahead of the new task.
@@ -51,6 +53,7 @@ class RobotParams:
     handling_s: float = 1.0
     replan_pause_s: float = 1.0
     max_plan_attempts: int = 600
+    dead_block_wall_s: float = 10.0
     max_queue: int = 2
     queue_price_per_s: float = 0.1
     back_out_m: float = 0.35

@@ -114,6 +114,13 @@ class World:
                 return rid
         return None
 
+    def dead_near(self, goal_xy: XY) -> str | None:
+        """A robot without liveliness whose last posture is at the goal (a dead robot's body on a dock)."""
+        for rid in sorted(self.postures):
+            if rid not in self.alive and self._within(rid, goal_xy, self.params.dock_clear_m):
+                return rid
+        return None
+
     def plan_inputs(self, me: Priority) -> PlanInputs:
         higher = []
         for rid in self.higher(me):

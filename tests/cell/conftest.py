@@ -3,18 +3,22 @@
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Sequence
+from pathlib import Path
 
 import pytest
 
-from deploy.inprocess import InProcessResult, InProcessSettings, run_in_process
+from deploy.inprocess import Fault, InProcessResult, InProcessSettings, run_in_process
 from deploy.invariants import check_run
 from fabcore.scenario import Scenario
 
 
-def run_cell(scenario: Scenario, *, timeout_s: float = 600.0, **settings: object) -> InProcessResult:
+def run_cell(scenario: Scenario, *, timeout_s: float = 600.0, faults: Sequence[Fault] = (),
+             db_path: Path | None = None, **settings: object) -> InProcessResult:
     async def bounded() -> InProcessResult:
         async with asyncio.timeout(timeout_s):
-            return await run_in_process(scenario, settings=InProcessSettings(**settings))  # type: ignore[arg-type]
+            return await run_in_process(scenario, settings=InProcessSettings(**settings),  # type: ignore[arg-type]
+                                        faults=faults, db_path=db_path)
 
     return asyncio.run(bounded())
 

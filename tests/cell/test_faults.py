@@ -1,0 +1,73 @@
+"""Crash-only agents on the in-process tier: one fault per run, at a seeded simulated time, on the paper
+scenario; every order still completes and the final blackboard passes the invariant checker
+(deploy/invariants.py: one holder per award, no transport from where the part never was, …).
+
+Faults (deploy/inprocess.py ``Fault``): ``restart`` — killed (task cancelled, bus closed: its liveliness
+token vanishes at once, as with kill -9) and started again with the same id after 3 s of wall time;
+``cut`` — cut off the network for 5 s (a SIGSTOP'd process or a lost link: tokens vanish, nothing passes);
+``kill`` — killed for good (robots only: a cell runs on without a robot, not without its orders).
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from pathlib import Path
+
+import pytest
+
+from deploy.inprocess import Fault, FaultAction
+from fabcore.scenario import Scenario, load_scenario
+from tests.cell.conftest import assert_cell_ok, run_cell
+
+ROOT = Path(__file__).resolve().parents[2]
+
+MATRIX: list[tuple[str, FaultAction, float]] = [
+    ("robot-R1", "kill", 0.0),
+    ("robot-R1", "restart", 3.0),
+    ("robot-R1", "cut", 5.0),
+    ("machine-M2", "restart", 3.0),
+    ("machine-M2", "cut", 5.0),
+    ("order-O1", "restart", 3.0),
+    ("order-O1", "cut", 5.0),
+    ("blackboard", "restart", 3.0),
+    ("blackboard", "cut", 5.0),
+]
+
+
+@pytest.fixture(scope="module")
+def paper() -> Scenario:
+    return load_scenario(ROOT / "scenarios" / "paper.toml")
+
+
+def fault_time(seed: int) -> float:
+    return random.Random(seed).uniform(5.0, 60.0)
+
+
+@pytest.mark.timeout(660)
+@pytest.mark.parametrize(("target", "action", "duration_s"), MATRIX, ids=[f"{t}-{a}" for t, a, _ in MATRIX])
+def test_one_fault_on_the_paper_scenario(paper: Scenario, tmp_path: Path, target: str, action: FaultAction,
+                                         duration_s: float) -> None:
+    seed = 11
+    at = fault_time(seed)
+    print(f"fault {action} {target} at t={at:.1f} s (seed {seed})")
+    res = run_cell(paper, faults=[Fault(at_sim_s=at, target=target, action=action, duration_s=duration_s)],
+                   db_path=tmp_path / "bb.sqlite3")
+    assert [f.fault.target for f in res.faults] == [target], "the fault was not applied"
+    assert_cell_ok(res)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(660 * 10)
+def test_faults_at_random_moments(paper: Scenario, tmp_path: Path) -> None:
+    """Ten runs, each one fault of the matrix at a random simulated time; the seed is printed to replay."""
+    seed = int(os.environ.get("MICROFAB_FAULT_SEED", random.SystemRandom().randrange(1_000_000)))
+    print(f"MICROFAB_FAULT_SEED={seed}")
+    rng = random.Random(seed)
+    for i in range(10):
+        target, action, duration_s = rng.choice(MATRIX)
+        at = rng.uniform(5.0, 80.0)
+        print(f"run {i}: {action} {target} at t={at:.1f} s")
+        res = run_cell(paper, faults=[Fault(at_sim_s=at, target=target, action=action, duration_s=duration_s)],
+                       db_path=tmp_path / f"bb{i}.sqlite3")
+        assert_cell_ok(res)
