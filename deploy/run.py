@@ -158,7 +158,7 @@ async def run_cell(settings: RunSettings) -> int:
                 # A robot may die: its tasks are re-auctioned and the cell goes on (the run still exits
                 # non-zero at the end). Infrastructure and machines are essential.
                 await launcher.start(ProcSpec(
-                    name=f"{kind}-{aid}", ready_key=k.alive(kind, aid), essential=kind != "robot",  # type: ignore[arg-type]
+                    name=f"{kind}-{aid}", ready_key=k.alive(kind, aid), essential=kind != "robot",
                     argv=python_module_argv(kind, "--id", aid, *common, "--scenario", scen,
                                             "--seed", str(settings.seed), "--log-level", settings.agent_log_level)))
             orders = [o.id for o in scenario.orders]
@@ -244,7 +244,7 @@ def _report(args: argparse.Namespace) -> int:
     return report_main([str(args.run_dir)])
 
 
-def build_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def build_subcommands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run the whole cell (router, blackboard, plant, agents) and write a report")
     p.add_argument("scenario", type=Path, nargs="?", default=DEFAULT_SCENARIO)
     p.add_argument("--out", type=Path, default=None, help="report directory (default out/<scenario name>)")
