@@ -4,10 +4,11 @@ Requires: an ``AgentContext`` for a machine of the scenario. Provides on the bus
 
 - bids (``machine/<id>/bid``): a machine bids only for steps in its capabilities; cost =
   ``price_per_s`` × processing time; ``completion_s`` = when its queue lets it finish;
-- awards (``machine/<id>/award``): accepted while the queue has room, declined otherwise;
+- awards (``machine/<id>/award``): accepted while the queue has room and the record the award carries is
+  awarded to this machine, declined otherwise;
 - processing: when the transport task that brings a part here is ``delivered`` (watched on the
   blackboard), the part is processed in simulated time, FIFO by arrival; the process task record
-  goes ``processing`` → ``done`` through acknowledged puts;
+  goes awarded → ``processing`` → ``done`` (``TaskRecord.transition``) through acknowledged puts;
 - ``machine/<id>/state``: idle / busy / waiting_for_part / waiting_for_pickup, and the queue.
 """
 
@@ -19,7 +20,7 @@ from dataclasses import dataclass, field
 
 from agents.base import AgentContext
 from agents.protocol import Bidder
-from bus.messages import Announce, AwardMsg, AwardReply, BidReply, MachineState, TaskRecord
+from bus.messages import Announce, AwardMsg, AwardReply, BidReply, MachineState, MachineStatus, TaskRecord
 from fabcore.scenario import Machine
 
 log = logging.getLogger("microfab.machine")
@@ -73,6 +74,10 @@ class MachineAgent:
 
     async def on_award(self, award: AwardMsg) -> AwardReply:
         task = award.task
+        if task.status != "awarded" or task.assignee != self.machine_id:
+            # Processing moves on from this record (TaskRecord.transition): it must be awarded to me.
+            return AwardReply(auction_id=award.auction_id, bidder=self.machine_id, accepted=False,
+                              reason=f"the award's record is {task.status} for {task.assignee!r}, not awarded to me")
         if task.step not in self.spec.capabilities:
             return AwardReply(auction_id=award.auction_id, bidder=self.machine_id, accepted=False,
                               reason=f"cannot do step {task.step!r}")
@@ -94,7 +99,7 @@ class MachineAgent:
         return None
 
     async def watch_deliveries(self) -> None:
-        async for rec in self.ctx.bb.watch(self.ctx.bus.keys.all_tasks(), TaskRecord):
+        async for rec in self.ctx.bb.watch(self.ctx.bus.keys.all_tasks()):
             t = rec.value
             if t is None or t.kind != "transport" or t.target != self.machine_id or t.status != "delivered":
                 continue
@@ -112,16 +117,13 @@ class MachineAgent:
             now = self.ctx.clock.now_s
             self.current = task_id
             self.busy_until_s = now + job.processing_s
-            rec = job.record.model_copy(update={
-                "status": "processing", "assignee": self.machine_id,
-                "history": [*job.record.history, (now, "processing", self.machine_id)]})
+            rec = job.record.transition("processing", t_s=now, assignee=self.machine_id)
             await self.ctx.bb.put_acked(self.ctx.bus.keys.task(task_id), rec)
             self.publish_state()
             self.ctx.emit("process_start", task_id=task_id, order_id=rec.order_id, part=rec.part, step=rec.step)
             await self.ctx.clock.sleep_until(self.busy_until_s)
             end = self.ctx.clock.now_s
-            rec = rec.model_copy(update={"status": "done", "assignee": self.machine_id,
-                                         "history": [*rec.history, (end, "done", self.machine_id)]})
+            rec = rec.transition("done", t_s=end, assignee=self.machine_id)
             await self.ctx.bb.put_acked(self.ctx.bus.keys.task(task_id), rec)
             job.record, job.done = rec, True
             self.current = None
@@ -130,6 +132,7 @@ class MachineAgent:
 
     def publish_state(self) -> None:
         waiting = [j.record.task_id for j in self.jobs.values() if not j.done and j.record.task_id != self.current]
+        status: MachineStatus
         if self.current is not None:
             status = "busy"
         elif any(j.arrived and not j.done for j in self.jobs.values()):
@@ -139,7 +142,7 @@ class MachineAgent:
         else:
             status = "idle"
         self.ctx.bb.put(self.ctx.bus.keys.state("machine", self.machine_id), MachineState(
-            machine_id=self.machine_id, status=status, current=self.current, queue=waiting,  # type: ignore[arg-type]
+            machine_id=self.machine_id, status=status, current=self.current, queue=waiting,
             t_s=self.ctx.clock.now_s, busy_until_s=self.busy_until_s if self.current else None))
 
     async def run(self) -> None:

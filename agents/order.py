@@ -13,17 +13,19 @@ instead of waiting forever. When the robot holding an unfinished transport task 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 from dataclasses import dataclass, field
 
 from agents.base import AgentContext
-from agents.protocol import Auctioneer, AuctionParams
-from bus.messages import Announce, BidReply, OrderState, TaskRecord
+from agents.protocol import Auctioneer, AuctionParams, Kind
+from bus.messages import Announce, BidReply, OrderState, OrderStatus, TaskRecord, TaskStatus
+from bus.periodic import Changed, poll_until
 from fabcore.errors import AuctionError, MicrofabError
 from fabcore.scenario import Order
 
 log = logging.getLogger("microfab.order")
+
+RECHECK_S = 0.5  # a task wait looks again this often even without a change (wall time)
 
 
 class OrderFailed(MicrofabError):
@@ -36,10 +38,10 @@ class OrderAgent:
     spec: Order
     spent: float = 0.0
     parts_done: int = 0
-    status: str = "waiting"
+    status: OrderStatus = "waiting"
     reason: str = ""
     records: dict[str, TaskRecord] = field(default_factory=dict)
-    _changed: asyncio.Event = field(default_factory=asyncio.Event)
+    _changed: Changed = field(default_factory=Changed)
     _alive_robots: set[str] = field(default_factory=set)
     _auction_lock: asyncio.Lock = field(default_factory=asyncio.Lock)
 
@@ -58,26 +60,28 @@ class OrderAgent:
         await self.ctx.bb.put_acked(self.ctx.bus.keys.task(rec.task_id), rec)
         return rec
 
-    def transition(self, rec: TaskRecord, status: str, assignee: str | None, **update: object) -> TaskRecord:
-        return rec.model_copy(update={"status": status, "assignee": assignee,
-                                      "history": [*rec.history, (self.ctx.clock.now_s, status, assignee)],
-                                      **update})
+    def newest(self, task_id: str) -> TaskRecord:
+        """The newest record of the task known here: the one to move on (``TaskRecord.transition``), so
+        that its history keeps every step (every award and decline)."""
+        return self.records[task_id]
+
+    def state(self) -> OrderState:
+        return OrderState(order_id=self.order_id, status=self.status, parts_done=self.parts_done,
+                          quantity=self.spec.quantity, spent=round(self.spent, 6), budget=self.spec.budget,
+                          t_s=self.ctx.clock.now_s, reason=self.reason)
 
     def publish_state(self) -> None:
-        self.ctx.bb.put(self.ctx.bus.keys.state("order", self.order_id), OrderState(
-            order_id=self.order_id, status=self.status, parts_done=self.parts_done,  # type: ignore[arg-type]
-            quantity=self.spec.quantity, spent=round(self.spent, 6), budget=self.spec.budget,
-            t_s=self.ctx.clock.now_s, reason=self.reason))
+        self.ctx.bb.put(self.ctx.bus.keys.state("order", self.order_id), self.state())
 
     async def watch_tasks(self) -> None:
-        async for r in self.ctx.bb.watch(self.ctx.bus.keys.all_tasks(), TaskRecord):
+        async for r in self.ctx.bb.watch(self.ctx.bus.keys.all_tasks()):
             t = r.value
             if t is None or t.order_id != self.order_id:
                 continue
             cur = self.records.get(t.task_id)
             if cur is None or len(t.history) >= len(cur.history):
                 self.records[t.task_id] = t
-                self._changed.set()
+                self._changed.notify()
 
     async def watch_robots(self) -> None:
         async for key, alive in self.ctx.bus.watch_alive(self.ctx.bus.keys.all_alive("robot")):
@@ -86,41 +90,52 @@ class OrderAgent:
                 self._alive_robots.add(rid)
             else:
                 self._alive_robots.discard(rid)
-            self._changed.set()
+            self._changed.notify()
 
-    async def wait_record(self, task_id: str, statuses: set[str], *, lost_robot_check: bool = False) -> TaskRecord:
-        """Until the task reaches one of ``statuses``; raises _RobotLost if its robot vanished."""
-        while True:
-            rec = self.records[task_id]
+    async def wait_record(self, task_id: str, statuses: set[TaskStatus], *,
+                          lost_robot_check: bool = False) -> TaskRecord:
+        """Until the task reaches one of ``statuses``; OrderFailed if it failed, _RobotLost if its robot
+        vanished. Woken by every task record and liveliness change, and every ``RECHECK_S``."""
+
+        def settled(rec: TaskRecord) -> TaskRecord | None:
             if rec.status in statuses:
                 return rec
             if rec.status == "failed":
                 raise OrderFailed(f"task {task_id} failed: {rec.reason}")
-            if lost_robot_check and rec.assignee is not None and rec.assignee not in self._alive_robots:
-                grace = self.ctx.scenario.auction.robot_lost_grace_s
-                await asyncio.sleep(grace)  # wall time: liveliness flaps are not losses
+            return None
+
+        def robot_gone(rec: TaskRecord) -> bool:
+            return lost_robot_check and rec.assignee is not None and rec.assignee not in self._alive_robots
+
+        async def reached() -> TaskRecord | None:
+            rec = self.records[task_id]
+            if settled(rec) is None and robot_gone(rec):
+                await asyncio.sleep(self.ctx.scenario.auction.robot_lost_grace_s)  # wall time: flaps are no loss
                 rec = self.records[task_id]
-                if rec.status not in statuses and rec.assignee not in self._alive_robots:
+                if settled(rec) is None and robot_gone(rec):
                     raise _RobotLost(rec)
-            self._changed.clear()
-            with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(0.5):  # not wait_for: see bus/runtime.py, cancel-safe waits
-                    await self._changed.wait()
+            return settled(rec)
+
+        return await poll_until(reached, interval_s=RECHECK_S, timeout_s=None, what=f"task {task_id}",
+                                wake=self._changed)
 
     # --- auctions -------------------------------------------------------------------
-    async def auction(self, rec: TaskRecord, kind: str) -> TaskRecord:
+    async def auction(self, rec: TaskRecord, kind: Kind) -> TaskRecord:
+        """Auction the open task ``rec`` among the ``kind`` agents; the record as awarded (or as its holder
+        moved it on since)."""
         left = self.spec.budget - self.spent
-        auctioneer = Auctioneer(self.ctx.bus, kind=kind, params=self.params())  # type: ignore[arg-type]
+        auctioneer = Auctioneer(self.ctx.bus, kind=kind, params=self.params())
         rnd = rec.round + 1
         ann = Announce(auction_id=f"{rec.task_id}-r{rnd}", task=rec, deadline_s=self.params().bid_deadline_s,
                        budget_left=left, t_s=self.ctx.clock.now_s)
 
         async def before_award(bidder: str, bid: BidReply) -> TaskRecord:
-            return await self.write(self.transition(rec, "awarded", bidder, price=bid.cost, round=rnd))
+            return await self.write(self.newest(rec.task_id).transition(
+                "awarded", t_s=self.ctx.clock.now_s, assignee=bidder, price=bid.cost, round=rnd))
 
         async def after_decline(bidder: str, reason: str) -> None:
-            await self.write(self.transition(rec, "open", None, price=None, round=rnd,
-                                             reason=f"{bidder} {reason}"))
+            await self.write(self.newest(rec.task_id).transition(
+                "open", t_s=self.ctx.clock.now_s, assignee=None, price=None, round=rnd, reason=f"{bidder} {reason}"))
 
         outcome = await auctioneer.run(ann, max_cost=left, before_award=before_award, after_decline=after_decline)
         self.spent += outcome.cost
@@ -144,8 +159,9 @@ class OrderAgent:
                             task_id)
                 self.ctx.emit("task_reauctioned", task_id=task_id, lost=lost.rec.assignee or "")
                 self.spent -= lost.rec.price or 0.0  # the lost robot is not paid
-                rec = await self.write(self.transition(lost.rec, "open", None, price=None,
-                                                       reason=f"robot {lost.rec.assignee} lost"))
+                rec = await self.write(self.newest(task_id).transition(
+                    "open", t_s=self.ctx.clock.now_s, assignee=None, price=None,
+                    reason=f"robot {lost.rec.assignee} lost"))
 
     async def run_part(self, part: int) -> None:
         routing = self.ctx.scenario.product(self.spec.product).routing
@@ -192,10 +208,7 @@ class OrderAgent:
                 self.ctx.emit("order_done", order_id=self.order_id, spent=self.spent, budget=self.spec.budget,
                               t_s=self.ctx.clock.now_s)
             # The final state is a record that matters: acknowledged.
-            await self.ctx.bb.put_acked(self.ctx.bus.keys.state("order", self.order_id), OrderState(
-                order_id=self.order_id, status=self.status, parts_done=self.parts_done,  # type: ignore[arg-type]
-                quantity=self.spec.quantity, spent=round(self.spent, 6), budget=self.spec.budget,
-                t_s=self.ctx.clock.now_s, reason=self.reason))
+            await self.ctx.bb.put_acked(self.ctx.bus.keys.state("order", self.order_id), self.state())
             for w in watchers:
                 w.cancel()
         return 0 if self.status == "done" else 1

@@ -1,16 +1,18 @@
-"""The auction protocol (contract net) over zenoh queries.
+"""The auction protocol (contract net) over bus queries.
 
-Requires: a ``Bus``. Provides:
+Requires: a bus (any ``bus.protocol.MessageBus``). Provides:
 
 - ``Auctioneer.collect_bids(announce)``: one query to ``fab/<site>/<kind>/*/bid`` carrying the
-  ``Announce``; zenoh finishes it as soon as every live bidder's queryable answered, or at the
+  ``Announce``; the bus finishes it as soon as every live bidder's queryable answered, or at the
   deadline — whichever comes first;
 - ``Auctioneer.run(announce, …)``: bids sorted by cost (lowest wins), over-budget bids
-  refused, the award sent to one bidder at a time with accept/decline (a bidder that got busier
-  meanwhile may decline: then the next bid), a new round when every bid failed, ``AuctionError``
-  with the reason after ``max_rounds``;
+  refused (``AuctionError`` naming the cheapest one and the budget left, at once: also when the
+  bidders themselves refused as over budget), the award sent to one bidder at a time with
+  accept/decline (a bidder that got busier meanwhile may decline: then the next bid), a new round
+  when every bid failed, ``AuctionError`` with the reasons after ``max_rounds``;
 - ``Bidder``: the two queryables ``<kind>/<id>/bid`` and ``<kind>/<id>/award`` of a bidder,
-  answering with coroutines the agent supplies.
+  answering with coroutines the agent supplies. A bid above the announce's ``budget_left`` is not
+  sent: the bidder refuses with the reason ``OVER_BUDGET`` and the cost in ``detail["cost"]``.
 
 Exactly-once: the auctioneer records the award (the blackboard's acknowledged put, done by the
 caller through ``before_award``) before it sends it; a bidder executes a task only while the
@@ -26,13 +28,20 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Literal
 
-from bus.bridge import Bus, Request
 from bus.messages import Announce, AwardMsg, AwardReply, BidReply, TaskRecord
+from bus.protocol import MessageBus, Request
 from fabcore.errors import AuctionError
 
 log = logging.getLogger("microfab.auction")
 
 Kind = Literal["robot", "machine"]
+
+OVER_BUDGET = "over budget"
+BUDGET_EPS = 1e-9  # a bid equal to the budget left (to rounding) is affordable
+
+
+def over_budget(cost: float, budget_left: float) -> bool:
+    return cost > budget_left + BUDGET_EPS
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -54,7 +63,7 @@ class AuctionOutcome:
 
 
 class Auctioneer:
-    def __init__(self, bus: Bus, *, kind: Kind, params: AuctionParams) -> None:
+    def __init__(self, bus: MessageBus, *, kind: Kind, params: AuctionParams) -> None:
         self.bus = bus
         self.kind = kind
         self.params = params
@@ -66,7 +75,7 @@ class Auctioneer:
         to ``<kind>/<bidder>/award``, so a bid naming another agent would be awarded to one that
         never bid.
         """
-        replies = await self.bus.query(self.bus.keys.all_bids(self.kind), BidReply, payload=announce,
+        replies = await self.bus.query(self.bus.keys.all_bids(self.kind), payload=announce,
                                        timeout_s=announce.deadline_s)
         best: dict[str, BidReply] = {}
         for r in replies:
@@ -82,7 +91,7 @@ class Auctioneer:
         return list(best.values())
 
     async def offer(self, bidder: str, award: AwardMsg) -> AwardReply | None:
-        replies = await self.bus.query(self.bus.keys.award(self.kind, bidder), AwardReply, payload=award,
+        replies = await self.bus.query(self.bus.keys.award(self.kind, bidder), payload=award,
                                        timeout_s=self.params.award_timeout_s)
         for r in replies:
             if r.v.auction_id == award.auction_id and r.v.bidder == bidder:
@@ -98,9 +107,12 @@ class Auctioneer:
         after_decline: Callable[[str, str], Awaitable[None]] | None = None,
         sleep: Callable[[float], Awaitable[None]] | None = None,
     ) -> AuctionOutcome:
-        """Run rounds until a bidder accepts. ``before_award(bidder, bid)`` records the award and may return
-        the recorded task (sent in the award)
-        (acknowledged) before it is sent; ``after_decline(bidder, reason)`` undoes that record."""
+        """Run rounds until a bidder accepts.
+
+        ``before_award(bidder, bid)`` records the award (acknowledged) before it is sent and returns the
+        recorded task, which the award carries (without it the award carries ``announce.task`` moved to
+        "awarded" by ``TaskRecord.transition``: the bidder always gets a record naming it);
+        ``after_decline(bidder, reason)`` undoes that record."""
         pause = sleep or asyncio.sleep
         t0 = time.monotonic()
         reasons: list[str] = []
@@ -108,19 +120,24 @@ class Auctioneer:
             bids = await self.collect_bids(announce)
             valid = sorted((b for b in bids if b.cost is not None), key=lambda b: (b.cost, b.bidder))
             refusals = [f"{b.bidder}: {b.reason}" for b in bids if b.cost is None]
-            affordable = [b for b in valid if b.cost is not None and b.cost <= max_cost + 1e-9]
-            if valid and not affordable:
-                cheapest = valid[0].cost
-                raise AuctionError(
-                    f"{announce.task.task_id}: cheapest bid {cheapest:.2f} ({valid[0].bidder}) exceeds "
-                    f"the budget left {max_cost:.2f}"
-                )
+            affordable = [b for b in valid if b.cost is not None and not over_budget(b.cost, max_cost)]
+            if not affordable:
+                # Costs above the budget: bids the auctioneer refuses, and bidders' own over-budget refusals.
+                too_dear = sorted([(b.cost, b.bidder) for b in valid if b.cost is not None]
+                                  + [(b.detail["cost"], b.bidder) for b in bids
+                                     if b.cost is None and b.reason.startswith(OVER_BUDGET) and "cost" in b.detail])
+                if too_dear:
+                    cost, bidder = too_dear[0]
+                    raise AuctionError(f"{announce.task.task_id}: cheapest bid {cost:.2f} ({bidder}) exceeds "
+                                       f"the budget left {min(max_cost, announce.budget_left):.2f}")
             failures: list[str] = []
             for bid in affordable:
                 assert bid.cost is not None
                 recorded = await before_award(bid.bidder, bid) if before_award is not None else None
-                # The award carries the task as recorded (status "awarded", with its history) if given.
-                award = AwardMsg(auction_id=announce.auction_id, task=recorded or announce.task, cost=bid.cost)
+                if recorded is None:
+                    recorded = announce.task.transition("awarded", t_s=announce.t_s, assignee=bid.bidder,
+                                                        price=bid.cost)
+                award = AwardMsg(auction_id=announce.auction_id, task=recorded, cost=bid.cost)
                 reply = await self.offer(bid.bidder, award)
                 if reply is not None and reply.accepted:
                     return AuctionOutcome(winner=bid.bidder, cost=bid.cost, completion_s=bid.completion_s,
@@ -143,7 +160,7 @@ AwardFn = Callable[[AwardMsg], Awaitable[AwardReply]]
 class Bidder:
     """The bid and award queryables of one agent."""
 
-    def __init__(self, bus: Bus, *, kind: Kind, agent_id: str, on_bid: BidFn, on_award: AwardFn) -> None:
+    def __init__(self, bus: MessageBus, *, kind: Kind, agent_id: str, on_bid: BidFn, on_award: AwardFn) -> None:
         self.bus = bus
         self.kind = kind
         self.agent_id = agent_id
@@ -158,6 +175,13 @@ class Bidder:
     async def _bid(self, req: Request) -> None:
         ann = req.decode(Announce)
         reply = await self.on_bid(ann)
+        if reply.cost is not None and over_budget(reply.cost, ann.budget_left):
+            # Pointless to offer: the auctioneer cannot pay it.
+            log.debug("%s: %s bids %.2f, over the budget left %.2f: refused", ann.auction_id, self.agent_id,
+                      reply.cost, ann.budget_left)
+            reply = BidReply(auction_id=ann.auction_id, bidder=self.agent_id,
+                             reason=f"{OVER_BUDGET} ({reply.cost:.2f} > {ann.budget_left:.2f} left)",
+                             detail={"cost": reply.cost})
         req.reply(self.bus.keys.bid(self.kind, self.agent_id), reply)
 
     async def _award(self, req: Request) -> None:

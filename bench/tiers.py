@@ -55,7 +55,7 @@ def multiprocess(scenario_path: Path) -> Run:
                               cwd=ROOT, capture_output=True, text=True, timeout=3600)
         wall = time.perf_counter() - t0
         m = json.loads((Path(out) / "metrics.json").read_text()) if (Path(out) / "metrics.json").exists() else {}
-    return Run(wall_s=wall, makespan_s=float(m.get("makespan_s", float("nan"))),
+    return Run(wall_s=wall, makespan_s=float(m.get("makespan_s") or float("nan")),
                ok=proc.returncode == 0 and bool(m.get("ok")))
 
 

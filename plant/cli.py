@@ -1,4 +1,10 @@
-"""``microfab plant`` and ``microfab render`` subcommands."""
+"""``microfab plant`` and ``microfab render`` subcommands.
+
+``microfab plant --scenario FILE`` reads the file once, here (an invalid one exits 2 naming the file and
+the field, before the process joins the bus) and passes the loaded ``Scenario`` on; without
+``--scenario`` the plant reads it from the blackboard (``blackboard.scenario``, the loader the agents
+share).
+"""
 
 from __future__ import annotations
 
@@ -14,14 +20,12 @@ from fabcore.scenario import load_scenario
 def _plant(args: argparse.Namespace) -> int:
     from plant.node import PlantNodeSettings, serve_plant
 
-    site = None
-    if args.scenario is not None:
-        site = load_scenario(args.scenario).site  # ScenarioError -> exit 2, naming file and field
+    scenario = None if args.scenario is None else load_scenario(args.scenario)  # ScenarioError -> exit 2
     if args.record is not None:
         os.environ.setdefault("MUJOCO_GL", "egl")
     settings = PlantNodeSettings(
-        bus=bus_settings_from_args(args, site=site),
-        scenario_path=args.scenario,
+        bus=bus_settings_from_args(args, site=scenario.site if scenario else None),
+        scenario=scenario,
         mode="realtime" if args.realtime else "lockstep",
         max_rtf=None if args.max_rtf <= 0 else args.max_rtf,
         max_sim_s=args.max_sim_s,
@@ -31,7 +35,7 @@ def _plant(args: argparse.Namespace) -> int:
     return run_process(lambda: serve_plant(settings), name="plant")
 
 
-def build_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def build_subcommands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("plant", help="run the MuJoCo plant (postures, clock, contacts)")
     add_bus_arguments(p)
     p.add_argument("--log-level", default="INFO")

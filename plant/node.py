@@ -1,6 +1,8 @@
 """The plant process: the MuJoCo plant on the bus — the only writer of postures and the clock.
 
-Requires: a bus and a scenario (from ``--scenario FILE`` or the blackboard's ``scenario`` key).
+Requires: a bus (any ``bus.protocol.MessageBus``) and a scenario (the one ``--scenario FILE`` loaded, or
+the blackboard's ``scenario`` key: ``blackboard.scenario.load_scenario_for_process``, the loader the
+agents share).
 Provides, every control period (tick ``k``): ``robot/<id>/posture`` for each robot (the
 paper's "global localisation system"), then ``clock`` (k, t); consumes ``robot/<id>/cmd``
 (v, ω clipped by the plant to the robot's limits; pallet attach/detach); publishes contacts
@@ -20,32 +22,65 @@ Time (DESIGN.md, "Time"):
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal, Protocol
 
-from blackboard.client import Blackboard
+from blackboard.scenario import ScenarioSource, load_scenario_for_process
 from bus.bridge import Bus
 from bus.messages import Clock, ContactEvent, Posture, RobotCmd, RobotDropped
+from bus.periodic import Changed, poll_until
 from bus.protocol import MessageBus
 from bus.session import BusSettings
-from fabcore.errors import PlantError, ScenarioError
-from fabcore.scenario import Scenario, load_scenario
-from plant.sim import PlantSim
+from fabcore.errors import PlantError
+from fabcore.scenario import Scenario
+from plant.sim import Contact, PlantSim
+
+if TYPE_CHECKING:
+    from plant.render import Recorder
 
 log = logging.getLogger("microfab.plant")
 
 Mode = Literal["lockstep", "realtime"]
 
+SCENARIO_TIMEOUT_S = 30.0
+GATE_POLL_S = 0.05  # lock-step: how often a tick still waiting looks for overdue robots
+
+
+class PlantBody(Protocol):
+    """What the node uses of a plant body: ``plant.sim.PlantSim`` (MuJoCo) and
+    ``plant.kinematic.KinematicSim`` (in-process tier) both provide it."""
+
+    @property
+    def robot_ids(self) -> tuple[str, ...]: ...
+
+    @property
+    def time_s(self) -> float: ...
+
+    def set_command(self, robot_id: str, v_mps: float, omega_radps: float) -> None: ...
+
+    def step_for(self, duration_s: float) -> list[Contact]: ...
+
+    def postures(self, *, k: int = 0) -> dict[str, Posture]: ...
+
+    def attach_pallet(self, robot_id: str) -> None: ...
+
+    def detach_pallet(self, robot_id: str) -> None: ...
+
+    def carrying(self, robot_id: str) -> bool: ...
+
 
 @dataclass(frozen=True, kw_only=True)
 class PlantNodeSettings:
+    """``scenario``: the scenario the CLI loaded (or a file, or None: the blackboard's, waited for up to
+    ``scenario_timeout_s``)."""
+
     bus: BusSettings
-    scenario_path: Path | None = None
+    scenario: ScenarioSource = None
+    scenario_timeout_s: float = SCENARIO_TIMEOUT_S
     mode: Mode = "lockstep"
     max_rtf: float | None = 20.0
     max_sim_s: float | None = None
@@ -108,7 +143,7 @@ class TickGate:
 
 
 class PlantNode:
-    def __init__(self, bus: MessageBus, sim: PlantSim, scenario: Scenario, *, settings: PlantNodeSettings) -> None:
+    def __init__(self, bus: MessageBus, sim: PlantBody, scenario: Scenario, *, settings: PlantNodeSettings) -> None:
         self.bus = bus
         self.sim = sim
         self.scenario = scenario
@@ -116,14 +151,14 @@ class PlantNode:
         self.keys = bus.keys
         self.gate = TickGate(timeout_s=scenario.plant.lockstep_timeout_s)
         self.k = 0
-        self._wake = asyncio.Event()
+        self._wake = Changed()
         self._robot_ids = set(sim.robot_ids)
         self._pallet_pending: dict[str, str] = {}
         self.contacts = 0
 
     # --- inputs ---------------------------------------------------------------------
     async def _consume_cmds(self) -> None:
-        sub = self.bus.subscribe(self.keys.all_robots("cmd"), RobotCmd, mode="fifo")
+        sub = self.bus.subscribe(self.keys.all_robots("cmd"), mode="fifo")
         async for r in sub:
             cmd = r.v
             if cmd.robot_id not in self._robot_ids or r.key != self.keys.cmd(cmd.robot_id):
@@ -133,7 +168,7 @@ class PlantNode:
             if cmd.pallet != "keep":
                 self._pallet_pending[cmd.robot_id] = cmd.pallet
             self.gate.offer(cmd, self.k)
-            self._wake.set()
+            self._wake.notify()
 
     async def _watch_robots(self) -> None:
         async for key, alive in self.bus.watch_alive(self.keys.all_alive("robot")):
@@ -148,7 +183,7 @@ class PlantNode:
         log.warning("robot %s dropped from the lock-step wait at k=%d: %s", rid, self.k, reason)
         self.bus.put(self.keys.events("plant"),
                      RobotDropped(robot_id=rid, t_s=self.sim.time_s, reason=reason), block=True)
-        self._wake.set()
+        self._wake.notify()
 
     # --- outputs --------------------------------------------------------------------
     def publish(self) -> None:
@@ -189,10 +224,12 @@ class PlantNode:
     # --- the clock ------------------------------------------------------------------
     async def run(self) -> None:
         dt = self.scenario.plant.control_period_s
-        recorder = None
+        recorder: Recorder | None = None
         if self.settings.record is not None:
             from plant.render import Recorder
 
+            if not isinstance(self.sim, PlantSim):
+                raise PlantError(f"recording a video needs the MuJoCo plant, not {type(self.sim).__name__}")
             recorder = Recorder(self.sim, self.settings.record, self.settings.record_fps)
         self.bus.declare_token(self.keys.alive("plant", self.settings.plant_id))
         log.info("plant up: %d robots, %s, tick %.3f s", len(self._robot_ids), self.settings.mode, dt)
@@ -208,7 +245,7 @@ class PlantNode:
             if recorder is not None:
                 recorder.close()
 
-    async def _clock_loop(self, dt: float, recorder: object | None) -> None:
+    async def _clock_loop(self, dt: float, recorder: Recorder | None) -> None:
         if self.settings.wait_for_robots_s is not None:
             # Simulated time starts when every robot of the scenario is up (their liveliness tokens).
             await self.bus.wait_alive([self.keys.alive("robot", r) for r in sorted(self._robot_ids)],
@@ -218,20 +255,11 @@ class PlantNode:
         t0 = self.sim.time_s
         self.publish()
         while self.settings.max_sim_s is None or self.sim.time_s < self.settings.max_sim_s:
-            tick_start = time.monotonic()
-            if self.settings.mode == "lockstep":
-                while not self.gate.ready():
-                    self._wake.clear()
-                    with contextlib.suppress(TimeoutError):
-                        async with asyncio.timeout(0.05):  # not wait_for: see bus/runtime.py
-                            await self._wake.wait()
-                    for rid in self.gate.overdue(tick_start):
-                        last = self.gate.latest.get(rid)
-                        self._drop(rid, f"no command for tick {self.k} within {self.gate.timeout_s} s "
-                                        f"(last command was for tick {last.k if last else 'none'})")
+            if self.settings.mode == "lockstep" and not self.gate.ready():
+                await self._wait_for_commands(tick_start=time.monotonic())
             self._step()
             if recorder is not None:
-                recorder.maybe_capture()  # type: ignore[attr-defined]
+                recorder.maybe_capture()
             self.publish()
             rtf = 1.0 if self.settings.mode == "realtime" else self.settings.max_rtf
             if rtf:
@@ -243,28 +271,28 @@ class PlantNode:
             else:
                 await asyncio.sleep(0)
 
+    async def _wait_for_commands(self, *, tick_start: float) -> None:
+        """Lock-step: until every participant commanded this tick, dropping those overdue; woken by each
+        command and drop, and every ``GATE_POLL_S`` to look for overdue robots."""
+
+        async def ready() -> bool | None:
+            for rid in self.gate.overdue(tick_start):
+                last = self.gate.latest.get(rid)
+                self._drop(rid, f"no command for tick {self.k} within {self.gate.timeout_s} s "
+                                f"(last command was for tick {last.k if last else 'none'})")
+            return True if self.gate.ready() else None
+
+        await poll_until(ready, interval_s=GATE_POLL_S, timeout_s=None, what=f"the commands for tick {self.k}",
+                         wake=self._wake)
+
 
 class _Finished(Exception):
     """Raised inside the task group to end its sibling tasks when the clock loop is done."""
 
 
-async def load_plant_scenario(bus: MessageBus, path: Path | None) -> Scenario:
-    if path is not None:
-        return load_scenario(path)
-    got = await Blackboard(bus).get(bus.keys.scenario(), Scenario)
-    if got is None:
-        raise ScenarioError(f"no --scenario given and no scenario on the blackboard at {bus.keys.scenario()}")
-    return got.v
-
-
 async def serve_plant(settings: PlantNodeSettings) -> int:
-    if settings.scenario_path is not None:
-        load_scenario(settings.scenario_path)  # fail fast (exit 2) before joining the bus
     async with Bus.open(settings.bus) as bus:
-        scenario = await load_plant_scenario(bus, settings.scenario_path)
-        try:
-            sim = PlantSim(scenario)
-        except PlantError:
-            raise
+        scenario = await load_scenario_for_process(bus, settings.scenario, timeout_s=settings.scenario_timeout_s)
+        sim = PlantSim(scenario)  # PlantError: the scene cannot be built
         await PlantNode(bus, sim, scenario, settings=settings).run()
     return 0

@@ -8,8 +8,10 @@ from pathlib import Path
 
 import pytest
 
+from blackboard.client import Blackboard
 from bus.bridge import Bus
-from bus.messages import EVENT_ADAPTER, Clock, Posture, RobotCmd, RobotDropped
+from bus.messages import EVENT_ADAPTER, Posture, RobotCmd, RobotDropped
+from fabcore.scenario import load_scenario
 from tests.conftest import REPO, Cell, run
 
 pytestmark = pytest.mark.multiprocess
@@ -37,8 +39,8 @@ def test_scripted_client_drives_a_robot_lockstep_and_reads_postures(cell: Cell) 
         async with Bus.open(cell.settings()) as bus:
             k = bus.keys
             await cell.wait_alive(bus, ("plant", "plant"))
-            postures = bus.subscribe(k.all_robots("posture"), Posture, mode="fifo")
-            clock = bus.subscribe(k.clock(), Clock, mode="latest")
+            postures = bus.subscribe(k.all_robots("posture"), mode="fifo")
+            clock = bus.subscribe(k.clock(), mode="latest")
             bus.declare_token(k.alive("robot", "R1"))
             c = (await clock.next(10)).v
             k0 = c.k
@@ -53,7 +55,8 @@ def test_scripted_client_drives_a_robot_lockstep_and_reads_postures(cell: Cell) 
                 if start is None:
                     start = p
                 last = p
-                bus.put(k.cmd("R1"), RobotCmd(robot_id="R1", k=p.k, v_mps=0.3, omega_radps=0.2), block=True)
+                bus.put(k.cmd("R1"), RobotCmd(robot_id="R1", k=p.k, v_mps=0.3, omega_radps=0.2, active=True),
+                        block=True)
             assert start is not None and last is not None
             assert last.k == start.k + 59, "lock-step must advance exactly one tick per command"
             # The plant must wait for us: no new tick while we stay silent.
@@ -75,13 +78,15 @@ def test_silent_robot_is_dropped_and_reported(cell: Cell) -> None:
             k = bus.keys
             await cell.wait_alive(bus, ("plant", "plant"))
             events = bus.subscribe_raw(k.events("plant"))
-            clock = bus.subscribe(k.clock(), Clock, mode="latest")
+            clock = bus.subscribe(k.clock(), mode="latest")
             raw = None
             for _ in range(5):  # the events subscription may take a moment to reach the plant: retry the join
                 c = (await clock.next(10)).v
-                bus.put(k.cmd("R2"), RobotCmd(robot_id="R2", k=c.k, v_mps=0.1, omega_radps=0.0), block=True)
+                bus.put(k.cmd("R2"), RobotCmd(robot_id="R2", k=c.k, v_mps=0.1, omega_radps=0.0, active=True),
+                        block=True)
                 try:
-                    raw = await asyncio.wait_for(events.next_raw(), 4)
+                    async with asyncio.timeout(4):
+                        raw = await events.next_raw()
                     break
                 except TimeoutError:
                     continue
@@ -94,6 +99,23 @@ def test_silent_robot_is_dropped_and_reported(cell: Cell) -> None:
             assert c3.k > c2.k, "after dropping the silent robot the clock runs again"
 
     run(main(), 120)
+
+
+def test_without_scenario_the_plant_reads_it_from_the_blackboard(cell_bb: Cell) -> None:
+    """The one scenario loader (blackboard/scenario.py) in a real process: stored after the plant started."""
+    scen = load_scenario(paper_with(cell_bb.tmp, lockstep_timeout_s=30.0))
+    cell_bb.spawn("plant", "plant", "--connect", cell_bb.endpoint, "--site", cell_bb.site, "--max-rtf", "0")
+
+    async def main() -> None:
+        async with Bus.open(cell_bb.settings()) as bus:
+            k = bus.keys
+            clock = bus.subscribe(k.clock(), mode="latest")
+            await asyncio.sleep(0.5)  # the plant is polling the blackboard for a scenario by now
+            await Blackboard(bus).put_acked(k.scenario(), scen)
+            await cell_bb.wait_alive(bus, ("plant", "plant"))
+            assert (await clock.next(20)).v.mode == "lockstep"
+
+    run(main(), 60)
 
 
 def test_invalid_scenario_exits_2_naming_the_field(tmp_path: Path) -> None:

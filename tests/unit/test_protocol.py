@@ -1,4 +1,5 @@
-"""The contract-net protocol (agents/protocol.py) on real zenoh peer sessions over loopback.
+"""The contract-net protocol (agents/protocol.py) on real zenoh peer sessions over loopback, and on the
+memory bus (the budget and award-record tests: the protocol is typed against ``MessageBus``).
 
 The auctioneer runs on one session, the bidders on another (the ``pair()`` pattern of
 test_bridge.py); no router is needed.
@@ -7,13 +8,16 @@ test_bridge.py); no router is needed.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 
 import pytest
 
-from agents.protocol import Auctioneer, AuctionParams, Bidder
-from bus.bridge import Bus
+from agents.protocol import OVER_BUDGET, Auctioneer, AuctionParams, Bidder
+from bus.memory import MemoryBus, MemoryNetwork
 from bus.messages import Announce, AwardMsg, AwardReply, BidReply, TaskRecord
+from bus.protocol import MessageBus
 from fabcore.errors import AuctionError
 from tests.conftest import peer_pair, run
 
@@ -35,6 +39,7 @@ class FakeRobot:
     hang_award: bool = False
     hang_bid: bool = False
     awards: list[str] = field(default_factory=list)
+    award_records: list[TaskRecord] = field(default_factory=list)
     announces: int = 0
 
     async def on_bid(self, ann: Announce) -> BidReply:
@@ -47,12 +52,13 @@ class FakeRobot:
 
     async def on_award(self, award: AwardMsg) -> AwardReply:
         self.awards.append(award.auction_id)
+        self.award_records.append(award.task)
         if self.hang_award:
             await asyncio.Event().wait()  # never answers: the auctioneer's award query times out
         return AwardReply(auction_id=award.auction_id, bidder=self.agent_id, accepted=self.accept,
                           reason="" if self.accept else "got busier")
 
-    def serve(self, bus: Bus) -> None:
+    def serve(self, bus: MessageBus) -> None:
         Bidder(bus, kind="robot", agent_id=self.agent_id, on_bid=self.on_bid, on_award=self.on_award).serve()
 
 
@@ -236,3 +242,70 @@ def test_a_bid_naming_another_bidder_is_ignored() -> None:
             await check(auc, Recorder())
 
     run(main(), 60)
+
+
+# --- the budget left, and the record an award carries (memory bus) --------------------------------
+@contextlib.asynccontextmanager
+async def memory_pair() -> AsyncIterator[tuple[MemoryBus, MemoryBus]]:
+    """The auctioneer's bus and the bidders' on one memory network (queryables reachable at once)."""
+    net = MemoryNetwork()
+    async with net.bus("t") as a, net.bus("t") as b:
+        yield a, b
+
+
+def test_a_bidder_refuses_a_bid_above_the_budget_left_and_the_auction_fails_at_once() -> None:
+    robots = [FakeRobot("R1", 12.0), FakeRobot("R2", 15.0), FakeRobot("R3", None)]
+
+    async def main() -> None:
+        async with memory_pair() as (a, b):
+            for r in robots:
+                r.serve(b)
+            auc = Auctioneer(a, kind="robot", params=PARAMS)
+            bids = {x.bidder: x for x in await auc.collect_bids(announce(budget_left=10.0))}
+            assert bids["R1"].cost is None and bids["R1"].reason.startswith(OVER_BUDGET)
+            assert bids["R1"].detail == {"cost": 12.0} and "12.00 > 10.00 left" in bids["R1"].reason
+            assert bids["R3"].reason == "busy"  # a refusal of its own is passed on unchanged
+            rec = Recorder()
+            # Every bid over the budget: no retry rounds, the cheapest named as if the auctioneer refused it.
+            with pytest.raises(AuctionError, match=r"cheapest bid 12\.00 \(R1\) exceeds the budget left 10\.00"):
+                await auc.run(announce(budget_left=10.0), max_cost=10.0, before_award=rec.before_award,
+                              sleep=rec.sleep)
+            assert rec.awarded == [] and rec.pauses == [] and all(r.awards == [] for r in robots)
+
+    run(main(), 30)
+
+
+def test_bids_over_the_budget_left_are_refused_and_the_cheapest_affordable_one_wins() -> None:
+    robots = [FakeRobot("R1", 10.0 + 1e-12), FakeRobot("R2", 12.0), FakeRobot("R3", 9.0)]
+
+    async def main() -> None:
+        async with memory_pair() as (a, b):
+            for r in robots:
+                r.serve(b)
+            auc = Auctioneer(a, kind="robot", params=PARAMS)
+            out = await auc.run(announce(budget_left=10.0), max_cost=10.0, sleep=Recorder().sleep)
+            assert (out.winner, out.cost) == ("R3", 9.0)
+            by = {x.bidder: x for x in out.bids}
+            assert by["R1"].cost == pytest.approx(10.0)  # equal to the budget (to rounding): still a bid
+            assert by["R2"].cost is None and by["R2"].reason.startswith(OVER_BUDGET)
+
+    run(main(), 30)
+
+
+def test_an_award_carries_a_record_awarded_to_the_winner() -> None:
+    robots = [FakeRobot("R1", 1.0, accept=False), FakeRobot("R2", 2.0)]
+
+    async def main() -> None:
+        async with memory_pair() as (a, b):
+            for r in robots:
+                r.serve(b)
+            auc = Auctioneer(a, kind="robot", params=PARAMS)
+            ann = announce().model_copy(update={"t_s": 4.5})
+            out = await auc.run(ann, max_cost=10.0, sleep=Recorder().sleep)  # no before_award: the protocol's
+            assert out.winner == "R2"
+            for robot, cost in ((robots[0], 1.0), (robots[1], 2.0)):
+                (task,) = robot.award_records
+                assert (task.status, task.assignee, task.price) == ("awarded", robot.agent_id, cost)
+                assert task.history[-1] == (4.5, "awarded", robot.agent_id)
+
+    run(main(), 30)

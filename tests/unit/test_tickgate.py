@@ -50,7 +50,7 @@ def test_first_command_of_a_tick_is_kept() -> None:
     g = TickGate(timeout_s=1.0, clock=FakeClock())
     g.offer(cmd("R1", 0), 0)
     g.next_tick()
-    first = RobotCmd(robot_id="R1", k=1, v_mps=0.2, omega_radps=0.0)
+    first = RobotCmd(robot_id="R1", k=1, v_mps=0.2, omega_radps=0.0, active=True)
     g.offer(first, 1)
-    g.offer(RobotCmd(robot_id="R1", k=1, v_mps=-0.2, omega_radps=0.0), 1)
+    g.offer(RobotCmd(robot_id="R1", k=1, v_mps=-0.2, omega_radps=0.0, active=True), 1)
     assert g.latest["R1"] == first
