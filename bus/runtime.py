@@ -3,7 +3,7 @@
 Requires: a coroutine ``main()`` that opens its bus with ``async with Bus.open(...)`` (which
 closes the zenoh session on every exit path). Provides ``run_process``: logging set up
 once, SIGINT/SIGTERM cancel ``main`` cleanly, an uncaught exception is logged with its
-traceback and turns into exit code 1 — after the session was closed, so the process never
+traceback and turns into exit code 70 (``EXIT_CRASHED``: a supervisor may restart it) — after the session was closed, so the process never
 hangs in zenoh's thread shutdown and its liveliness token vanishes at once
 (zenoh-python #434).
 """
@@ -32,13 +32,30 @@ T = TypeVar("T")
 
 STOP_WATCHDOG_S = 4.0
 EXIT_OK = 0
-EXIT_FAILED = 1
+EXIT_FAILED = 1  # a domain outcome (an order failed, a run was not ok): restarting would not help
 EXIT_USAGE = 2
+EXIT_CRASHED = 70  # an uncaught error (EX_SOFTWARE): a supervisor may restart the process
+PARENT_PID_ENV = "MICROFAB_PARENT_PID"
 
 
-def _hard_exit(loop: asyncio.AbstractEventLoop | None = None) -> None:
+def die_with_parent() -> None:
+    """If started by a launcher (``MICROFAB_PARENT_PID`` in the environment), get SIGTERM when it dies
+    (Linux ``PR_SET_PDEATHSIG``), set here in the process itself: a launcher spawns without ``preexec_fn``,
+    which can deadlock a threaded parent between fork and exec. If the launcher is already gone, exit."""
+    want = os.environ.get(PARENT_PID_ENV)
+    if not want or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    if str(os.getppid()) != want:  # the parent died before the prctl took effect
+        os._exit(EXIT_FAILED)
+
+
+def _hard_exit(loop: asyncio.AbstractEventLoop | None = None, after_s: float = STOP_WATCHDOG_S) -> None:
     log = logging.getLogger("microfab.process")
-    log.error("still running %.0f s after a stop signal: exiting hard; where every thread was:", STOP_WATCHDOG_S)
+    log.error("still running %.0f s after a stop signal: exiting hard; where every thread was:", after_s)
     with contextlib.suppress(Exception):
         faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
     if loop is not None:  # and what every task still waits in (read from this thread: best effort)
@@ -69,9 +86,13 @@ def run_loop(coro: Coroutine[Any, Any, T]) -> T:
     return uvloop.run(coro)
 
 
-def run_process(main: Callable[[], Awaitable[int | None]], *, name: str) -> int:
-    """Run ``main`` in a fresh event loop; return the process exit code."""
+def run_process(main: Callable[[], Awaitable[int | None]], *, name: str, stop_watchdog_s: float = STOP_WATCHDOG_S,
+                exit_on_signal: int = EXIT_OK) -> int:
+    """Run ``main`` in a fresh event loop; return the process exit code: ``main``'s, ``exit_on_signal`` when a
+    signal stopped it, ``EXIT_CRASHED`` for an uncaught error (a ``MicrofabError`` is logged in one line).
+    ``stop_watchdog_s``: after a stop signal the process exits hard this much later whatever it is doing."""
     log = logging.getLogger("microfab.process")
+    die_with_parent()
 
     async def guarded() -> int:
         task = asyncio.current_task()
@@ -80,7 +101,7 @@ def run_process(main: Callable[[], Awaitable[int | None]], *, name: str) -> int:
         def on_signal() -> None:
             task.cancel()
             # A process must stop when told to, even if a zenoh call in its shutdown path hangs.
-            watchdog = threading.Timer(STOP_WATCHDOG_S, _hard_exit, args=(loop,))
+            watchdog = threading.Timer(stop_watchdog_s, _hard_exit, args=(loop, stop_watchdog_s))
             watchdog.daemon = True
             watchdog.start()
 
@@ -91,7 +112,7 @@ def run_process(main: Callable[[], Awaitable[int | None]], *, name: str) -> int:
             return EXIT_OK if code is None else code
         except asyncio.CancelledError:
             log.info("%s: stopped by signal", name)
-            return EXIT_OK
+            return exit_on_signal
         finally:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)
@@ -100,7 +121,7 @@ def run_process(main: Callable[[], Awaitable[int | None]], *, name: str) -> int:
         return run_loop(guarded())
     except MicrofabError as err:
         log.error("%s failed: %s", name, err)
-        return EXIT_FAILED
+        return EXIT_CRASHED
     except Exception:
         log.exception("%s crashed with an uncaught exception", name)
-        return EXIT_FAILED
+        return EXIT_CRASHED

@@ -9,8 +9,14 @@ liveliness on. Provides ``Launcher``:
   the token does not appear in time;
 - ``watch()`` returns when a process exits (a ``LaunchError`` naming it if it failed, or
   if a process marked ``essential`` stopped at all);
+- ``revive()`` restarts, with the same argv (so the same id), every process that crashed — killed by a
+  signal or exited with ``EXIT_CRASHED`` — while its ``ProcSpec.max_restarts`` allows (a process that
+  exits 0 or with a domain failure, 1, is not restarted), after ``restart_delay_s``;
 - ``stop()`` sends SIGTERM to every process group in reverse start order, waits, then
   SIGKILLs what is left.
+
+Children are spawned without ``preexec_fn`` (a fork of a threaded process may deadlock before exec): each
+child asks for SIGTERM on the launcher's death itself (``bus.runtime.die_with_parent``).
 """
 
 from __future__ import annotations
@@ -24,7 +30,8 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-from bus.bridge import Bus
+from bus.protocol import MessageBus
+from bus.runtime import EXIT_CRASHED, PARENT_PID_ENV
 from fabcore.errors import BusTimeout, LaunchError
 
 log = logging.getLogger("microfab.launcher")
@@ -39,16 +46,8 @@ class ProcSpec:
     essential: bool = True
     infrastructure: bool = False  # router, blackboard: stopped last, after everything that uses them
     env: dict[str, str] = field(default_factory=dict)
-
-
-def _die_with_parent() -> None:
-    """In the child, before exec: get SIGTERM if the launcher dies (Linux), so that a launcher killed with
-    SIGKILL leaves no orphans behind."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        pr_set_pdeathsig = 1
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    max_restarts: int = 0  # restarts after a crash (0: a crash is final)
+    restart_delay_s: float = 1.0
 
 
 def python_module_argv(*args: str) -> list[str]:
@@ -61,10 +60,17 @@ class Running:
     spec: ProcSpec
     proc: asyncio.subprocess.Process
     pumps: list[asyncio.Task[None]]
+    restarts: int = 0
+    exits: list[int] = field(default_factory=list)  # exit codes of the earlier, crashed incarnations
+
+    @property
+    def crashed(self) -> bool:
+        code = self.proc.returncode
+        return code is not None and (code < 0 or code == EXIT_CRASHED)
 
 
 class Launcher:
-    def __init__(self, bus: Bus | None, *, sink: Callable[[str], None] | None = None) -> None:
+    def __init__(self, bus: MessageBus | None, *, sink: Callable[[str], None] | None = None) -> None:
         self.bus = bus
         self.sink = sink or (lambda line: print(line, file=sys.stderr, flush=True))
         self.running: list[Running] = []
@@ -77,8 +83,8 @@ class Launcher:
                 return
             self.sink(f"[{name}] {line.decode(errors='replace').rstrip()}")
 
-    async def start(self, spec: ProcSpec) -> Running:
-        env = {**os.environ, **spec.env}
+    async def _spawn(self, spec: ProcSpec) -> tuple[asyncio.subprocess.Process, list[asyncio.Task[None]]]:
+        env = {**os.environ, **spec.env, PARENT_PID_ENV: str(os.getpid())}
         proc = await asyncio.create_subprocess_exec(
             *spec.argv,
             stdin=asyncio.subprocess.DEVNULL,
@@ -86,19 +92,39 @@ class Launcher:
             stderr=asyncio.subprocess.PIPE,
             start_new_session=True,
             env=env,
-            preexec_fn=_die_with_parent,
         )
         assert proc.stdout is not None and proc.stderr is not None
         pumps = [
             asyncio.create_task(self._pump(spec.name, proc.stdout)),
             asyncio.create_task(self._pump(spec.name, proc.stderr)),
         ]
+        log.info("started %s (pid %d)", spec.name, proc.pid)
+        return proc, pumps
+
+    async def start(self, spec: ProcSpec) -> Running:
+        proc, pumps = await self._spawn(spec)
         run = Running(spec, proc, pumps)
         self.running.append(run)
-        log.info("started %s (pid %d)", spec.name, proc.pid)
         if spec.ready_key is not None:
             await self._wait_ready(run)
         return run
+
+    async def revive(self) -> list[str]:
+        """Restart every crashed process its policy allows (see the module docstring); their names."""
+        revived = []
+        for run in self.running:
+            if self._stopping or not run.crashed or run.restarts >= run.spec.max_restarts:
+                continue
+            code = run.proc.returncode
+            assert code is not None
+            run.exits.append(code)
+            run.restarts += 1
+            log.warning("%s crashed (exit code %d): restarting it (%d of %d)", run.spec.name, code, run.restarts,
+                        run.spec.max_restarts)
+            await asyncio.sleep(run.spec.restart_delay_s)
+            run.proc, run.pumps = await self._spawn(run.spec)
+            revived.append(run.spec.name)
+        return revived
 
     async def _wait_ready(self, run: Running) -> None:
         assert self.bus is not None, "readiness by liveliness needs a bus"
@@ -144,8 +170,9 @@ class Launcher:
         raise LaunchError(f"no process named {name!r}")
 
     def failed(self) -> list[tuple[str, int]]:
-        return [(r.spec.name, r.proc.returncode) for r in self.running
-                if r.proc.returncode not in (None, 0, -signal.SIGTERM)]
+        out = [(r.spec.name, c) for r in self.running for c in r.exits]
+        return out + [(r.spec.name, r.proc.returncode) for r in self.running
+                      if r.proc.returncode not in (None, 0, -signal.SIGTERM)]
 
     async def stop(self, *, grace_s: float = 5.0) -> None:
         """SIGTERM everything but the infrastructure at once (one shared deadline), then the infrastructure

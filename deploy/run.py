@@ -26,13 +26,17 @@ from bus.bridge import Bus
 from bus.messages import PREDICTION_STANDING_STILL, Clock, OrderState, Posture, PredictionMsg, RobotCmd, TaskRecord
 from bus.runtime import EXIT_FAILED, run_process
 from bus.session import BusSettings
-from deploy.launcher import Launcher, ProcSpec, python_module_argv
+from deploy.launcher import Launcher, ProcSpec, Running, python_module_argv
 from fabcore.errors import LaunchError
 from fabcore.scenario import Scenario, load_scenario
 
 log = logging.getLogger("microfab.run")
 
 DEFAULT_SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
+# Restart policy of the cell's processes: a process that crashes (killed by a signal, or an uncaught error:
+# exit code 70) is started again with the same id, at most this often; they resume from the blackboard.
+# The plant is not restarted yet: it does not resume its clock and postures from the blackboard.
+RESTARTS = 3
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -132,14 +136,14 @@ async def run_cell(settings: RunSettings) -> int:
     t_wall0 = time.monotonic()
     failure = ""
     try:
-        await launcher.start(ProcSpec(name="router", infrastructure=True, argv=python_module_argv(
-            "router", "--listen", endpoint, "--site", site)))
+        await launcher.start(ProcSpec(name="router", infrastructure=True, max_restarts=RESTARTS,
+                                      argv=python_module_argv("router", "--listen", endpoint, "--site", site)))
         async with Bus.open(BusSettings(site=site, mode="client", connect=(endpoint,))) as bus:
             launcher.bus = bus
             k = bus.keys
             await bus.wait_alive([k.alive("router", "router")], timeout_s=30)
             await launcher.start(ProcSpec(
-                name="blackboard", ready_key=k.alive("blackboard", "bb"), infrastructure=True,
+                name="blackboard", ready_key=k.alive("blackboard", "bb"), infrastructure=True, max_restarts=RESTARTS,
                 argv=python_module_argv("blackboard", *common, "--db", str(run_dir.blackboard_db))))
             bb = Blackboard(bus)
             await bb.put_acked(k.scenario(), scenario)
@@ -159,11 +163,13 @@ async def run_cell(settings: RunSettings) -> int:
                 # non-zero at the end). Infrastructure and machines are essential.
                 await launcher.start(ProcSpec(
                     name=f"{kind}-{aid}", ready_key=k.alive(kind, aid), essential=kind != "robot",
+                    max_restarts=RESTARTS,
                     argv=python_module_argv(kind, "--id", aid, *common, "--scenario", scen,
                                             "--seed", str(settings.seed), "--log-level", settings.agent_log_level)))
             orders = [o.id for o in scenario.orders]
             for oid in orders:
                 await launcher.start(ProcSpec(name=f"order-{oid}", ready_key=k.alive("order", oid), essential=False,
+                                              max_restarts=RESTARTS,
                                               argv=python_module_argv("order", "--id", oid, *common,
                                                                       "--scenario", scen)))
             log.info("cell up: %d machines, %d robots, %d orders", len(scenario.machines), len(scenario.robots),
@@ -180,6 +186,13 @@ async def run_cell(settings: RunSettings) -> int:
                 await rec_task
     except LaunchError as err:
         failure = str(err)
+        ok = False
+    except asyncio.CancelledError:
+        # Stopped by a signal: stop the cell, write what there is, and say so with a non-zero exit.
+        task = asyncio.current_task()
+        if task is not None:
+            task.uncancel()
+        failure = "stopped by a signal before the orders were done"
         ok = False
     finally:
         await launcher.stop()
@@ -201,11 +214,16 @@ async def _supervise(launcher: Launcher, bus: Bus, bb: Blackboard, recorder: Rec
     order_procs = [r for r in launcher.running if r.spec.name.startswith("order-")]
     essential = [r for r in launcher.running if r.spec.essential]
     last_progress = 0.0
+
+    def final(r: Running) -> bool:  # exited, and not to be restarted
+        return r.proc.returncode is not None and not (r.crashed and r.restarts < r.spec.max_restarts)
+
     while True:
-        crashed = [r for r in essential if r.proc.returncode is not None]
+        await launcher.revive()
+        crashed = [r for r in essential if final(r)]
         if crashed:
             return "; ".join(f"process {r.spec.name} exited with code {r.proc.returncode}" for r in crashed)
-        if all(r.proc.returncode is not None for r in order_procs):
+        if all(final(r) for r in order_procs):
             failed = [f"orders failed: {r.spec.name}" for r in order_procs if r.proc.returncode != 0]
             failed += [f"process {r.spec.name} exited with code {r.proc.returncode}" for r in launcher.running
                        if not r.spec.essential and not r.spec.name.startswith("order-")
@@ -235,7 +253,9 @@ def _run(args: argparse.Namespace) -> int:
         max_wall_s=args.max_wall_s, seed=args.seed, record_video=args.record,
         agent_log_level=args.agent_log_level,
     )
-    return run_process(lambda: run_cell(settings), name="run")
+    # A stopped run still stops its processes (one shared grace period each for users and infrastructure) and
+    # writes its report before the watchdog would exit hard; it exits non-zero.
+    return run_process(lambda: run_cell(settings), name="run", stop_watchdog_s=90.0, exit_on_signal=EXIT_FAILED)
 
 
 def _report(args: argparse.Namespace) -> int:

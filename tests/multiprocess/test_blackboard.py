@@ -15,6 +15,7 @@ import pytest
 from blackboard.client import Blackboard
 from bus.bridge import Bus
 from bus.messages import BlackboardStats, OrderState, Posture, TaskRecord
+from bus.runtime import EXIT_CRASHED
 from bus.samples import ts_order
 from fabcore.errors import BlackboardError
 from tests.conftest import REPO, Cell, run
@@ -206,7 +207,7 @@ def test_uncaught_exception_exits_within_2s_and_token_vanishes(cell: Cell) -> No
             code = proc.returncode
             t_exit = time.monotonic()
             out = out_b.decode()
-            assert code == 1, out
+            assert code == EXIT_CRASHED, out
             assert "deliberate crash" in out
             assert t_exit - t_crash < 2.0, f"exit took {t_exit - t_crash:.2f} s after the exception"
             assert t_gone - t_crash < 2.0

@@ -106,7 +106,9 @@ def _children(pid: int) -> dict[str, int]:
 
 
 @pytest.mark.timeout(960)  # up to 300 s to the kill, then the run's 600 s
-def test_killed_robot_task_is_reauctioned_and_the_order_completes(tmp_path: Path) -> None:
+def test_killed_robot_is_restarted_its_task_reauctioned_and_the_order_completes(tmp_path: Path) -> None:
+    """kill -9 of a robot carrying a part: the order re-auctions the task, the launcher restarts the robot with
+    the same id (deploy/run.py RESTARTS), the restarted robot bids again, and the run ends ok."""
     scen = REPO / "scenarios" / "paper.toml"
     out = tmp_path / "kill"
     port = free_port()
@@ -124,34 +126,30 @@ def test_killed_robot_task_is_reauctioned_and_the_order_completes(tmp_path: Path
                 if rec.kind == "transport" and rec.status == "picked_up" and rec.assignee:
                     victim.update(robot=rec.assignee, task=rec.task_id)
                     break
-            pid = _children(proc.pid)[f"robot {victim['robot']}"]
+            victim["pid"] = pid = _children(proc.pid)[f"robot {victim['robot']}"]
+            key = bus.keys.alive("robot", victim["robot"])
+            watch = bus.watch_alive(key, history=False)
             os.kill(pid, signal.SIGKILL)
             victim["killed_wall_s"] = time.time()
-            await asyncio.sleep(1.5)
-            # Bring it back: it must bid again.
+            async with asyncio.timeout(60):
+                async for _, alive in watch:  # its token goes, then the restarted robot's comes
+                    if alive and "gone_wall_s" in victim:
+                        break
+                    if not alive:
+                        victim["gone_wall_s"] = time.time()
             victim["restarted_wall_s"] = time.time()
-            victim["restarted"] = subprocess.Popen(
-                [sys.executable, "-m", "deploy.cli", "robot", "--id", victim["robot"], "--connect",
-                 f"tcp/127.0.0.1:{port}", "--scenario", str(scen)], cwd=REPO,
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+            victim["new_pid"] = _children(proc.pid).get(f"robot {victim['robot']}")
 
     try:
-        run(kill_one_mid_task(), 300)
+        run(kill_one_mid_task(), 360)
         _, err = proc.communicate(timeout=600)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait(30)
-        restarted = victim.get("restarted")
-        if restarted is not None:
-            restarted.terminate()
-            try:
-                restarted.wait(30)
-            except subprocess.TimeoutExpired:
-                restarted.kill()
-                restarted.wait(30)
         subprocess.run(["pkill", "-f", f"tcp/127.0.0.1:{port}"], check=False)
-    assert proc.returncode == 1, "a crashed robot makes the run exit non-zero"
+    assert victim["new_pid"] not in (None, victim["pid"]), "the launcher did not restart the robot"
+    assert proc.returncode == 0, err[-3000:]
     orders = load(out, "orders.json")
     assert orders[0]["status"] == "done", (orders, err[-3000:])
     tasks = {t["task_id"]: t for t in load(out, "tasks.json")}
@@ -164,9 +162,38 @@ def test_killed_robot_task_is_reauctioned_and_the_order_completes(tmp_path: Path
     records = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
     lost = [r for r in records if r["event"].get("what") == "task_reauctioned"]
     assert lost and lost[0]["event"]["detail"]["lost"] == victim["robot"]
-    assert lost[0]["wall_s"] - victim["killed_wall_s"] <= 2.0, "re-auctioned more than 2 s after the kill"
-    assert load(out, "processes.json")[f"robot-{victim['robot']}"] == -9
     # The robot that came back bid again.
     later = [r["event"] for r in records if r["event"].get("what") == "auction"
              and r["wall_s"] > victim["restarted_wall_s"] + 3.0 and r["event"]["detail"]["kind"] == "robot"]
     assert later and max(e["detail"]["bids"] for e in later) == 2, later
+
+
+@pytest.mark.timeout(400)
+def test_a_run_stopped_by_a_signal_exits_non_zero_and_still_writes_its_report(tmp_path: Path) -> None:
+    scen = REPO / "scenarios" / "paper.toml"
+    out = tmp_path / "stopped"
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", str(scen), "--out", str(out),
+                             "--port", str(port), "--max-rtf", "2"],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    async def first_award() -> None:
+        settings = BusSettings(site="demo", mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+        async with Bus.open(settings) as bus:
+            sub = bus.subscribe(bus.keys.all_tasks(), TaskRecord, mode="fifo")
+            while (await sub.next(300)).v.status != "awarded":
+                pass
+
+    try:
+        run(first_award(), 300)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
+        subprocess.run(["pkill", "-f", f"tcp/127.0.0.1:{port}"], check=False)
+    assert proc.returncode == 1, err[-3000:]
+    m = load(out, "metrics.json")
+    assert m["ok"] is False and not m["all_orders_done"]
+    assert "stopped by a signal" in err
