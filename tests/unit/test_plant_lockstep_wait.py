@@ -1,0 +1,61 @@
+"""The plant node's lock-step wait (plant/node.py on bus.periodic.poll_until) on the memory bus: a command
+wakes the tick at once, a silent robot is dropped after ``lockstep_timeout_s`` and reported."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from pathlib import Path
+
+from bus.memory import MemoryNetwork
+from bus.messages import EVENT_ADAPTER, RobotCmd, RobotDropped
+from bus.session import BusSettings
+from fabcore.scenario import Scenario, load_scenario
+from plant.kinematic import KinematicSim
+from plant.node import GATE_POLL_S, PlantNode, PlantNodeSettings
+
+ROOT = Path(__file__).resolve().parents[2]
+TIMEOUT_S = 0.3
+TICKS = 20
+
+
+def scenario() -> Scenario:
+    scen = load_scenario(ROOT / "scenarios" / "paper.toml")
+    return scen.model_copy(update={"plant": scen.plant.model_copy(update={"lockstep_timeout_s": TIMEOUT_S})})
+
+
+def test_commands_wake_the_tick_and_a_silent_robot_is_dropped() -> None:
+    scen = scenario()
+
+    async def go() -> tuple[float, float, RobotDropped]:
+        net = MemoryNetwork()
+        async with net.bus(scen.site) as plant_bus, net.bus(scen.site) as bus:
+            k = bus.keys
+            node = PlantNode(plant_bus, KinematicSim(scen), scen, settings=PlantNodeSettings(
+                bus=BusSettings(site=scen.site), max_rtf=None))
+            postures = bus.subscribe(k.posture("R1"), mode="latest")
+            events = bus.subscribe_raw(k.events("plant"))
+            async with asyncio.TaskGroup() as tg:
+                plant = tg.create_task(node.run())
+                p = (await postures.next(5)).v
+                join = RobotCmd(robot_id="R1", k=p.k, v_mps=0.0, omega_radps=0.0, active=True)
+                bus.put(k.cmd("R1"), join, block=True)
+                t0 = time.monotonic()
+                for _ in range(TICKS):  # from now on every tick waits for R1, and R1 answers each at once
+                    p = (await postures.next(5)).v
+                    bus.put(k.cmd("R1"), RobotCmd(robot_id="R1", k=p.k, v_mps=0.1, omega_radps=0.0, active=True),
+                            block=True)
+                answered_s = time.monotonic() - t0
+                t_silent = time.monotonic()  # R1 goes silent
+                raw = await events.next_raw()
+                dropped_after_s = time.monotonic() - t_silent
+                plant.cancel()
+        ev = EVENT_ADAPTER.validate_json(raw.payload)
+        assert isinstance(ev, RobotDropped)
+        return answered_s, dropped_after_s, ev
+
+    answered_s, dropped_after_s, ev = asyncio.run(go())
+    # Woken by each command, not by the poll: TICKS ticks at one poll interval each would take TICKS * 50 ms.
+    assert answered_s < 0.8 * TICKS * GATE_POLL_S, answered_s
+    assert ev.robot_id == "R1" and f"within {TIMEOUT_S} s" in ev.reason
+    assert TIMEOUT_S * 0.9 <= dropped_after_s < TIMEOUT_S + 1.0, dropped_after_s
