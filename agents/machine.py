@@ -6,9 +6,11 @@ Requires: an ``AgentContext`` for a machine of the scenario. Provides on the bus
   ``price_per_s`` × processing time; ``completion_s`` = when its queue lets it finish;
 - awards (``machine/<id>/award``): accepted while the queue has room and the record the award carries is
   awarded to this machine, declined otherwise;
-- processing: when the transport task that brings a part here is ``delivered`` (watched on the
-  blackboard), the part is processed in simulated time, FIFO by arrival; the process task record
-  goes awarded → ``processing`` → ``done`` (``TaskRecord.transition``) through acknowledged puts;
+- processing, crash-only: its jobs are the process records awarded to it on the blackboard (``TaskView``,
+  re-read after a restart or a cut; an award message is only a hint). When the transport that brings a
+  job's part is ``delivered``, the part is processed in simulated time, FIFO by delivery; the record goes
+  awarded → ``processing`` → ``done`` (``TaskRecord.transition``) through acknowledged compare-and-set
+  puts on the version read. A machine restarted while processing resumes the job where it was;
 - ``machine/<id>/state``: idle / busy / waiting_for_part / waiting_for_pickup, and the queue.
 """
 
@@ -20,48 +22,68 @@ from dataclasses import dataclass, field
 
 from agents.base import AgentContext
 from agents.protocol import Bidder
+from agents.taskview import TaskView
 from bus.messages import Announce, AwardMsg, AwardReply, BidReply, MachineState, MachineStatus, TaskRecord
+from bus.periodic import poll_until
+from bus.samples import Received
+from fabcore.errors import StaleWrite
 from fabcore.scenario import Machine
 
 log = logging.getLogger("microfab.machine")
 
 CONGESTION_SHARE = 0.5
-
-
-@dataclass
-class Job:
-    record: TaskRecord
-    processing_s: float
-    arrived: bool = False
-    done: bool = False
+RECHECK_S = 1.0  # wall-clock backstop of the wait for a part; the view's changes wake it at once
 
 
 @dataclass
 class MachineAgent:
+    """A machine tool as a reconciler: its jobs are the process records awarded to it on the blackboard."""
+
     ctx: AgentContext
     spec: Machine
     max_queue: int = 6
-    jobs: dict[str, Job] = field(default_factory=dict)
-    arrivals: asyncio.Queue[str] = field(default_factory=asyncio.Queue)
     current: str | None = None
     busy_until_s: float = 0.0
+    view: TaskView = field(init=False)
+
+    def __post_init__(self) -> None:
+        me = self.spec.id
+        self.view = TaskView(self.ctx, keep=lambda t: (t.kind == "process" and t.assignee == me)
+                             or (t.kind == "transport" and t.target == me))
 
     @property
     def machine_id(self) -> str:
         return self.spec.id
 
-    # --- bidding --------------------------------------------------------------------
+    # --- what the blackboard says -----------------------------------------------------
+    def _jobs(self) -> list[TaskRecord]:
+        """My unfinished process records."""
+        return [t for t in self.view.values() if t.kind == "process" and t.assignee == self.machine_id
+                and t.status in ("awarded", "processing")]
+
+    def _delivered_at(self, job: TaskRecord) -> float | None:
+        """When the part of ``job`` was delivered to my dock (None: not yet)."""
+        for t in self.view.values():
+            if (t.kind == "transport" and t.target == self.machine_id and t.status == "delivered"
+                    and t.order_id == job.order_id and t.part == job.part and t.step == job.step):
+                return t.history[-1][0] if t.history else 0.0
+        return None
+
+    def _processing_s(self, job: TaskRecord) -> float:
+        return self.spec.capabilities.get(job.step or "", 0.0)
+
     def _queue_end_s(self) -> float:
         now = self.ctx.clock.now_s
-        pending = sum(j.processing_s for j in self.jobs.values() if not j.done and j.record.task_id != self.current)
+        pending = sum(self._processing_s(j) for j in self._jobs() if j.task_id != self.current)
         return max(now, self.busy_until_s) + pending
 
+    # --- bidding --------------------------------------------------------------------
     async def on_bid(self, ann: Announce) -> BidReply:
         step = ann.task.step
         if ann.task.kind != "process" or step is None or step not in self.spec.capabilities:
             return BidReply(auction_id=ann.auction_id, bidder=self.machine_id,
                             reason=f"cannot do step {step!r}")
-        if len([j for j in self.jobs.values() if not j.done]) >= self.max_queue:
+        if len(self._jobs()) >= self.max_queue:
             return BidReply(auction_id=ann.auction_id, bidder=self.machine_id, reason="queue full")
         t_proc = self.spec.capabilities[step]
         wait_s = max(self._queue_end_s() - self.ctx.clock.now_s, 0.0)
@@ -81,61 +103,64 @@ class MachineAgent:
         if task.step not in self.spec.capabilities:
             return AwardReply(auction_id=award.auction_id, bidder=self.machine_id, accepted=False,
                               reason=f"cannot do step {task.step!r}")
-        if len([j for j in self.jobs.values() if not j.done]) >= self.max_queue:
+        if len([j for j in self._jobs() if j.task_id != task.task_id]) >= self.max_queue:
             return AwardReply(auction_id=award.auction_id, bidder=self.machine_id, accepted=False,
                               reason="queue full")
-        self.jobs[task.task_id] = Job(record=task, processing_s=self.spec.capabilities[task.step or ""])
+        # The record is the truth (the order stored it before sending this); the award is a hint to look now.
+        await self.view.resync()
         self.publish_state()
         log.info("%s: queued %s (%s)", self.machine_id, task.task_id, task.step)
         return AwardReply(auction_id=award.auction_id, bidder=self.machine_id, accepted=True)
 
     # --- parts ----------------------------------------------------------------------
-    def _job_for_delivery(self, transport: TaskRecord) -> Job | None:
-        for j in self.jobs.values():
-            r = j.record
-            if (not j.arrived and r.order_id == transport.order_id and r.part == transport.part
-                    and r.step == transport.step):
-                return j
-        return None
-
-    async def watch_deliveries(self) -> None:
-        async for rec in self.ctx.bb.watch(self.ctx.bus.keys.all_tasks()):
-            t = rec.value
-            if t is None or t.kind != "transport" or t.target != self.machine_id or t.status != "delivered":
-                continue
-            job = self._job_for_delivery(t)
-            if job is None:
-                continue
-            job.arrived = True
-            await self.arrivals.put(job.record.task_id)
-            self.publish_state()
+    async def _next_job(self) -> Received[TaskRecord] | None:
+        """A job being processed (after a restart: resume it), else the earliest-delivered waiting one."""
+        jobs = self._jobs()
+        for j in jobs:
+            if j.status == "processing":
+                return self.view.get(j.task_id)
+        arrived = [(at, j.task_id) for j in jobs if (at := self._delivered_at(j)) is not None]
+        return self.view.get(min(arrived)[1]) if arrived else None
 
     async def process(self) -> None:
+        keys = self.ctx.bus.keys
         while True:
-            task_id = await self.arrivals.get()
-            job = self.jobs[task_id]
-            now = self.ctx.clock.now_s
-            self.current = task_id
-            self.busy_until_s = now + job.processing_s
-            rec = job.record.transition("processing", t_s=now, assignee=self.machine_id)
-            await self.ctx.bb.put_acked(self.ctx.bus.keys.task(task_id), rec)
-            self.publish_state()
-            self.ctx.emit("process_start", task_id=task_id, order_id=rec.order_id, part=rec.part, step=rec.step)
-            await self.ctx.clock.sleep_until(self.busy_until_s)
-            end = self.ctx.clock.now_s
-            rec = rec.transition("done", t_s=end, assignee=self.machine_id)
-            await self.ctx.bb.put_acked(self.ctx.bus.keys.task(task_id), rec)
-            job.record, job.done = rec, True
-            self.current = None
-            self.ctx.emit("process_end", task_id=task_id, order_id=rec.order_id, part=rec.part, step=rec.step)
-            self.publish_state()
+            held = await poll_until(self._next_job, interval_s=RECHECK_S, timeout_s=None,
+                                    what=f"a part at {self.machine_id}", wake=self.view.changed)
+            rec = held.v
+            try:
+                if rec.status == "awarded":
+                    now = self.ctx.clock.now_s
+                    nxt = rec.transition("processing", t_s=now, assignee=self.machine_id)
+                    version = await self.ctx.bb.put_acked(keys.task(rec.task_id), nxt, expect=held.timestamp)
+                    self.view.note(Received(held.key, nxt, version))
+                    held, rec, start = Received(held.key, nxt, version), nxt, now
+                    self.ctx.emit("process_start", task_id=rec.task_id, order_id=rec.order_id, part=rec.part,
+                                  step=rec.step)
+                else:  # resumed: processing started before a restart
+                    start = next((t for t, st, _ in reversed(rec.history) if st == "processing"), self.ctx.clock.now_s)
+                    log.info("%s: resuming %s, started at t=%.1f s", self.machine_id, rec.task_id, start)
+                self.current = rec.task_id
+                self.busy_until_s = start + self._processing_s(rec)
+                self.publish_state()
+                await self.ctx.clock.sleep_until(self.busy_until_s)
+                done = rec.transition("done", t_s=self.ctx.clock.now_s, assignee=self.machine_id)
+                version = await self.ctx.bb.put_acked(keys.task(rec.task_id), done, expect=held.timestamp)
+                self.view.note(Received(held.key, done, version))
+                self.ctx.emit("process_end", task_id=rec.task_id, order_id=rec.order_id, part=rec.part,
+                              step=rec.step)
+            except StaleWrite as err:
+                log.warning("%s: %s changed under me (%s); re-reading it", self.machine_id, rec.task_id, err)
+                await self.view.resync()
+            finally:
+                self.current = None
+                self.publish_state()
 
     def publish_state(self) -> None:
-        waiting = [j.record.task_id for j in self.jobs.values() if not j.done and j.record.task_id != self.current]
+        jobs = self._jobs()
+        waiting = [j.task_id for j in jobs if j.task_id != self.current]
         status: MachineStatus
-        if self.current is not None:
-            status = "busy"
-        elif any(j.arrived and not j.done for j in self.jobs.values()):
+        if self.current is not None or any(self._delivered_at(j) is not None for j in jobs):
             status = "busy"
         elif waiting:
             status = "waiting_for_part"
@@ -148,7 +173,8 @@ class MachineAgent:
     async def run(self) -> None:
         Bidder(self.ctx.bus, kind="machine", agent_id=self.machine_id, on_bid=self.on_bid,
                on_award=self.on_award).serve()
-        self.publish_state()
         async with asyncio.TaskGroup() as tg:
-            tg.create_task(self.watch_deliveries())
+            tg.create_task(self.view.run())
+            await self.view.synced.wait()  # a restarted machine knows its jobs before it bids or works
+            self.publish_state()
             tg.create_task(self.process())

@@ -18,9 +18,11 @@ from dataclasses import dataclass, field
 
 from agents.base import AgentContext
 from agents.protocol import Auctioneer, AuctionParams, Kind
+from agents.taskview import TaskView
 from bus.messages import Announce, BidReply, OrderState, OrderStatus, TaskRecord, TaskStatus
 from bus.periodic import Changed, poll_until
-from fabcore.errors import AuctionError, MicrofabError
+from bus.samples import Received
+from fabcore.errors import AuctionError, MicrofabError, StaleWrite
 from fabcore.scenario import Order
 
 log = logging.getLogger("microfab.order")
@@ -40,10 +42,19 @@ class OrderAgent:
     parts_done: int = 0
     status: OrderStatus = "waiting"
     reason: str = ""
-    records: dict[str, TaskRecord] = field(default_factory=dict)
     _changed: Changed = field(default_factory=Changed)
     _alive_robots: set[str] = field(default_factory=set)
     _auction_lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+    view: TaskView = field(init=False)
+
+    def __post_init__(self) -> None:
+        oid = self.spec.id
+        self.view = TaskView(self.ctx, keep=lambda t: t.order_id == oid)
+        self._changed = self.view.changed  # one wake-up for record and liveliness changes
+
+    @property
+    def records(self) -> dict[str, TaskRecord]:
+        return {k: r.v for k, r in self.view.records.items()}
 
     @property
     def order_id(self) -> str:
@@ -55,15 +66,32 @@ class OrderAgent:
                              max_rounds=a.max_rounds)
 
     # --- records --------------------------------------------------------------------
-    async def write(self, rec: TaskRecord) -> TaskRecord:
-        self.records[rec.task_id] = rec
-        await self.ctx.bb.put_acked(self.ctx.bus.keys.task(rec.task_id), rec)
+    async def write(self, rec: TaskRecord, *, create: bool = False) -> TaskRecord:
+        """Store ``rec``: created only if absent (``create``; a restarted order never overwrites a live
+        record — it adopts it), else only on the version this order last saw (compare-and-set): a
+        ``StaleWrite`` means its holder moved it on meanwhile; the record is re-read and returned as stored."""
+        key = self.ctx.bus.keys.task(rec.task_id)
+        held = self.view.get(rec.task_id)
+        expect = None if create or held is None else (held.timestamp or "any")
+        try:
+            version = await self.ctx.bb.put_acked(key, rec, expect=expect)
+        except StaleWrite as err:
+            log.info("%s: %s was moved on meanwhile (%s); adopting the stored record", self.order_id, rec.task_id,
+                     err)
+            await self.view.resync()
+            stored = self.view.get(rec.task_id)
+            if stored is None:
+                raise
+            return stored.v
+        self.view.note(Received(key, rec, version))
         return rec
 
     def newest(self, task_id: str) -> TaskRecord:
         """The newest record of the task known here: the one to move on (``TaskRecord.transition``), so
         that its history keeps every step (every award and decline)."""
-        return self.records[task_id]
+        got = self.view.get(task_id)
+        assert got is not None, task_id
+        return got.v
 
     def state(self) -> OrderState:
         return OrderState(order_id=self.order_id, status=self.status, parts_done=self.parts_done,
@@ -72,16 +100,6 @@ class OrderAgent:
 
     def publish_state(self) -> None:
         self.ctx.bb.put(self.ctx.bus.keys.state("order", self.order_id), self.state())
-
-    async def watch_tasks(self) -> None:
-        async for r in self.ctx.bb.watch(self.ctx.bus.keys.all_tasks()):
-            t = r.value
-            if t is None or t.order_id != self.order_id:
-                continue
-            cur = self.records.get(t.task_id)
-            if cur is None or len(t.history) >= len(cur.history):
-                self.records[t.task_id] = t
-                self._changed.notify()
 
     async def watch_robots(self) -> None:
         async for key, alive in self.ctx.bus.watch_alive(self.ctx.bus.keys.all_alive("robot")):
@@ -108,10 +126,12 @@ class OrderAgent:
             return lost_robot_check and rec.assignee is not None and rec.assignee not in self._alive_robots
 
         async def reached() -> TaskRecord | None:
-            rec = self.records[task_id]
+            rec = self.newest(task_id)
             if settled(rec) is None and robot_gone(rec):
-                await asyncio.sleep(self.ctx.scenario.auction.robot_lost_grace_s)  # wall time: flaps are no loss
-                rec = self.records[task_id]
+                # Suspicion before death: a robot out of sight is taken over only after the grace (a router
+                # restart or a short cut is not a loss; fencing makes a late return harmless either way).
+                await asyncio.sleep(self.ctx.scenario.auction.robot_lost_grace_s)  # wall time: a network matter
+                rec = self.newest(task_id)
                 if settled(rec) is None and robot_gone(rec):
                     raise _RobotLost(rec)
             return settled(rec)
@@ -142,15 +162,21 @@ class OrderAgent:
         self.ctx.emit("auction", task_id=rec.task_id, kind=kind, winner=outcome.winner, cost=outcome.cost,
                       bids=len(outcome.bids), rounds=outcome.rounds, wall_ms=outcome.wall_s * 1e3)
         self.publish_state()
-        return self.records[rec.task_id]
+        return self.newest(rec.task_id)
 
     async def transport(self, task_id: str, part: int, step: str | None, source: str, target: str) -> None:
-        rec = await self.write(TaskRecord(task_id=task_id, kind="transport", order_id=self.order_id, part=part,
-                                          step=step, status="open", source=source, target=target,
-                                          history=[(self.ctx.clock.now_s, "open", None)]))
+        """Carry the part from ``source`` to ``target``: adopt the stored record if there is one (a restarted
+        order), else create it; auction it while open; wait until delivered (re-auctioning a lost robot's)."""
+        held = self.view.get(task_id)
+        rec = held.v if held is not None else await self.write(TaskRecord(
+            task_id=task_id, kind="transport", order_id=self.order_id, part=part, step=step, status="open",
+            source=source, target=target, history=[(self.ctx.clock.now_s, "open", None)]), create=True)
         while True:
-            async with self._auction_lock:
-                rec = await self.auction(rec, "robot")
+            if rec.status == "delivered":
+                return
+            if rec.status == "open":
+                async with self._auction_lock:
+                    rec = await self.auction(rec, "robot")
             try:
                 await self.wait_record(task_id, {"delivered"}, lost_robot_check=True)
                 return
@@ -163,29 +189,48 @@ class OrderAgent:
                     "open", t_s=self.ctx.clock.now_s, assignee=None, price=None,
                     reason=f"robot {lost.rec.assignee} lost"))
 
+    async def process_step(self, pid: str, part: int, step: str) -> TaskRecord:
+        """The process record of a step, adopted or created, auctioned while open."""
+        held = self.view.get(pid)
+        proc = held.v if held is not None else await self.write(TaskRecord(
+            task_id=pid, kind="process", order_id=self.order_id, part=part, step=step, status="open",
+            target=None, history=[(self.ctx.clock.now_s, "open", None)]), create=True)
+        if proc.status == "open":
+            async with self._auction_lock:
+                proc = await self.auction(proc, "machine")
+        if proc.status == "failed":
+            raise OrderFailed(f"task {pid} failed: {proc.reason}")
+        return proc
+
     async def run_part(self, part: int) -> None:
         routing = self.ctx.scenario.product(self.spec.product).routing
         location = self.spec.input_of(part)
-        for i, step in enumerate(routing):
-            pid = f"{self.order_id}-p{part}-s{i}-{step}"
-            proc = await self.write(TaskRecord(task_id=pid, kind="process", order_id=self.order_id, part=part,
-                                               step=step, status="open", target=None,
-                                               history=[(self.ctx.clock.now_s, "open", None)]))
-            async with self._auction_lock:
-                proc = await self.auction(proc, "machine")
-            machine = proc.assignee
-            assert machine is not None
-            await self.transport(f"{self.order_id}-p{part}-s{i}-move", part, step, location, machine)
-            await self.wait_record(pid, {"done"})
-            location = machine
-        await self.transport(f"{self.order_id}-p{part}-out", part, None, location, self.spec.output)
+        out_id = f"{self.order_id}-p{part}-out"
+        out = self.view.get(out_id)
+        if out is None or out.v.status != "delivered":
+            for i, step in enumerate(routing):
+                pid = f"{self.order_id}-p{part}-s{i}-{step}"
+                proc = await self.process_step(pid, part, step)
+                machine = proc.assignee
+                assert machine is not None
+                if proc.status != "done":
+                    await self.transport(f"{self.order_id}-p{part}-s{i}-move", part, step, location, machine)
+                    await self.wait_record(pid, {"done"})
+                location = machine
+            await self.transport(out_id, part, None, location, self.spec.output)
         self.parts_done += 1
         self.publish_state()
         self.ctx.emit("part_done", order_id=self.order_id, part=part)
 
+    def _spent_so_far(self) -> float:
+        """What the stored records say this order pays (a restarted order's budget)."""
+        return sum(t.price or 0.0 for t in self.view.values() if t.status != "open" and t.price is not None)
+
     async def run(self) -> int:
         async with asyncio.TaskGroup() as tg:
-            watchers = [tg.create_task(self.watch_tasks()), tg.create_task(self.watch_robots())]
+            watchers = [tg.create_task(self.view.run()), tg.create_task(self.watch_robots())]
+            await self.view.synced.wait()  # a restarted order resumes from what is stored
+            self.spent = self._spent_so_far()
             await self.ctx.clock.wait_started()
             await self.ctx.clock.sleep_until(self.spec.release_s)
             self.status = "running"

@@ -106,8 +106,9 @@ class RobotAgent:
     async def on_award(self, award: AwardMsg) -> AwardReply:
         if len(self._held()) >= self.params.max_queue:
             return AwardReply(auction_id=award.auction_id, bidder=self.rid, accepted=False, reason="queue full")
-        self.queue.append(award.task)
-        self._queue_changed.set()
+        if award.task.task_id not in {t.task_id for t in self._held()}:
+            self.queue.append(award.task)
+            self._queue_changed.set()
         self.publish_state()
         log.info("%s: won %s (%s -> %s) at %.2f", self.rid, award.task.task_id, award.task.source,
                  award.task.target, award.cost)
@@ -139,7 +140,16 @@ class RobotAgent:
         """Exactly-once: drop a queued task, or abort the way to a pick-up, once its record names another."""
         async for r in self.ctx.bus.subscribe(self.keys.all_tasks(), mode="fifo"):
             rec = r.v
-            if rec.assignee == self.rid or rec.kind != "transport":
+            if rec.kind != "transport":
+                continue
+            if rec.assignee == self.rid:
+                if rec.status == "awarded" and rec.task_id not in {t.task_id for t in self._held()}:
+                    # The record is the truth, the award message a hint (an order that died between storing
+                    # the award and sending it): a task stored as mine is mine.
+                    log.info("%s: %s is awarded to me on the blackboard; taking it", self.rid, rec.task_id)
+                    self.queue.append(rec)
+                    self._queue_changed.set()
+                    self.publish_state()
                 continue
             before = len(self.queue)
             self.queue = [t for t in self.queue if t.task_id != rec.task_id]
