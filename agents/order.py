@@ -22,12 +22,13 @@ from agents.taskview import TaskView
 from bus.messages import Announce, BidReply, OrderState, OrderStatus, TaskRecord, TaskStatus
 from bus.periodic import Changed, poll_until
 from bus.samples import Received
-from fabcore.errors import AuctionError, MicrofabError, StaleWrite
+from fabcore.errors import AuctionBusy, AuctionError, MicrofabError, StaleWrite
 from fabcore.scenario import Order
 
 log = logging.getLogger("microfab.order")
 
 RECHECK_S = 0.5  # a task wait looks again this often even without a change (wall time)
+BUSY_RETRY_S = 5.0  # simulated seconds between auctions of a task every able bidder was too busy for
 
 
 class OrderFailed(MicrofabError):
@@ -164,6 +165,21 @@ class OrderAgent:
         self.publish_state()
         return self.newest(rec.task_id)
 
+    async def auction_patiently(self, rec: TaskRecord, kind: Kind) -> TaskRecord:
+        """``auction``, again and again while every able bidder is busy (``AuctionBusy``: busy is not unable),
+        pausing ``BUSY_RETRY_S`` of simulated time between tries, until the order's due date; then it fails
+        with the bidders' reasons."""
+        while True:
+            try:
+                async with self._auction_lock:
+                    return await self.auction(self.newest(rec.task_id), kind)
+            except AuctionBusy as err:
+                if self.ctx.clock.now_s >= self.spec.due_s:
+                    raise AuctionError(f"{err} — still busy at the due date {self.spec.due_s:g} s") from None
+                log.info("%s: every %s is busy for %s; trying again in %g s", self.order_id, kind, rec.task_id,
+                         BUSY_RETRY_S)
+                await self.ctx.clock.sleep(BUSY_RETRY_S)
+
     async def transport(self, task_id: str, part: int, step: str | None, source: str, target: str) -> None:
         """Carry the part from ``source`` to ``target``: adopt the stored record if there is one (a restarted
         order), else create it; auction it while open; wait until delivered (re-auctioning a lost robot's)."""
@@ -175,8 +191,7 @@ class OrderAgent:
             if rec.status == "delivered":
                 return
             if rec.status == "open":
-                async with self._auction_lock:
-                    rec = await self.auction(rec, "robot")
+                rec = await self.auction_patiently(rec, "robot")
             try:
                 await self.wait_record(task_id, {"delivered"}, lost_robot_check=True)
                 return
@@ -196,8 +211,7 @@ class OrderAgent:
             task_id=pid, kind="process", order_id=self.order_id, part=part, step=step, status="open",
             target=None, history=[(self.ctx.clock.now_s, "open", None)]), create=True)
         if proc.status == "open":
-            async with self._auction_lock:
-                proc = await self.auction(proc, "machine")
+            proc = await self.auction_patiently(proc, "machine")
         if proc.status == "failed":
             raise OrderFailed(f"task {pid} failed: {proc.reason}")
         return proc

@@ -30,13 +30,14 @@ from typing import Literal
 
 from bus.messages import Announce, AwardMsg, AwardReply, BidReply, TaskRecord
 from bus.protocol import MessageBus, Request
-from fabcore.errors import AuctionError
+from fabcore.errors import AuctionBusy, AuctionError
 
 log = logging.getLogger("microfab.auction")
 
 Kind = Literal["robot", "machine"]
 
 OVER_BUDGET = "over budget"
+BUSY = "queue full"  # the refusal of a bidder that could do the task, but not now
 BUDGET_EPS = 1e-9  # a bid equal to the budget left (to rounding) is affordable
 
 
@@ -149,8 +150,11 @@ class Auctioneer:
                     await after_decline(bid.bidder, reason)
             reasons = failures + refusals or ["no bidder answered"]
             await pause(self.params.retry_pause_s)
-        raise AuctionError(f"{announce.task.task_id}: no {self.kind} accepted after "
-                           f"{self.params.max_rounds} rounds ({'; '.join(reasons)})")
+        text = (f"{announce.task.task_id}: no {self.kind} accepted after {self.params.max_rounds} rounds "
+                f"({'; '.join(reasons)})")
+        if all(BUSY in r or r.endswith("no answer to the award") or r == "no bidder answered" for r in reasons):
+            raise AuctionBusy(text)  # busy is not unable: the caller may try again later
+        raise AuctionError(text)
 
 
 BidFn = Callable[[Announce], Awaitable[BidReply]]

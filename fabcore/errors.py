@@ -21,6 +21,7 @@
     ├── ControlError             trajectory optimisation / NMPC
     │   └── SolverFailed         the NLP solver returned a failure status
     ├── AuctionError             negotiation failed (no bidder, over budget, declined)
+    │   └── AuctionBusy          every able bidder was busy or silent: worth retrying later
     └── LaunchError              a process of the launcher failed (names it)
 """
 
@@ -128,6 +129,10 @@ class SolverFailed(ControlError):
 
 class AuctionError(MicrofabError):
     """Negotiation failed: no bidder, over budget, every bidder declined."""
+
+
+class AuctionBusy(AuctionError):
+    """Every bidder that could do the task is busy (queue full) or did not answer: try again later."""
 
 
 class LaunchError(MicrofabError):

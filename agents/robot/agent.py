@@ -104,7 +104,9 @@ class RobotAgent:
                         detail={"to_pickup_m": q.to_pickup_m, "carry_m": q.carry_m, "queue_s": q.queue_s})
 
     async def on_award(self, award: AwardMsg) -> AwardReply:
-        if len(self._held()) >= self.params.max_queue:
+        # Not counting the task itself: the robot may have taken it from the blackboard already (the order
+        # stores the award before it sends it).
+        if len([t for t in self._held() if t.task_id != award.task.task_id]) >= self.params.max_queue:
             return AwardReply(auction_id=award.auction_id, bidder=self.rid, accepted=False, reason="queue full")
         if award.task.task_id not in {t.task_id for t in self._held()}:
             self.queue.append(award.task)
