@@ -3,8 +3,8 @@
 Requires: a coroutine ``main()`` that opens its bus with ``async with Bus.open(...)`` (which
 closes the zenoh session on every exit path). Provides ``run_process``: logging set up
 once, SIGINT/SIGTERM cancel ``main`` cleanly, an uncaught exception is logged with its
-traceback and turns into exit code 70 (``EXIT_CRASHED``: a supervisor may restart it) — after the session was closed, so the process never
-hangs in zenoh's thread shutdown and its liveliness token vanishes at once
+traceback and turns into exit code 70 (``EXIT_CRASHED``: a supervisor may restart it) — after
+the session was closed, so the process never hangs in zenoh's thread shutdown and its liveliness token vanishes at once
 (zenoh-python #434).
 """
 

@@ -10,10 +10,10 @@ import mujoco
 import numpy as np
 import pytest
 
+from bus.messages import Posture
 from fabcore.errors import PlantError
 from fabcore.scenario import Scenario, load_scenario, parse_scenario
 from plant.scene import robot_part
-from bus.messages import Posture
 from plant.sim import Contact, PlantSim, SimParams
 
 REPO = Path(__file__).resolve().parents[2]
