@@ -161,7 +161,7 @@ def _scenario_put(args: argparse.Namespace) -> int:
     return run_process(main, name="scenario put")
 
 
-def _build_scenario(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def _build_scenario(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("scenario", help="generate, check, describe and publish scenario files")
     ssub = p.add_subparsers(dest="scenario_command", required=True)
 
