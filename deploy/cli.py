@@ -197,10 +197,10 @@ def _add_common(p: argparse.ArgumentParser, *, default_mode: str = "client") -> 
     p.add_argument("--log-level", default="INFO")
 
 
-Builder = Callable[[argparse._SubParsersAction], None]  # type: ignore[type-arg]
+Builder = Callable[[argparse._SubParsersAction], None]
 
 
-def _build_core(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def _build_core(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("router", help="run the zenoh router")
     _add_common(p, default_mode="router")
     p.add_argument("--id", default="router")
