@@ -34,9 +34,9 @@ from blackboard.client import Blackboard
 from blackboard.memory import serving_blackboard
 from blackboard.store import Store
 from bus.memory import MemoryBus, MemoryNetwork
-from bus.messages import OrderState, TaskRecord
+from bus.messages import OrderState, Posture, TaskRecord
 from bus.session import BusSettings
-from fabcore.scenario import Scenario
+from fabcore.scenario import Machine, Scenario, Station
 from plant.node import PlantNode, PlantNodeSettings
 
 log = logging.getLogger("microfab.inprocess")
@@ -54,6 +54,7 @@ class InProcessSettings:
     max_rtf: float | None = 30.0
     max_sim_s: float = 1800.0
     robot_params: RobotParams | None = None  # default: the scenario's, solving inline (one loop for all)
+    linger_s: float = 0.0  # simulated seconds the cell runs on after the last order ended (robots park)
 
 
 @dataclass
@@ -69,6 +70,8 @@ class InProcessResult:
     timed_out: bool
     failed_agents: dict[str, str] = field(default_factory=dict)
     faults: list[FaultRecord] = field(default_factory=list)
+    final_postures: dict[str, Posture] = field(default_factory=dict)
+    dock_crowd: dict[str, int] = field(default_factory=dict)  # most robots on one dock at once, per place
 
     @property
     def all_orders_done(self) -> bool:
@@ -81,13 +84,17 @@ class InProcessResult:
 
 
 class _Separation:
-    """Wraps a plant body: the minimum robot-robot distance after every sub-step of ``step_for``."""
+    """Wraps a plant body: after every control period, the minimum robot-robot distance and which robots
+    stand on which dock (within ``dock_radius_m``); the most robots seen on one dock at once."""
 
-    def __init__(self, sim: Any) -> None:
+    def __init__(self, sim: Any, docks: dict[str, tuple[float, float]], dock_radius_m: float) -> None:
         self.sim = sim
         self.min_m = math.inf
         self.pair: tuple[str, str] | None = None
         self.contacts: list[tuple[str, str, float]] = []
+        self.docks = docks
+        self.dock_radius_m = dock_radius_m
+        self.dock_crowd: dict[str, int] = dict.fromkeys(docks, 0)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.sim, name)
@@ -100,6 +107,9 @@ class _Separation:
             if d < self.min_m:
                 self.min_m, self.pair = d, (a, b)
         self.contacts.extend((c.a, c.b, c.t_s) for c in seen)
+        for place, (x, y) in self.docks.items():
+            n = sum(1 for p in ps.values() if math.hypot(p.x_m - x, p.y_m - y) < self.dock_radius_m)
+            self.dock_crowd[place] = max(self.dock_crowd[place], n)
         return seen
 
 
@@ -243,7 +253,9 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
     cell = _Cell(scenario, st, db_path)
     site = scenario.site
     t_wall = time.perf_counter()
-    sim = _Separation(_make_sim(scenario, st.plant))
+    places: list[Machine | Station] = [*scenario.machines, *scenario.stations]
+    docks = {pl.id: (pl.dock.x_m, pl.dock.y_m) for pl in places}
+    sim = _Separation(_make_sim(scenario, st.plant), docks, RobotParams().arrive_tol_m * 2)
     records: list[FaultRecord] = []
     orders: dict[str, OrderState] = {}
     timed_out = False
@@ -286,6 +298,13 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
             done, _ = await asyncio.wait({plant_task, waiter}, return_when=asyncio.FIRST_COMPLETED)
             timed_out = waiter not in done
             injector.cancel()
+            if not timed_out and st.linger_s > 0:
+                until = sim.time_s + st.linger_s
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(120.0):  # wall bound: the plant may stop at max_sim_s meanwhile
+                        async for r in clock_sub:
+                            if r.v.t_s >= until or plant_task.done():
+                                break
             plant_task.cancel()
             waiter.cancel()
             if cell.slots["blackboard"].task is None:  # the blackboard is down: bring it back to read it out
@@ -303,7 +322,7 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
     return InProcessResult(scenario=scenario, orders=orders, tasks=tasks, min_separation_m=sim.min_m,
                            min_separation_pair=sim.pair, contacts=sim.contacts, sim_s=float(sim.time_s),
                            wall_s=time.perf_counter() - t_wall, timed_out=timed_out, failed_agents=cell.failed,
-                           faults=records)
+                           faults=records, final_postures=dict(sim.postures()), dock_crowd=dict(sim.dock_crowd))
 
 
 class _Done(Exception):

@@ -1,0 +1,40 @@
+"""Focused robot behaviour on the in-process tier: docks are mutexes, robots park when idle."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from agents.robot.params import RobotParams
+from fabcore.scenario import Scenario, load_scenario
+from tests.cell.conftest import assert_cell_ok, run_cell
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def one_mill() -> Scenario:
+    """The paper's floor with M3 unable to mill: both parts must go through M2's one dock, at about the same
+    time (the two robots pick them up together)."""
+    scen = load_scenario(ROOT / "scenarios" / "paper.toml")
+    machines = [m.model_copy(update={"capabilities": {"drill": 12.0}}) if m.id == "M3" else m
+                for m in scen.machines]
+    return scen.model_copy(update={"machines": machines})
+
+
+@pytest.mark.timeout(660)
+def test_a_dock_holds_one_robot_at_a_time_and_idle_robots_park(one_mill: Scenario) -> None:
+    res = run_cell(one_mill, linger_s=30.0)
+    assert_cell_ok(res)
+    mills = [t for t in res.tasks.values() if t.kind == "process"]
+    assert {t.assignee for t in mills} == {"M2"}, "both parts went through M2"
+    # The dock mutex: never two robots at M2's dock (nor any other) at once.
+    assert res.dock_crowd["M2"] == 1, res.dock_crowd
+    assert max(res.dock_crowd.values()) <= 1, res.dock_crowd
+    # Idle robots go back to their parking spots (their starts).
+    tol = 2 * RobotParams().arrive_tol_m
+    for r in one_mill.robots:
+        p = res.final_postures[r.id]
+        assert math.hypot(p.x_m - r.start.x_m, p.y_m - r.start.y_m) < tol, (r.id, p)
