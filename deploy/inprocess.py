@@ -302,8 +302,8 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
                 until = sim.time_s + st.linger_s
                 with contextlib.suppress(TimeoutError):
                     async with asyncio.timeout(120.0):  # wall bound: the plant may stop at max_sim_s meanwhile
-                        async for r in clock_sub:
-                            if r.v.t_s >= until or plant_task.done():
+                        async for tick in clock_sub:
+                            if tick.v.t_s >= until or plant_task.done():
                                 break
             plant_task.cancel()
             waiter.cancel()
