@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -22,7 +23,10 @@ def test_paper_scenario_completes_in_process() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(660)  # run_cell's own bound is 600 s
+@pytest.mark.skipif(os.environ.get("MICROFAB_CELL_SOAK") != "1",
+                    reason="soak: set MICROFAB_CELL_SOAK=1 (6 robots in one process: 5-10 min on 2 cores; the "
+                           "multiprocess tier runs this scenario in CI)")
+@pytest.mark.timeout(1260)
 def test_cell_scenario_completes_in_process() -> None:
-    res = run_cell(load_scenario(ROOT / "scenarios" / "cell.toml"))
+    res = run_cell(load_scenario(ROOT / "scenarios" / "cell.toml"), timeout_s=1200.0)
     assert_cell_ok(res)
