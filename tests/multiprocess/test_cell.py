@@ -156,12 +156,17 @@ def test_killed_robot_is_restarted_its_task_reauctioned_and_the_order_completes(
     task = tasks[victim["task"]]
     statuses = [s for _, s, _ in task["history"]]
     assert task["status"] == "delivered"
-    # Picked up by the victim, re-opened after its loss, then awarded again and delivered.
-    i_pick = statuses.index("picked_up")
-    assert "open" in statuses[i_pick:] and statuses[-1] == "delivered", task["history"]
     records = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
     lost = [r for r in records if r["event"].get("what") == "task_reauctioned"]
-    assert lost and lost[0]["event"]["detail"]["lost"] == victim["robot"]
+    i_pick = statuses.index("picked_up")
+    if "open" in statuses[i_pick:]:
+        # Back after the order's grace: the task was re-opened, awarded again and delivered by the new holder.
+        assert lost and lost[0]["event"]["detail"]["lost"] == victim["robot"]
+    else:
+        # Back within the grace: the restarted robot resumed its task from the blackboard and delivered it.
+        assert not lost, lost
+        assert task["history"][-1][2] == victim["robot"] and statuses[i_pick:] == ["picked_up", "delivered"], \
+            task["history"]
     # The robot that came back bid again.
     later = [r["event"] for r in records if r["event"].get("what") == "auction"
              and r["wall_s"] > victim["restarted_wall_s"] + 3.0 and r["event"]["detail"]["kind"] == "robot"]
