@@ -38,6 +38,8 @@ Kind = Literal["robot", "machine"]
 
 OVER_BUDGET = "over budget"
 BUSY = "queue full"  # the refusal of a bidder that could do the task, but not now
+# Refusals of bidders that can never do the task (capability, kind): they neither help nor veto a retry.
+UNABLE = ("cannot do step", "not a transport task")
 BUDGET_EPS = 1e-9  # a bid equal to the budget left (to rounding) is affordable
 
 
@@ -152,9 +154,17 @@ class Auctioneer:
             await pause(self.params.retry_pause_s)
         text = (f"{announce.task.task_id}: no {self.kind} accepted after {self.params.max_rounds} rounds "
                 f"({'; '.join(reasons)})")
-        if all(BUSY in r or r.endswith("no answer to the award") or r == "no bidder answered" for r in reasons):
+        if is_busy(reasons):
             raise AuctionBusy(text)  # busy is not unable: the caller may try again later
         raise AuctionError(text)
+
+
+def is_busy(reasons: list[str]) -> bool:
+    """True when the last round failed only for reasons that may pass: some able bidder was busy or silent,
+    and every other bidder is one that can never do the task."""
+    open_ = [r for r in reasons if not any(u in r for u in UNABLE)]
+    return bool(open_) and all(BUSY in r or r.endswith("no answer to the award") or r == "no bidder answered"
+                               for r in open_)
 
 
 BidFn = Callable[[Announce], Awaitable[BidReply]]

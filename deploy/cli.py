@@ -223,7 +223,7 @@ def _builders() -> list[Builder]:
     import importlib
 
     out: list[Builder] = [_build_core, _build_scenario]
-    for mod in ("plant.cli", "agents.cli", "deploy.run"):
+    for mod in ("plant.cli", "agents.cli", "deploy.run", "deploy.secure", "deploy.record", "deploy.view"):
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as err:

@@ -28,7 +28,8 @@ What is random (by seed): machine and station sizes, the slots' order and jitter
 inputs, the steps, capabilities (every step offered by one machine at least), times and prices, products and
 their routings, the orders (product, quantity, stations, release), the robots' spots, headings and cost per
 metre. Budgets are generous (several times the cheapest plan plus congestion) and due times lie well after
-the fastest completion, so neither should make an order fail.
+the fastest completion (plus all the cell's processing, one part after another), so neither should make an
+order fail.
 """
 
 from __future__ import annotations
@@ -277,7 +278,10 @@ def generate_scenario(p: GenerateParams) -> Scenario:
         legs = order.quantity * (steps_n + 1)
         congestion = order.quantity * steps_n * 0.5 * price_max * all_processing_s
         od["budget"] = float(math.ceil(3 * est.cost + legs * 2 * (w + h) * cost_max + congestion + 10 * legs))
-        od["due_s"] = float(math.ceil(order.release_s + 4 * est.fastest_s + 60 * order.quantity + 120))
+        # Due: a few times the fastest completion plus the whole cell's processing one part after another (the
+        # orders share the machines); an order still waiting for a busy machine at its due date fails.
+        od["due_s"] = float(math.ceil(order.release_s + 4 * est.fastest_s + 60 * order.quantity + 120
+                                      + all_processing_s))
     scenario = Scenario.model_validate(data)
     report = check_scenario(scenario)
     raise_on_errors(report, source=source)  # a generator bug, never the user's: the tests keep it clean

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from agents.protocol import OVER_BUDGET, Auctioneer, AuctionParams, Bidder
+from agents.protocol import OVER_BUDGET, Auctioneer, AuctionParams, Bidder, is_busy
 from bus.memory import MemoryBus, MemoryNetwork
 from bus.messages import Announce, AwardMsg, AwardReply, BidReply, TaskRecord
 from bus.protocol import MessageBus
@@ -309,3 +309,16 @@ def test_an_award_carries_a_record_awarded_to_the_winner() -> None:
                 assert task.history[-1] == (4.5, "awarded", robot.agent_id)
 
     run(main(), 30)
+
+
+@pytest.mark.parametrize(("reasons", "busy"), [
+    (["M3: queue full"], True),
+    (["M1: cannot do step 'grind'", "M3: queue full", "M2: cannot do step 'grind'"], True),
+    (["R1: no answer to the award", "R2: not a transport task"], True),
+    (["no bidder answered"], True),
+    (["M1: cannot do step 'grind'"], False),  # nobody able: retrying cannot help
+    (["M3: queue full", "M4: declined: the award's record is done"], False),
+    ([], False),
+])
+def test_a_round_is_busy_when_every_able_bidder_was_busy_or_silent(reasons: list[str], busy: bool) -> None:
+    assert is_busy(reasons) is busy
