@@ -1,0 +1,616 @@
+"""Runs recorded in MCAP, replayed onto a bus, and reported from a recording.
+
+Requires: the ``mcap`` package (PyPI), a ``bus.protocol.MessageBus`` (the zenoh bus or the memory bus), the
+wire models (``bus.messages``: their JSON Schemas go into the file) and, for the report, ``deploy.rundir``
+and ``deploy.report``. Provides:
+
+- ``McapRecorder(bus, path)``: ``await start()`` / ``await stop(processes=...)`` — every sample under
+  ``fab/<site>/**`` (puts and deletes) and every liveliness change under ``fab/<site>/alive/**``, each with
+  its timestamps, written as it arrives. Usable in-process next to other work on the same loop (this is
+  how ``microfab run`` writes ``run.mcap``) and by ``microfab record``.
+- ``read_recording(path)``: the samples back, in log-time order, with the recording's metadata.
+- ``replay(bus, path, speed=...)``: publish a recording back onto a bus, paced on the recorded times.
+- ``recording_to_run_dir(path, out)``: the run directory (``deploy.rundir``) a recording stands for, so
+  ``microfab report run.mcap`` is the same report as ``microfab report RUN_DIR``.
+- ``build_subcommands``: ``microfab record``, ``microfab replay`` and ``microfab report FILE.mcap``.
+
+The file (``FORMAT``, version ``FORMAT_VERSION``)::
+
+    channel topic   = the zenoh key (fab/<site>/robot/R1/posture, ...)
+    channel metadata {"microfab.kind": "put" | "delete" | "liveliness"}
+    message_encoding "json" (a put's payload as published; a delete: empty; liveliness: {"alive": bool})
+    schema          "microfab.<Model>", encoding "jsonschema", the pydantic model's JSON Schema
+                    (events: the Event union's; keys without a model: no schema)
+    log_time        wall-clock ns at which the recorder received the sample (snapshot: the recorder's start)
+    publish_time    the sample's zenoh timestamp (its NTP64 time, in ns); log_time when it had none
+    metadata        "microfab.recording": format, format_version, site, started_ns, stopped_ns, messages
+                    "microfab.processes": {process name: exit code or "null"} (when the recorder was told)
+
+With ``snapshot`` (default) the recorder first asks the blackboard for every stored key, so a recording
+started on a running cell still holds the scenario, the tasks and the current states.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import time
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Literal, TypeVar
+
+from pydantic import BaseModel, ValidationError
+
+from bus.messages import (
+    EVENT_ADAPTER,
+    PREDICTION_STANDING_STILL,
+    OrderState,
+    Posture,
+    PredictionMsg,
+    RobotCmd,
+    TaskRecord,
+)
+from bus.protocol import AliveWatch, MessageBus, RawSubscription
+from bus.samples import RawSample
+from fabcore.errors import KeyExprError, MicrofabError
+from fabcore.scenario import Scenario
+
+log = logging.getLogger("microfab.record")
+
+FORMAT = "microfab-mcap"
+FORMAT_VERSION = "1"
+KIND_META = "microfab.kind"
+RECORDING_META = "microfab.recording"
+PROCESSES_META = "microfab.processes"
+SampleKind = Literal["put", "delete", "liveliness"]
+BaseModelT = TypeVar("BaseModelT", bound=BaseModel)
+_NS_PER_S = 1_000_000_000
+_LIVELINESS_SCHEMA: dict[str, object] = {
+    "title": "Liveliness", "type": "object", "additionalProperties": False, "required": ["alive"],
+    "properties": {"alive": {"type": "boolean", "description": "true: the token appeared; false: it vanished"}},
+}
+
+
+class RecordingError(MicrofabError):
+    """A recording that cannot be written, read or replayed (not MCAP, not microfab's, unreadable)."""
+
+
+def ntp64_to_ns(ts: str | None) -> int | None:
+    """The time of a zenoh timestamp string ``<ntp64>/<id hex>`` in UNIX ns (None for no/malformed stamp)."""
+    if not ts:
+        return None
+    head = ts.partition("/")[0]
+    try:
+        ntp = int(head)
+    except ValueError:
+        return None
+    seconds, frac = ntp >> 32, ntp & 0xFFFF_FFFF
+    return seconds * _NS_PER_S + ((frac * _NS_PER_S) >> 32)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RecorderParams:
+    """``snapshot``: start with the blackboard's stored keys (a get of ``fab/<site>/**``), waiting at most
+    ``snapshot_timeout_s``; ``liveliness``: record tokens appearing and vanishing; ``chunk_size``: MCAP chunk
+    bytes (compressed with zstd)."""
+
+    snapshot: bool = True
+    snapshot_timeout_s: float = 3.0
+    liveliness: bool = True
+    chunk_size: int = 1 << 20
+
+
+@dataclass(frozen=True, kw_only=True)
+class RecordingSummary:
+    path: Path
+    messages: int
+    snapshot: int
+    started_ns: int
+    stopped_ns: int
+
+
+class McapRecorder:
+    """Every key of ``bus``'s site into an MCAP file (see the module docstring).
+
+    Requires: an open bus; ``start`` and ``stop`` on the bus's loop. Provides: ``messages`` (written so far),
+    ``start``, ``stop`` (idempotent; drains what the subscription already holds, writes the metadata and
+    closes the file). The file is complete only after ``stop``."""
+
+    def __init__(self, bus: MessageBus, path: Path | str, *, params: RecorderParams | None = None) -> None:
+        self.bus = bus
+        self.path = Path(path)
+        self.params = params or RecorderParams()
+        self.messages = 0
+        self.snapshot = 0
+        self._fh: IO[bytes] | None = None
+        self._writer: object | None = None
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple[str, SampleKind], int] = {}
+        self._sequence: dict[int, int] = {}
+        self._sub: RawSubscription | None = None
+        self._watch: AliveWatch | None = None
+        self._task: asyncio.Task[None] | None = None
+        self._started_ns = 0
+        self._stopped = False
+
+    # --- lifecycle ------------------------------------------------------------------------------------------
+    async def start(self) -> None:
+        """Open the file, subscribe, take the snapshot, and record in a task until ``stop``."""
+        from mcap.writer import CompressionType, Writer
+
+        if self._writer is not None:
+            raise RecordingError(f"{self.path}: the recorder is already started")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._fh = self.path.open("wb")
+        except OSError as err:
+            raise RecordingError(f"cannot write {self.path}: {err.strerror}") from None
+        writer = Writer(self._fh, chunk_size=self.params.chunk_size, compression=CompressionType.ZSTD)
+        writer.start(profile="", library=f"{FORMAT}/{FORMAT_VERSION}")
+        self._writer = writer
+        self._started_ns = time.time_ns()
+        keys = self.bus.keys
+        self._sub = self.bus.subscribe_raw(keys.everything(), mode="fifo")
+        if self.params.liveliness:
+            self._watch = self.bus.watch_alive(keys.all_alive(), history=True)
+        if self.params.snapshot:
+            replies = await self.bus.query_raw(keys.everything(), timeout_s=self.params.snapshot_timeout_s)
+            for r in replies:
+                if isinstance(r, RawSample):
+                    self._write(r.key, "delete" if r.deleted else "put", r.payload, self._started_ns,
+                                ntp64_to_ns(r.timestamp))
+                    self.snapshot += 1
+        self._task = asyncio.create_task(self._run(), name=f"mcap recorder {self.path}")
+
+    async def _run(self) -> None:
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(self._samples())
+            if self._watch is not None:
+                tg.create_task(self._alive(self._watch))
+
+    async def _samples(self) -> None:
+        assert self._sub is not None
+        async for raw in self._sub:
+            self._write_sample(raw)
+
+    async def _alive(self, watch: AliveWatch) -> None:
+        async for key, alive in watch:
+            now = time.time_ns()
+            self._write(key, "liveliness", b'{"alive":true}' if alive else b'{"alive":false}', now, now)
+
+    async def stop(self, *, processes: Mapping[str, int | None] | None = None) -> RecordingSummary:
+        """Stop recording: what the subscription already holds is written, then the metadata (``processes``:
+        the exit code of every process of the run, if known) and the file's summary."""
+        stopped_ns = time.time_ns()
+        if self._stopped or self._writer is None:
+            return RecordingSummary(path=self.path, messages=self.messages, snapshot=self.snapshot,
+                                    started_ns=self._started_ns, stopped_ns=stopped_ns)
+        self._stopped = True
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        if self._sub is not None:
+            while (raw := self._sub.pop_raw()) is not None:
+                self._write_sample(raw)
+            self._sub.close()
+        if self._watch is not None:
+            self._watch.close()
+        from mcap.writer import Writer
+
+        writer = self._writer
+        assert isinstance(writer, Writer)
+        writer.add_metadata(RECORDING_META, {
+            "format": FORMAT, "format_version": FORMAT_VERSION, "site": self.bus.keys.site,
+            "started_ns": str(self._started_ns), "stopped_ns": str(stopped_ns), "messages": str(self.messages),
+        })
+        if processes is not None:
+            writer.add_metadata(PROCESSES_META, {str(k): "null" if v is None else str(int(v))
+                                                 for k, v in processes.items()})
+        writer.finish()
+        assert self._fh is not None
+        self._fh.close()
+        log.info("recorded %d samples (%d from the snapshot) into %s", self.messages, self.snapshot, self.path)
+        return RecordingSummary(path=self.path, messages=self.messages, snapshot=self.snapshot,
+                                started_ns=self._started_ns, stopped_ns=stopped_ns)
+
+    # --- writing --------------------------------------------------------------------------------------------
+    def _write_sample(self, raw: RawSample) -> None:
+        now = time.time_ns()
+        self._write(raw.key, "delete" if raw.deleted else "put", b"" if raw.deleted else raw.payload, now,
+                    ntp64_to_ns(raw.timestamp))
+
+    def _write(self, key: str, kind: SampleKind, payload: bytes, log_ns: int, publish_ns: int | None) -> None:
+        from mcap.writer import Writer
+
+        writer = self._writer
+        assert isinstance(writer, Writer)
+        channel = self._channel(writer, key, kind)
+        seq = self._sequence.get(channel, 0)
+        self._sequence[channel] = seq + 1
+        writer.add_message(channel, log_time=log_ns, data=payload,
+                           publish_time=log_ns if publish_ns is None else publish_ns, sequence=seq)
+        self.messages += 1
+
+    def _channel(self, writer: object, key: str, kind: SampleKind) -> int:
+        from mcap.writer import Writer
+
+        assert isinstance(writer, Writer)
+        found = self._channels.get((key, kind))
+        if found is not None:
+            return found
+        schema_id = 0
+        if kind == "liveliness":
+            schema_id = self._schema(writer, "microfab.Liveliness", _LIVELINESS_SCHEMA)
+        elif kind == "put":
+            named = schema_of_key(self.bus, key)
+            if named is not None:
+                schema_id = self._schema(writer, *named)
+        channel = writer.register_channel(topic=key, message_encoding="json", schema_id=schema_id,
+                                          metadata={KIND_META: kind})
+        self._channels[(key, kind)] = channel
+        return channel
+
+    def _schema(self, writer: object, name: str, schema: Mapping[str, object]) -> int:
+        from mcap.writer import Writer
+
+        assert isinstance(writer, Writer)
+        found = self._schemas.get(name)
+        if found is None:
+            found = writer.register_schema(name=name, encoding="jsonschema",
+                                           data=json.dumps(schema, separators=(",", ":")).encode())
+            self._schemas[name] = found
+        return found
+
+
+def schema_of_key(bus: MessageBus, key: str) -> tuple[str, dict[str, object]] | None:
+    """The schema name and JSON Schema of what ``key`` holds (``bus.messages.KEY_SPECS``; events: the Event
+    union), None for a key without one model."""
+    try:
+        parsed = bus.keys.parse(key)
+    except KeyExprError:
+        return None
+    if parsed.kind == "events":
+        return "microfab.Event", EVENT_ADAPTER.json_schema()
+    model = bus.keys.model_for(key)
+    if model is None:
+        return None
+    return f"microfab.{model.__name__}", model.model_json_schema()
+
+
+# --- reading ----------------------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RecordedSample:
+    """One sample of a recording: ``kind`` put (``payload`` as published), delete (empty payload) or
+    liveliness (``alive``)."""
+
+    key: str
+    kind: SampleKind
+    payload: bytes
+    log_ns: int
+    publish_ns: int
+    schema: str | None
+
+    @property
+    def alive(self) -> bool:
+        return self.kind == "liveliness" and json.loads(self.payload).get("alive") is True
+
+
+@dataclass(frozen=True, kw_only=True)
+class RecordingInfo:
+    """The metadata of a recording and its extent."""
+
+    path: Path
+    site: str | None
+    messages: int
+    start_ns: int | None
+    end_ns: int | None
+    topics: tuple[str, ...]
+    processes: dict[str, int | None] | None
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+
+
+def _open_reader(fh: IO[bytes], path: Path) -> object:
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    try:
+        return make_reader(fh)
+    except (McapError, ValueError, OSError) as err:
+        raise RecordingError(f"{path} is not an MCAP file: {err}") from None
+
+
+def recording_info(path: Path | str) -> RecordingInfo:
+    """The metadata and summary of a recording; ``RecordingError`` if it is not a readable MCAP file."""
+    from mcap.exceptions import McapError
+    from mcap.reader import McapReader
+
+    p = Path(path)
+    try:
+        fh = p.open("rb")
+    except OSError as err:
+        raise RecordingError(f"cannot read {p}: {err.strerror}") from None
+    with fh:
+        reader = _open_reader(fh, p)
+        assert isinstance(reader, McapReader)
+        try:
+            meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+            summary = reader.get_summary()
+        except (McapError, ValueError, OSError) as err:
+            raise RecordingError(f"{p}: unreadable MCAP ({err})") from None
+    rec = meta.get(RECORDING_META, {})
+    procs_raw = meta.get(PROCESSES_META)
+    processes = None if procs_raw is None else {k: None if v == "null" else int(v) for k, v in procs_raw.items()}
+    stats = summary.statistics if summary is not None else None
+    topics = tuple(sorted({c.topic for c in summary.channels.values()})) if summary is not None else ()
+    return RecordingInfo(path=p, site=rec.get("site"), messages=stats.message_count if stats else 0,
+                         start_ns=stats.message_start_time if stats else None,
+                         end_ns=stats.message_end_time if stats else None, topics=topics, processes=processes,
+                         metadata=meta)
+
+
+def read_recording(path: Path | str) -> Iterator[RecordedSample]:
+    """The samples of a recording in log-time order (``RecordingError`` if it is not MCAP)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import McapReader
+
+    p = Path(path)
+    try:
+        fh = p.open("rb")
+    except OSError as err:
+        raise RecordingError(f"cannot read {p}: {err.strerror}") from None
+    with fh:
+        reader = _open_reader(fh, p)
+        assert isinstance(reader, McapReader)
+        try:
+            for schema, channel, message in reader.iter_messages(log_time_order=True):
+                kind = channel.metadata.get(KIND_META, "put")
+                if kind not in ("put", "delete", "liveliness"):
+                    continue
+                yield RecordedSample(key=channel.topic, kind=kind, payload=bytes(message.data),  # type: ignore[arg-type]
+                                     log_ns=message.log_time, publish_ns=message.publish_time,
+                                     schema=schema.name if schema is not None else None)
+        except (McapError, ValueError, OSError) as err:
+            raise RecordingError(f"{p}: unreadable MCAP ({err})") from None
+
+
+# --- replay -----------------------------------------------------------------------------------------------------
+@dataclass(frozen=True, kw_only=True)
+class ReplaySummary:
+    puts: int
+    deletes: int
+    tokens: int
+    recorded_s: float
+    wall_s: float
+
+
+async def replay(bus: MessageBus, path: Path | str, *, speed: float | None = 1.0, liveliness: bool = False,
+                 yield_every: int = 200) -> ReplaySummary:
+    """Publish the recording at ``path`` onto ``bus``: every put and delete on its recorded key (with fresh
+    timestamps), paced so that recorded log times are reproduced ``speed`` times faster (None or <= 0: as fast
+    as possible, yielding to the loop every ``yield_every`` samples). ``liveliness``: also declare and withdraw
+    the recorded tokens (off by default: a replayed token would pose as a live agent). Puts block under
+    congestion rather than drop (a replay has the time)."""
+    from bus.protocol import LivelinessToken
+
+    loop = asyncio.get_running_loop()
+    pace = speed if speed is not None and speed > 0 else None
+    t_wall0 = loop.time()
+    first_ns: int | None = None
+    last_ns = 0
+    puts = deletes = tokens = 0
+    held: dict[str, LivelinessToken] = {}
+    try:
+        for n, s in enumerate(read_recording(path)):
+            if first_ns is None:
+                first_ns = s.log_ns
+            last_ns = s.log_ns
+            if pace is not None:
+                due = t_wall0 + (s.log_ns - first_ns) / _NS_PER_S / pace
+                delay = due - loop.time()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+            elif n % yield_every == yield_every - 1:
+                await asyncio.sleep(0)
+            if s.kind == "put":
+                bus.put(s.key, s.payload, block=True)
+                puts += 1
+            elif s.kind == "delete":
+                bus.delete(s.key)
+                deletes += 1
+            elif liveliness:
+                if s.alive and s.key not in held:
+                    held[s.key] = bus.declare_token(s.key)
+                    tokens += 1
+                elif not s.alive and s.key in held:
+                    held.pop(s.key).undeclare()
+    finally:
+        for tok in held.values():
+            tok.undeclare()
+    recorded_s = 0.0 if first_ns is None else (last_ns - first_ns) / _NS_PER_S
+    return ReplaySummary(puts=puts, deletes=deletes, tokens=tokens, recorded_s=recorded_s,
+                         wall_s=loop.time() - t_wall0)
+
+
+# --- the report of a recording ----------------------------------------------------------------------------------
+def _decode(model: type[BaseModelT], s: RecordedSample, notes: list[str]) -> BaseModelT | None:
+    try:
+        return model.model_validate_json(s.payload)
+    except ValidationError as err:
+        if len(notes) < 5:
+            notes.append(f"{s.key}: invalid {model.__name__} skipped ({err.errors()[0]['msg']})")
+        return None
+
+
+def recording_to_run_dir(path: Path | str, out: Path | str) -> Path:
+    """Write the run directory (``deploy.rundir``) that the recording at ``path`` stands for into ``out``: the
+    same rows ``microfab run``'s recorder writes from the same samples (postures; active commands at k·tick;
+    NMPC steps that solved; events with their receive time), the last scenario, task record and order state
+    of every key (a delete removes it), and the process exit codes of the metadata (if recorded). Returns
+    ``out``. ``RecordingError`` for a file that is not a recording."""
+    from deploy.rundir import RunDir
+
+    samples = list(read_recording(path))
+    info = recording_info(path)
+    notes: list[str] = []
+    scenario: Scenario | None = None
+    for s in samples:
+        if s.kind == "put" and s.key.endswith("/scenario"):
+            scenario = _decode(Scenario, s, notes) or scenario
+    tick_s = scenario.plant.control_period_s if scenario is not None else 0.1
+    tasks: dict[str, TaskRecord] = {}
+    orders: dict[str, OrderState] = {}
+    run_dir = RunDir(Path(out))
+    with run_dir.writer() as files:
+        if scenario is not None:
+            files.write_scenario(scenario)
+        for s in samples:
+            if s.kind == "liveliness":
+                continue
+            parts = s.key.split("/")
+            if len(parts) < 3 or parts[0] != "fab":
+                continue
+            rel = parts[2:]
+            if s.kind == "delete":
+                if rel[0] == "task" and len(rel) == 2:
+                    tasks.pop(rel[1], None)
+                elif rel[0] == "order" and len(rel) == 3 and rel[2] == "state":
+                    orders.pop(rel[1], None)
+                continue
+            if rel[0] == "robot" and len(rel) == 3:
+                if rel[2] == "posture" and (p := _decode(Posture, s, notes)) is not None:
+                    files.posture(p.t_s, p.robot_id, p.x_m, p.y_m, p.yaw_rad, p.v_mps, p.omega_radps, p.carrying)
+                elif rel[2] == "cmd" and (c := _decode(RobotCmd, s, notes)) is not None and c.active:
+                    files.cmd(c.k * tick_s, c.robot_id, c.v_mps, c.omega_radps)
+                elif rel[2] == "prediction" and (q := _decode(PredictionMsg, s, notes)) is not None \
+                        and q.solver_status != PREDICTION_STANDING_STILL:
+                    files.nmpc(q.t0_s, q.robot_id, q.solve_ms, q.solver_status)
+            elif rel[0] == "events" and len(rel) == 2:
+                try:
+                    ev = json.loads(s.payload)
+                except ValueError:
+                    continue
+                files.event(s.log_ns / _NS_PER_S, s.key, ev)
+            elif rel[0] == "task" and len(rel) == 2 and (t := _decode(TaskRecord, s, notes)) is not None:
+                tasks[rel[1]] = t
+            elif rel[0] == "order" and len(rel) == 3 and rel[2] == "state" \
+                    and (o := _decode(OrderState, s, notes)) is not None:
+                orders[rel[1]] = o
+        files.write_tasks(tasks[k] for k in sorted(tasks))
+        files.write_orders(orders[k] for k in sorted(orders))
+        if info.processes is not None:
+            files.write_processes(info.processes)
+    for n in notes:
+        log.warning("%s", n)
+    return run_dir.root
+
+
+def default_report_dir(recording: Path) -> Path:
+    """Where ``microfab report FILE.mcap`` writes without ``--out``: ``<stem>-report/`` beside the file."""
+    return recording.parent / f"{recording.stem}-report"
+
+
+# --- CLI ----------------------------------------------------------------------------------------------------------
+def _record(args: argparse.Namespace) -> int:
+    from bus.bridge import Bus
+    from bus.runtime import run_process
+    from bus.session import bus_settings_from_args
+
+    settings = bus_settings_from_args(args)
+    out: Path = args.out
+
+    async def main() -> int:
+        async with Bus.open(settings) as bus:
+            rec = McapRecorder(bus, out, params=RecorderParams(snapshot=not args.no_snapshot,
+                                                               liveliness=not args.no_liveliness))
+            await rec.start()
+            try:
+                if args.duration_s is not None:
+                    await asyncio.sleep(args.duration_s)
+                else:
+                    await asyncio.Event().wait()  # until a signal
+            finally:
+                summary = await asyncio.shield(rec.stop())
+                print(f"wrote {summary.path}: {summary.messages} samples "
+                      f"({summary.snapshot} from the blackboard's snapshot)")
+        return 0
+
+    return run_process(main, name="record")
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from bus.bridge import Bus
+    from bus.runtime import run_process
+    from bus.session import bus_settings_from_args
+
+    info = recording_info(args.recording)  # RecordingError (exit 2) before joining the bus
+    settings = bus_settings_from_args(args, site=info.site)
+
+    async def main() -> int:
+        async with Bus.open(settings) as bus:
+            s = await replay(bus, args.recording, speed=args.speed, liveliness=args.liveliness)
+            print(f"replayed {s.puts} puts, {s.deletes} deletes, {s.tokens} tokens: {s.recorded_s:.1f} s "
+                  f"recorded in {s.wall_s:.1f} s")
+        return 0
+
+    return run_process(main, name="replay")
+
+
+def report_any(args: argparse.Namespace) -> int:
+    """``microfab report RUN_DIR | FILE.mcap [--out DIR]``."""
+    from deploy.report import report_main
+
+    src: Path = args.run_dir
+    if src.suffix == ".mcap" or src.is_file():
+        out = args.out or default_report_dir(src)
+        recording_to_run_dir(src, out)  # RecordingError (exit 2): not a recording
+        return report_main([str(out)])
+    if getattr(args, "out", None) is not None:
+        raise RecordingError("--out is for a recording (FILE.mcap); a run directory's report is written into it")
+    return report_main([str(src)])
+
+
+def _add_bus(p: argparse.ArgumentParser) -> None:
+    from bus.session import add_bus_arguments
+
+    add_bus_arguments(p)
+    p.add_argument("--log-level", default="INFO")
+
+
+def build_subcommands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "record", help="record every key of a site into an MCAP file (until Ctrl-C or --duration-s)",
+        description="Record every sample under fab/<site>/** (and liveliness changes) with its timestamps into "
+        "MCAP, with the JSON Schemas of the wire models. Starts with the blackboard's stored keys.",
+        epilog="examples:\n  microfab record --connect tcp/127.0.0.1:7447 --site demo --out run.mcap\n"
+        "  microfab record --connect tcp/127.0.0.1:7447 --out run.mcap --duration-s 60",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_bus(p)
+    p.add_argument("--out", type=Path, required=True, metavar="FILE.mcap", help="the recording to write")
+    p.add_argument("--duration-s", type=float, default=None, help="stop after this many wall seconds")
+    p.add_argument("--no-snapshot", action="store_true", help="do not start with the blackboard's stored keys")
+    p.add_argument("--no-liveliness", action="store_true", help="do not record liveliness tokens")
+    p.set_defaults(func=_record, proc="record")
+
+    p = sub.add_parser(
+        "replay", help="publish a recording back onto a bus (zenoh-cli, the view and the report work on it)",
+        epilog="examples:\n  microfab replay run.mcap --connect tcp/127.0.0.1:7447\n"
+        "  microfab replay run.mcap --connect tcp/127.0.0.1:7447 --speed 10\n"
+        "  microfab replay run.mcap --connect tcp/127.0.0.1:7447 --speed 0   # as fast as possible",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("recording", type=Path, metavar="FILE.mcap")
+    _add_bus(p)
+    p.add_argument("--speed", type=float, default=1.0, help="times faster than recorded (0: as fast as possible)")
+    p.add_argument("--liveliness", action="store_true", help="also replay the recorded liveliness tokens")
+    p.set_defaults(func=_replay, proc="replay")
+
+    report = sub.choices.get("report")
+    if report is not None:  # deploy/run.py's `microfab report RUN_DIR`: also take a recording
+        report.add_argument("--out", type=Path, default=None, metavar="DIR",
+                            help="for FILE.mcap: the report directory (default <stem>-report/ beside the file)")
+        report.set_defaults(func=report_any)
+
