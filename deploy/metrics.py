@@ -50,8 +50,13 @@ SOLVER_OK_STATUSES: frozenset[str] = frozenset({
 #: The tick assumed when the scenario is missing (the scenario's default control period).
 _DEFAULT_TICK_S = 0.1
 
-OK_DEFINITION = ("every recorded order is done, process exit codes are recorded and all are in "
-                 f"{sorted(CLEAN_EXIT_CODES)} (0 or SIGTERM from the launcher's stop)")
+OK_DEFINITION = ("every recorded order is done; process exit codes are recorded and all are in "
+                 f"{sorted(CLEAN_EXIT_CODES)} (0 or SIGTERM from the launcher's stop); no contact (robot-robot or "
+                 "robot-obstacle); minimum separation >= delta - tolerance.separation_abs_m; no limit violation "
+                 "(constraint_violations, by the tolerance's rule); no unresolved stall. `verdict` lists each failed "
+                 "condition")
+# Agent events (what=...) that mean the cell stopped making progress and could not recover by itself.
+STALL_EVENTS = ("stall_unresolved",)
 MAKESPAN_DEFINITION = ("latest finish among done orders; an order's finish is its last delivered/done task "
                        "transition (else its final state's t_s)")
 AWARDED_ONCE_DEFINITION = ("no task has two different assignees in picked_up/delivered (transport) or "
@@ -75,6 +80,7 @@ class Tolerance(_Model):
     a_x_abs_mps2: float = 0.05
     a_y_abs_mps2: float = 0.05
     a_x_smooth_samples: int = 3  # centred moving average of the finite-difference dv/dt
+    separation_abs_m: float = 0.005  # postures are sampled once per tick: the minimum is read to this
 
 
 class DurationStats(_Model):
@@ -229,6 +235,7 @@ class Metrics(_Model):
     scenario_name: str | None
     ok: bool
     ok_definition: str = OK_DEFINITION
+    verdict: list[str] = []  # why not ok, one line per failed condition (empty when ok)
     all_orders_done: bool
     makespan_s: float | None
     makespan_definition: str = MAKESPAN_DEFINITION
@@ -257,6 +264,7 @@ class Metrics(_Model):
     def summary(self) -> str:
         """A few human-readable lines (what ``microfab report`` prints)."""
         lines = [f"run {self.run_dir}: {'OK' if self.ok else 'NOT OK'}"]
+        lines.extend(f"  not ok: {v}" for v in self.verdict)
         lines.append(f"  makespan_s: {'-' if self.makespan_s is None else f'{self.makespan_s:.2f}'}")
         for oid, o in self.orders.items():
             reason = f" ({o.reason})" if o.reason else ""
@@ -595,6 +603,33 @@ def _separation(series: RunSeries, delta_m: float | None, closest: int) -> Separ
                              closest_pairs=[k for _, k in sorted(with_min)[:closest]])
 
 
+def _verdict(*, all_done: bool, orders: dict[str, OrderOutcome], codes: dict[str, int | None],
+             crashed: dict[str, int | None], contacts: ContactMetrics, min_sep_m: float | None, delta_m: float | None,
+             violations: ConstraintViolations, tol: Tolerance, stalls: int) -> list[str]:
+    """Every condition of OK_DEFINITION that the run fails, in words."""
+    out: list[str] = []
+    if not orders:
+        out.append("no orders recorded")
+    elif not all_done:
+        out.append("orders not done: " + ", ".join(f"{oid} {o.status}" for oid, o in orders.items()
+                                                  if o.status != "done"))
+    if not codes:
+        out.append("no process exit codes recorded")
+    if crashed:
+        out.append("crashed processes: " + ", ".join(f"{n} ({c})" for n, c in sorted(crashed.items())))
+    if contacts.count:
+        out.append(f"{contacts.count} contacts ({contacts.robot_robot} robot-robot): "
+                   + ", ".join(f"{k} x{v}" for k, v in contacts.by_pair.items()))
+    if min_sep_m is not None and delta_m is not None and min_sep_m < delta_m - tol.separation_abs_m:
+        out.append(f"minimum separation {min_sep_m:.4f} m < delta {delta_m} m (tolerance {tol.separation_abs_m} m)")
+    bad = {q: n for q, n in violations.total.model_dump().items() if n}
+    if bad:
+        out.append("limit violations (samples): " + ", ".join(f"{q} {n}" for q, n in bad.items()))
+    if stalls:
+        out.append(f"{stalls} unresolved stalls")
+    return out
+
+
 def compute_metrics(contents: RunContents, series: RunSeries, params: MetricsParams | None = None) -> Metrics:
     """Every figure of a run (``plots`` empty: ``deploy.plots`` fills it via ``with_pictures``).
 
@@ -662,10 +697,18 @@ def compute_metrics(contents: RunContents, series: RunSeries, params: MetricsPar
     if not codes:
         notes.append("no process exit codes recorded: cannot confirm that no process crashed")
 
+    contacts = ContactMetrics(count=sum(contacts_by_pair.values()), robot_robot=contacts_rr,
+                              by_pair=dict(sorted(contacts_by_pair.items())))
+    violations = _violations(series, scenario, p.tolerance)
+    min_sep = min(mins) if mins else None
+    verdict = _verdict(all_done=all_done, orders=orders, codes=codes, crashed=crashed, contacts=contacts,
+                       min_sep_m=min_sep, delta_m=delta_m, violations=violations, tol=p.tolerance,
+                       stalls=sum(agent_what[w] for w in STALL_EVENTS))
     return Metrics(
         run_dir=str(contents.run_dir.root),
         scenario_name=scenario.name if scenario is not None else None,
-        ok=all_done and bool(codes) and not crashed,
+        ok=not verdict,
+        verdict=verdict,
         all_orders_done=all_done,
         makespan_s=makespan_s,
         end_s=round(series.end_s, 3),
@@ -673,11 +716,10 @@ def compute_metrics(contents: RunContents, series: RunSeries, params: MetricsPar
         distance_m={rid: round(float(np.sum(np.hypot(np.diff(tr.x_m), np.diff(tr.y_m)))), 4)
                     for rid, tr in series.tracks.items()},
         delta_m=delta_m,
-        min_separation_m=min(mins) if mins else None,
+        min_separation_m=min_sep,
         separation=separation,
-        contacts=ContactMetrics(count=sum(contacts_by_pair.values()), robot_robot=contacts_rr,
-                                by_pair=dict(sorted(contacts_by_pair.items()))),
-        constraint_violations=_violations(series, scenario, p.tolerance),
+        contacts=contacts,
+        constraint_violations=violations,
         nmpc_solve_time=NmpcSolveTimes(overall=_durations(v for vs in solve_ms.values() for v in vs),
                                        per_robot={rid: _durations(vs) for rid, vs in sorted(solve_ms.items())}),
         solver_failures=SolverFailures(steps=sum(failed_by_robot.values()),

@@ -44,7 +44,7 @@ def test_a_picture_that_fails_is_reported_and_costs_nothing_else(tmp_path: Path,
     assert not rd.gantt_png.exists()
     assert "gantt.png could not be drawn: RuntimeError: no ink" in m.notes
     assert all(m.plots[p.name].status == "written" for p in rd.pictures[1:])
-    assert m.ok and m.contacts.count == 1  # the metrics are all there
+    assert m.all_orders_done and m.contacts.count == 1  # the metrics are all there
 
 
 LIMITS = MotionLimits.of(RobotLimits())

@@ -76,25 +76,31 @@ TASKS = [
 ]
 
 
-def write_synthetic_run(run: Path, *, exit_codes: dict[str, int | None] | None = None) -> None:
+def write_synthetic_run(run: Path, *, exit_codes: dict[str, int | None] | None = None, clean: bool = False) -> None:
+    """A two-robot run with one contact, a pass closer than δ and four kinds of limit violation — or, ``clean``,
+    the same run without any of them (no spikes, R2 standing far away, no contact event)."""
     with RunDir(run).writer() as rf:
         rf.write_scenario(scenario())
         for k in range(101):
             t = round(k * TICK_S, 10)
             # R1: x = 1 + 0.4 t on y = 2; a v spike to 0.8 m/s at ticks 50 and 51 (limit 0.5).
-            v1 = 0.8 if k in (50, 51) else SPEED_MPS
+            v1 = 0.8 if k in (50, 51) and not clean else SPEED_MPS
             rf.posture(t, "R1", 1.0 + SPEED_MPS * t, 2.0, 0.0, v1, 0.0, carrying=1.0 <= t <= 3.0)
             rf.cmd(t, "R1", SPEED_MPS, 0.0)
             if k <= 80:  # R2 is dropped at t = 8 s: no postures after that
                 # R2: y = 0.2 + 0.4 t on x = 3; an ω spike to 2.0 rad/s at tick 30 (limit 1.5).
                 w2 = 2.0 if k == 30 else 0.0
-                rf.posture(t, "R2", 3.0, 0.2 + SPEED_MPS * t, math.pi / 2, SPEED_MPS, w2, carrying=False)
+                if clean:
+                    rf.posture(t, "R2", 0.5, 4.5, 0.0, 0.0, 0.0, carrying=False)
+                else:
+                    rf.posture(t, "R2", 3.0, 0.2 + SPEED_MPS * t, math.pi / 2, SPEED_MPS, w2, carrying=False)
                 rf.cmd(t, "R2", SPEED_MPS, 0.0)
         for i, ms in enumerate((1.0, 2.0, 3.0, 4.0)):
             rf.nmpc(i * TICK_S, "R1", ms, "ok")
         rf.nmpc(0.0, "R2", 5.0, "ok_slack")
         rf.nmpc(0.1, "R2", 6.0, "failed_braking")
-        rf.event(100.0, "fab/demo/events/plant", ContactEvent(a="R2", b="R1", t_s=4.75, x_m=3.0, y_m=2.0))
+        if not clean:
+            rf.event(100.0, "fab/demo/events/plant", ContactEvent(a="R2", b="R1", t_s=4.75, x_m=3.0, y_m=2.0))
         rf.event(101.0, "fab/demo/events/plant", RobotDropped(robot_id="R2", t_s=8.0, reason="killed"))
         for ms in (2.0, 4.0, 6.0):
             rf.event(99.0, "fab/demo/events/O1",
@@ -156,7 +162,13 @@ def test_report_metrics_and_plots(run_dir: Path) -> None:
         assert m.plots[name].status == "written"
         assert_not_blank(run_dir / name)
 
-    assert m.ok, m.notes
+    # The verdict: every order done and no process crashed, but not ok — each failed condition named.
+    assert not m.ok and m.all_orders_done and m.processes.crashed == {}
+    assert m.verdict == [
+        "1 contacts (1 robot-robot): R1|R2 x1",
+        f"minimum separation {math.sqrt(0.0208):.4f} m < delta 0.4 m (tolerance 0.005 m)",
+        "limit violations (samples): v 2, omega 1, a_x 4, a_y 1",
+    ], m.verdict
     assert m.makespan_s == pytest.approx(9.5)
     assert m.tasks.total == 6
     assert m.tasks.by_kind == {"process": {"done": 2}, "transport": {"delivered": 4}}
@@ -259,11 +271,24 @@ def test_empty_files_and_a_failed_order(tmp_path: Path) -> None:
     assert not (run / "gantt.png").exists()
 
 
-def test_report_main(run_dir: Path) -> None:
+def test_a_clean_run_is_ok(tmp_path: Path) -> None:
+    write_synthetic_run(tmp_path, clean=True)
+    m = write_report(tmp_path)
+    assert m.ok and m.verdict == [], m.verdict
+    assert m.contacts.count == 0 and m.constraint_violations.total.model_dump() == {"v": 0, "omega": 0, "a_x": 0,
+                                                                                     "a_y": 0}
+
+
+def test_report_main(run_dir: Path, tmp_path: Path) -> None:
     out, err = io.StringIO(), io.StringIO()
-    assert report_main([str(run_dir)], out=out, err=err) == 0
+    assert report_main([str(run_dir)], out=out, err=err) == 1  # contacts, separation, violations: not ok
+    assert "NOT OK" in out.getvalue() and "not ok: 1 contacts" in out.getvalue()
+    clean = tmp_path / "clean"
+    write_synthetic_run(clean, clean=True)
+    out = io.StringIO()
+    assert report_main([str(clean)], out=out, err=err) == 0
     text = out.getvalue()
-    assert "OK" in text and "makespan_s: 9.50" in text and "nmpc solve time: p50 3.5 ms" in text
-    assert str(RunDir(run_dir).metrics) in text
+    assert "OK" in text and "NOT OK" not in text and "makespan_s: 9.50" in text and "nmpc solve time: p50 3.5 ms" in text
+    assert str(RunDir(clean).metrics) in text
     assert report_main([str(run_dir / "absent")], out=out, err=err) == 2
     assert "absent is not a directory" in err.getvalue()
