@@ -49,7 +49,7 @@ from fabcore.scenario import Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "scenarios" / "paper.toml"
-PROCESSES = {"router": 0, "blackboard": 0, "plant": 0, "robot-R1": 0, "robot-R2": -15}
+PROCESSES = {"router": 0, "blackboard": 0, "plant": 0, "robot-R1": 0, "robot-R2": 0, "order-O1": 0}
 
 
 def _prio(rid: str) -> Priority:
@@ -192,7 +192,7 @@ def test_record_replay_report_round_trip_on_the_memory_bus(tmp_path: Path) -> No
     expected = write_report(tmp_path / "expected")
     original = write_report(recording_to_run_dir(first, tmp_path / "from-recording"))
     assert comparable(original) == comparable(expected)
-    assert original.tasks.total == 1 and original.all_orders_done
+    assert original.tasks.total == 1 and original.all_orders_done and not original.ok  # a contact
     assert original.nmpc_solve_time.overall.n == 2 * 39  # standing-still ticks are not solves
     assert original.solver_failures.steps > 0 and original.contacts.count == 1
     assert original.auctions.wall_time.n == 1
@@ -270,3 +270,27 @@ def test_the_snapshot_holds_what_the_blackboard_stored_before_the_recorder_start
     asyncio.run(main())
     samples = list(read_recording(out))
     assert f"fab/{scenario.site}/scenario" in _keys(samples)
+
+
+def test_stop_after_the_bus_closed_keeps_the_recording(tmp_path: Path) -> None:
+    """``microfab run`` stops its recorder after the cell (and its bus) stopped, with the exit codes."""
+    out = tmp_path / "run.mcap"
+
+    async def main() -> None:
+        net = MemoryNetwork()
+        pub = net.open("demo")
+        rec_bus = net.open("demo")
+        rec = McapRecorder(rec_bus, out)
+        await rec.start()
+        for i in range(3):
+            pub.put(pub.keys.clock(), Clock(k=i, t_s=0.1 * i, mode="lockstep"))
+        await asyncio.sleep(0)
+        await rec_bus.close()
+        await pub.close()
+        summary = await rec.stop(processes={"plant": 0, "robot-R1": None})
+        assert summary.messages == 3
+        assert (await rec.stop()).messages == 3  # idempotent
+
+    asyncio.run(main())
+    assert recording_info(out).processes == {"plant": 0, "robot-R1": None}
+    assert [Clock.model_validate_json(s.payload).k for s in read_recording(out)] == [0, 1, 2]
