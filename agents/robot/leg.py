@@ -68,6 +68,7 @@ class Leg:
         self._progress = (start.t_s, start.x_m, start.y_m) if start is not None else (0.0, math.nan, math.nan)
         self._aborted = False
         self.results: list[NmpcResult] = []
+        self._last_v_mps: float | None = None  # the last command decided (None: none yet this leg)
 
     def abort(self) -> None:
         self._aborted = True
@@ -77,7 +78,16 @@ class Leg:
         return self._aborted
 
     def solve(self, p: Posture, neighbours: Sequence[NeighbourPrediction]) -> NmpcResult:
-        """Steps B and C/E. Pure computation (runs off the event loop); never raises for solver trouble."""
+        """Steps B and C/E. Pure computation (runs off the event loop); never raises for solver trouble.
+
+        The NMPC's a_x and ω̇ limits bound the change from the previous input. When the measured speed is more
+        than half a step's change (a_x·Δτ / 2) away from the last command, that command was not applied as the
+        controller assumed (a tick that passed before the plant counted this robot in, a command that came
+        late): the measured motion becomes the previous input, so the next command is one step from what
+        the wheels really do (else the robot jumps from standing to two steps' speed: a_x twice its limit)."""
+        step_v = self.nmpc.params.a_x_max_mps2 * self.nmpc.params.dtau_s
+        if self._last_v_mps is not None and abs(p.v_mps - self._last_v_mps) > 0.5 * step_v:
+            self.nmpc.note_applied(p.v_mps, p.omega_radps)
         return self.nmpc.step(p.x_m, p.y_m, p.yaw_rad, neighbours=neighbours)
 
     def decide(self, p: Posture, res: NmpcResult) -> Decision:
@@ -95,6 +105,7 @@ class Leg:
             self.nmpc.reset()
             return Decision(v_mps=0.0, omega_radps=0.0, outcome=LegOutcome.ARRIVED)
         self.nmpc.note_applied(res.v_mps, res.omega_radps)
+        self._last_v_mps = res.v_mps
         return Decision(v_mps=res.v_mps, omega_radps=res.omega_radps, outcome=LegOutcome.STUCK if stuck else None)
 
 

@@ -140,3 +140,24 @@ def test_abort_ends_the_leg_at_the_next_tick_and_leaves_the_lockstep(scenario: S
     assert outcome is LegOutcome.ABORTED
     assert ticks <= 12
     assert "R1" not in floor._joined  # it left the wait set: the clock does not wait for it
+
+
+def test_a_command_the_wheels_did_not_follow_is_not_the_base_of_the_next(nmpc: Nmpc) -> None:
+    """From rest, each tick's command is at most a_x·Δτ from the speed the wheels really have: a command that
+    was not applied (the robot still stands) does not let the next one jump two steps."""
+    params = RobotParams()
+    step = nmpc.params.a_x_max_mps2 * nmpc.params.dtau_s
+    way = np.array([[1.0, 1.0], [3.0, 1.0]])
+    leg = Leg(nmpc, robot_id="R1", goal_xy_m=(3.0, 1.0), waypoints_xy_m=way, priority=LOW, params=params,
+              start=posture(1.0, 1.0))
+    p0 = posture(1.0, 1.0, k=1, t=0.1)
+    d0 = leg.decide(p0, leg.solve(p0, []))
+    assert 0.0 < d0.v_mps <= step + 1e-9
+    # The first command was lost: the robot still stands at the next tick.
+    p1 = posture(1.0, 1.0, k=4, t=0.4)
+    d1 = leg.decide(p1, leg.solve(p1, []))
+    assert d1.v_mps <= step + 1e-9, (d1.v_mps, step)
+    # Applied as commanded: the next one builds on it (one more step).
+    p2 = posture(1.0 + d1.v_mps * 0.1, 1.0, k=5, t=0.5, v=d1.v_mps)
+    d2 = leg.decide(p2, leg.solve(p2, []))
+    assert d1.v_mps < d2.v_mps <= d1.v_mps + step + 1e-9
