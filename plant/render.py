@@ -396,9 +396,14 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(
         prog="microfab render",
         description="Render a scenario headless: PNG snapshots (top, perspective) and a video of a "
-        "scripted run.",
+        "scripted demo drive (not a run of the cell).",
+        allow_abbrev=False,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  microfab render --scenario scenarios/paper.toml --out out/render\n"
+        "  microfab render scenarios/paper.toml --out out/render --seconds 5 --video gif --view top\n"
+        "  microfab render --scenario scenarios/cell.toml --out out/render --idle --video none",
     )
-    ap.add_argument("scenario", type=Path, help="scenario TOML file")
+    ap.add_argument("scenario", type=Path, help="scenario TOML file (or --scenario FILE)")
     ap.add_argument("--out", type=Path, required=True, help="output directory (created if missing)")
     ap.add_argument("--seconds", type=float, default=10.0, help="simulated seconds to run (default 10)")
     ap.add_argument("--fps", type=float, default=25.0, help="video frames per simulated second (default 25)")
