@@ -1,0 +1,407 @@
+"""``microfab view --connect ...``: a live view of a running (or replayed) cell in the browser.
+
+Requires: a ``bus.protocol.MessageBus`` (read only: the view subscribes and gets, it never puts), the standard
+library's HTTP server and a browser. Provides:
+
+- ``ViewState``: the latest of everything the page draws, fed from bus samples (thread-safe: the HTTP threads
+  read it while the loop writes it) — the scenario (floor, walls, machines, stations, docks, δ), the clock,
+  every robot's posture, planned path, long-term trajectory, NMPC prediction and state, machine and order
+  states, the task records (the page draws their Gantt chart) and the minimum robot-robot distance R_ij over
+  time (against δ);
+- ``LiveView(bus, host=..., port=...)``: ``await start()`` / ``await stop()`` (in-process, e.g. next to
+  ``microfab run``'s cell) or ``await run()``; serves the page on ``url``:
+  ``/`` the page (``deploy/view.html``: a canvas drawn by its own script, polling ``/state.json`` every
+  ``POLL_MS``), ``/state.json``;
+- ``build_subcommands``: ``microfab view``.
+
+Why a page of our own rather than rerun's web viewer: rerun's viewer is a WebGPU/WebGL2 application; the page
+here is a 2-D canvas, which every browser draws (headless Chromium included, with no GPU), needs no extra
+package, and is tested by a screenshot in headless Chromium (tests/multiprocess/test_view.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import collections
+import contextlib
+import json
+import logging
+import math
+import threading
+from collections.abc import Iterable
+from dataclasses import dataclass
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel
+
+from bus.messages import (
+    Clock,
+    MachineState,
+    OrderState,
+    PathMsg,
+    Posture,
+    PredictionMsg,
+    RobotState,
+    TaskRecord,
+    TrajectoryMsg,
+)
+from bus.protocol import MessageBus, Subscription
+from fabcore.errors import BlackboardUnavailable, BusTimeout, MicrofabError
+from fabcore.scenario import Scenario
+
+log = logging.getLogger("microfab.view")
+
+POLL_MS = 250
+DEFAULT_PORT = 8765
+SEPARATION_POINTS = 4000  # R_ij(t) samples kept for the chart
+
+
+class ViewError(MicrofabError):
+    """The view cannot serve (its port is taken, the address cannot be bound)."""
+
+
+def _dump(msg: BaseModel) -> dict[str, Any]:
+    return msg.model_dump(mode="json", exclude={"schema_version"})
+
+
+class ViewState:
+    """The latest state of the cell, as the page draws it (see the module docstring). Thread-safe."""
+
+    def __init__(self, *, separation_points: int = SEPARATION_POINTS) -> None:
+        self._lock = threading.Lock()
+        self._version = 0
+        self._json_version = -1
+        self._json = b"{}"
+        self.scenario: dict[str, Any] | None = None
+        self.clock: dict[str, Any] | None = None
+        self.robots: dict[str, dict[str, Any]] = {}
+        self.machines: dict[str, dict[str, Any]] = {}
+        self.orders: dict[str, dict[str, Any]] = {}
+        self.tasks: dict[str, dict[str, Any]] = {}
+        self.separation: collections.deque[tuple[float, float, str]] = collections.deque(maxlen=separation_points)
+        self._last_sep_t = -math.inf
+
+    def _robot(self, rid: str) -> dict[str, Any]:
+        return self.robots.setdefault(rid, {"id": rid})
+
+    def set_scenario(self, sc: Scenario) -> None:
+        with self._lock:
+            self.scenario = sc.model_dump(mode="json")
+            for r in sc.robots:
+                self._robot(r.id)
+            self._version += 1
+
+    def set_clock(self, c: Clock) -> None:
+        with self._lock:
+            self.clock = _dump(c)
+            self._version += 1
+
+    def set_posture(self, p: Posture) -> None:
+        with self._lock:
+            self._robot(p.robot_id)["posture"] = _dump(p)
+            self._sample_separation(p.t_s)
+            self._version += 1
+
+    def _sample_separation(self, t_s: float) -> None:
+        """The smallest distance between two robots' latest postures, once per simulated time (lock held)."""
+        if t_s <= self._last_sep_t:
+            return
+        pts = [(rid, r["posture"]) for rid, r in self.robots.items() if "posture" in r]
+        if len(pts) < 2 or any(abs(p["t_s"] - t_s) > 1e-9 for _, p in pts):
+            return  # wait until every robot's posture of this time arrived
+        best = (math.inf, "")
+        for i, (a, pa) in enumerate(pts):
+            for b, pb in pts[i + 1:]:
+                d = math.hypot(pa["x_m"] - pb["x_m"], pa["y_m"] - pb["y_m"])
+                if d < best[0]:
+                    best = (d, f"{a}-{b}")
+        self._last_sep_t = t_s
+        self.separation.append((round(t_s, 3), round(best[0], 4), best[1]))
+
+    def set_path(self, m: PathMsg) -> None:
+        with self._lock:
+            self._robot(m.robot_id)["path"] = {"t0_s": m.t0_s, "dt_s": m.dt_s, "waypoints_m": m.waypoints_m,
+                                               "task_id": m.task_id}
+            self._version += 1
+
+    def set_trajectory(self, m: TrajectoryMsg) -> None:
+        with self._lock:
+            self._robot(m.robot_id)["trajectory"] = {"t0_s": m.t0_s, "points_m": m.points_m}
+            self._version += 1
+
+    def set_prediction(self, m: PredictionMsg) -> None:
+        with self._lock:
+            self._robot(m.robot_id)["prediction"] = {"t0_s": m.t0_s, "states": m.states,
+                                                     "status": m.solver_status, "solve_ms": m.solve_ms}
+            self._version += 1
+
+    def set_robot_state(self, m: RobotState) -> None:
+        with self._lock:
+            self._robot(m.robot_id)["state"] = _dump(m)
+            self._version += 1
+
+    def set_machine(self, m: MachineState) -> None:
+        with self._lock:
+            self.machines[m.machine_id] = _dump(m)
+            self._version += 1
+
+    def set_order(self, m: OrderState) -> None:
+        with self._lock:
+            self.orders[m.order_id] = _dump(m)
+            self._version += 1
+
+    def set_task(self, m: TaskRecord) -> None:
+        with self._lock:
+            self.tasks[m.task_id] = _dump(m)
+            self._version += 1
+
+    def drop(self, what: str, entity: str, leaf: str | None = None) -> None:
+        """A delete: a robot's path/trajectory/prediction, or a task record."""
+        with self._lock:
+            if what == "task":
+                self.tasks.pop(entity, None)
+            elif what == "robot" and leaf is not None and entity in self.robots:
+                self.robots[entity].pop(leaf, None)
+            self._version += 1
+
+    def to_json(self) -> bytes:
+        """The page's ``/state.json`` (serialised once per change)."""
+        with self._lock:
+            if self._json_version != self._version:
+                self._json = json.dumps({
+                    "version": self._version, "scenario": self.scenario, "clock": self.clock,
+                    "robots": self.robots, "machines": self.machines, "orders": self.orders, "tasks": self.tasks,
+                    "separation": list(self.separation),
+                }, separators=(",", ":")).encode()
+                self._json_version = self._version
+            return self._json
+
+
+@dataclass(frozen=True, kw_only=True)
+class ViewSettings:
+    host: str = "127.0.0.1"
+    port: int = DEFAULT_PORT  # 0: a free port
+    scenario_timeout_s: float = 3.0
+
+
+class LiveView:
+    """The page's server and the bus subscriptions feeding its ``ViewState`` (see the module docstring).
+
+    Requires: an open bus; ``start``/``stop``/``run`` on its loop. Provides ``url`` once started."""
+
+    def __init__(self, bus: MessageBus, *, settings: ViewSettings | None = None,
+                 scenario: Scenario | None = None) -> None:
+        self.bus = bus
+        self.settings = settings or ViewSettings()
+        self.state = ViewState()
+        self._scenario = scenario
+        self._server: ThreadingHTTPServer | None = None
+        self._thread: threading.Thread | None = None
+        self._task: asyncio.Task[None] | None = None
+
+    @property
+    def url(self) -> str:
+        if self._server is None:
+            raise ViewError("the view is not started")
+        host, port = self._server.server_address[:2]
+        return f"http://{host!s}:{port}/"
+
+    async def start(self) -> None:
+        """Serve the page and follow the bus until ``stop``."""
+        self._serve()
+        if self._scenario is not None:
+            self.state.set_scenario(self._scenario)
+        subs = self._subscribe()
+        self._task = asyncio.create_task(self._follow(subs), name="live view")
+        if self._scenario is None:
+            await self._fetch_scenario()
+        log.info("live view on %s", self.url)
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+        if self._server is not None:
+            self._server.shutdown()
+            self._server.server_close()
+            self._server = None
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+            self._thread = None
+
+    async def run(self) -> None:
+        """``start``, then follow the bus until cancelled."""
+        await self.start()
+        try:
+            assert self._task is not None
+            await self._task
+        finally:
+            await self.stop()
+
+    # --- the page's server ------------------------------------------------------------------------------------
+    def _serve(self) -> None:
+        state = self.state
+        html = page().encode()
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_GET(self) -> None:
+                path = self.path.split("?", 1)[0]
+                if path in ("/", "/index.html"):
+                    self._send(200, "text/html; charset=utf-8", html)
+                elif path == "/state.json":
+                    self._send(200, "application/json", state.to_json())
+                else:
+                    self._send(404, "text/plain", b"not found\n")
+
+            def _send(self, code: int, ctype: str, body: bytes) -> None:
+                self.send_response(code)
+                self.send_header("Content-Type", ctype)
+                self.send_header("Content-Length", str(len(body)))
+                self.send_header("Cache-Control", "no-store")
+                self.end_headers()
+                with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+                    self.wfile.write(body)
+
+            def log_message(self, format: str, *args: Any) -> None:
+                log.debug("%s " + format, self.address_string(), *args)
+
+        try:
+            self._server = ThreadingHTTPServer((self.settings.host, self.settings.port), Handler)
+        except OSError as err:
+            raise ViewError(f"cannot serve the view on {self.settings.host}:{self.settings.port}: "
+                            f"{err.strerror} (another view? pick one with --port)") from None
+        self._server.daemon_threads = True
+        self._thread = threading.Thread(target=self._server.serve_forever, name="view http", daemon=True)
+        self._thread.start()
+
+    # --- the bus -----------------------------------------------------------------------------------------------
+    def _subscribe(self) -> list[Subscription[Any]]:
+        k = self.bus.keys
+        b = self.bus
+        return [
+            b.subscribe(k.scenario(), mode="latest"),
+            b.subscribe(k.clock(), mode="latest"),
+            b.subscribe(k.all_robots("posture"), mode="latest"),
+            b.subscribe(k.all_robots("path"), mode="latest", include_deletes=True),
+            b.subscribe(k.all_robots("trajectory"), mode="latest", include_deletes=True),
+            b.subscribe(k.all_robots("prediction"), mode="latest", include_deletes=True),
+            b.subscribe(k.all_states("robot"), mode="latest"),
+            b.subscribe(k.all_states("machine"), mode="latest"),
+            b.subscribe(k.all_states("order"), mode="latest"),
+            b.subscribe(k.all_tasks(), mode="fifo", include_deletes=True),
+        ]
+
+    async def _fetch_scenario(self) -> None:
+        """The scenario and the stored state from the blackboard (a view joining a running cell)."""
+        from blackboard.client import Blackboard
+
+        bb = Blackboard(self.bus)
+        k = self.bus.keys
+        try:
+            got = await bb.get(k.scenario())
+            if got is not None and got.value is not None:
+                self.state.set_scenario(got.value)
+            for sel in (k.all_tasks(), k.all_states("order"), k.all_states("machine"), k.all_robots("posture"),
+                        k.all_robots("path")):
+                for r in (await bb.get_many(sel)).values():
+                    if r.value is not None:
+                        self._apply(r.key, r.value)
+        except (BlackboardUnavailable, BusTimeout):
+            log.info("no blackboard answered: the scenario will come from the bus when it is put")
+
+    async def _follow(self, subs: Iterable[Subscription[Any]]) -> None:
+        async with asyncio.TaskGroup() as tg:
+            for sub in subs:
+                tg.create_task(self._pump(sub))
+
+    async def _pump(self, sub: Subscription[Any]) -> None:
+        async for r in sub:
+            if r.deleted or r.value is None:
+                parts = r.key.split("/")
+                if len(parts) >= 4 and parts[2] == "task":
+                    self.state.drop("task", parts[3])
+                elif len(parts) >= 5 and parts[2] == "robot":
+                    self.state.drop("robot", parts[3], parts[4])
+                continue
+            self._apply(r.key, r.value)
+
+    def _apply(self, key: str, v: BaseModel) -> None:
+        s = self.state
+        if isinstance(v, Posture):
+            s.set_posture(v)
+        elif isinstance(v, Clock):
+            s.set_clock(v)
+        elif isinstance(v, PathMsg):
+            s.set_path(v)
+        elif isinstance(v, TrajectoryMsg):
+            s.set_trajectory(v)
+        elif isinstance(v, PredictionMsg):
+            s.set_prediction(v)
+        elif isinstance(v, RobotState):
+            s.set_robot_state(v)
+        elif isinstance(v, MachineState):
+            s.set_machine(v)
+        elif isinstance(v, OrderState):
+            s.set_order(v)
+        elif isinstance(v, TaskRecord):
+            s.set_task(v)
+        elif isinstance(v, Scenario):
+            s.set_scenario(v)
+        else:
+            log.debug("view: %s not drawn (%s)", key, type(v).__name__)
+
+
+# --- CLI ----------------------------------------------------------------------------------------------------------
+def _view(args: argparse.Namespace) -> int:
+    from bus.bridge import Bus
+    from bus.runtime import run_process
+    from bus.session import bus_settings_from_args
+    from fabcore.scenario import load_scenario
+
+    scenario = None if args.scenario is None else load_scenario(args.scenario)
+    bus_settings = bus_settings_from_args(args, site=scenario.site if scenario else None)
+    settings = ViewSettings(host=args.host, port=args.port)
+
+    async def main() -> int:
+        async with Bus.open(bus_settings) as bus:
+            view = LiveView(bus, settings=settings, scenario=scenario)
+            await view.start()
+            print(f"live view of site {bus.keys.site}: {view.url}  (Ctrl-C stops it)", flush=True)
+            try:
+                await view.run()
+            finally:
+                await view.stop()
+        return 0
+
+    return run_process(main, name="view")
+
+
+def build_subcommands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from bus.session import add_bus_arguments
+
+    p = sub.add_parser(
+        "view", help="a live view of the cell in the browser (floor, robots, paths, tasks, R_ij against δ)",
+        description="Serve a live view of a cell on a local port: open the printed URL in a browser. It only reads "
+        "the bus (works on a replay too).",
+        epilog="examples:\n  microfab view --connect tcp/127.0.0.1:7447\n"
+        "  microfab view --connect tcp/127.0.0.1:7447 --site demo --port 8080\n"
+        "  microfab view --connect tcp/ROUTER:7447 --host 0.0.0.0   # reachable from other hosts",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_bus_arguments(p)
+    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--scenario", type=Path, default=None, help="scenario TOML (default: read it from the bus)")
+    p.add_argument("--host", default="127.0.0.1", help="address the page is served on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port of the page (default {DEFAULT_PORT}; 0: any)")
+    p.set_defaults(func=_view, proc="view")
+
+
+def page() -> str:
+    """The page (``deploy/view.html``, package data), with its poll period."""
+    from importlib.resources import files
+
+    return files("deploy").joinpath("view.html").read_text(encoding="utf-8").replace("__POLL_MS__", str(POLL_MS))

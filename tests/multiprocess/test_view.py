@@ -1,0 +1,159 @@
+"""The live view (deploy/view.py) in a real browser: headless Chromium opens the page while the paper's cell runs
+(every agent in this process on the memory bus: deploy/inprocess.py), and the screenshot must show the floor and
+both robots. Also: what the page reads (``/state.json``) while synthetic traffic flows."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import shutil
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import deploy.inprocess
+from bus.memory import MemoryNetwork
+from deploy.inprocess import InProcessSettings, run_in_process
+from deploy.view import LiveView, ViewSettings
+from fabcore.scenario import load_scenario
+from tests.conftest import REPO
+from tests.unit.test_record import publish_cell
+
+pytestmark = pytest.mark.multiprocess
+
+WINDOW = (1400, 900)
+SIDE_PX, CHARTS_PX = 360, 230  # deploy/view.html: the side panel's width, the charts' height
+FLOOR_RGB = (0xE8, 0xE6, 0xDC)
+ROBOT_RGB = {"R1": (0x1F, 0x77, 0xB4), "R2": (0xD6, 0x27, 0x28)}  # the page's palette, in scenario order
+
+
+def chromium() -> str:
+    exe = shutil.which("chromium") or shutil.which("chromium-browser")
+    if exe is None:
+        if os.environ.get("CI"):
+            pytest.fail("chromium is not installed (.ci/run installs the Debian package)")
+        pytest.skip("chromium is not installed (apt-get install -y chromium)")
+    return exe
+
+
+async def screenshot(url: str, out: Path) -> None:
+    proc = await asyncio.create_subprocess_exec(
+        chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+        f"--window-size={WINDOW[0]},{WINDOW[1]}", "--virtual-time-budget=4000", f"--screenshot={out}", url,
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT)
+    log, _ = await asyncio.wait_for(proc.communicate(), 120)
+    assert proc.returncode == 0 and out.is_file(), log.decode(errors="replace")[-2000:]
+
+
+def read_rgb(path: Path) -> np.ndarray[Any, Any]:
+    from matplotlib.image import imread
+
+    img = imread(str(path))
+    return np.round(img[..., :3] * 255).astype(np.int16)
+
+
+def pixels_of(img: np.ndarray[Any, Any], rgb: tuple[int, int, int], tol: int = 3) -> np.ndarray[Any, Any]:
+    return np.all(np.abs(img - np.array(rgb)) <= tol, axis=-1)
+
+
+def fetch_state(url: str) -> dict[str, Any]:
+    with urllib.request.urlopen(url + "state.json", timeout=10) as r:
+        data: dict[str, Any] = json.loads(r.read())
+    return data
+
+
+@pytest.mark.timeout(120)
+def test_the_page_reads_the_bus_state() -> None:
+    scenario = load_scenario(REPO / "scenarios" / "paper.toml")
+
+    async def main() -> dict[str, Any]:
+        net = MemoryNetwork()
+        async with net.bus(scenario.site) as pub, net.bus(scenario.site) as vb:
+            view = LiveView(vb, settings=ViewSettings(port=0))
+            await view.start()
+            try:
+                await publish_cell(pub, scenario, None, ticks=30)
+                for _ in range(50):
+                    await asyncio.sleep(0.01)
+                page = await asyncio.to_thread(lambda: urllib.request.urlopen(view.url, timeout=10).read())
+                assert b"<canvas id=\"floor\">" in page and b"__POLL_MS__" not in page
+                return await asyncio.to_thread(fetch_state, view.url)
+            finally:
+                await view.stop()
+
+    state = asyncio.run(main())
+    assert state["scenario"]["name"] == "paper"
+    assert state["clock"]["k"] == 29
+    assert set(state["robots"]) == {"R1", "R2"}
+    assert state["robots"]["R1"]["posture"]["k"] == 29
+    assert "path" in state["robots"]["R1"] and "path" not in state["robots"]["R2"]  # R2's path was deleted
+    assert state["tasks"]["O1-0-t1"]["status"] == "delivered"
+    assert state["orders"]["O1"]["status"] == "done"
+    assert len(state["separation"]) == 30 and state["separation"][-1][2] == "R1-R2"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(420)
+def test_the_live_view_in_headless_chromium_while_the_paper_cell_runs(tmp_path: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    chromium()
+    scenario = load_scenario(REPO / "scenarios" / "paper.toml")
+    nets: list[MemoryNetwork] = []
+
+    class Network(MemoryNetwork):  # the in-process cell's network, so that the view can join it
+        def __init__(self) -> None:
+            super().__init__()
+            nets.append(self)
+
+    monkeypatch.setattr(deploy.inprocess, "MemoryNetwork", Network)
+    shot = tmp_path / "view.png"
+
+    async def main() -> dict[str, Any]:
+        cell = asyncio.create_task(run_in_process(scenario, settings=InProcessSettings(max_rtf=5.0)))
+        try:
+            while not nets:
+                await asyncio.sleep(0.05)
+            async with nets[0].bus(scenario.site) as vb:
+                # the in-process tier hands the scenario to its agents (no blackboard copy): `microfab view --scenario`
+                view = LiveView(vb, settings=ViewSettings(port=0), scenario=scenario)
+                await view.start()
+                try:
+                    async with asyncio.timeout(240):  # until both robots drive
+                        while True:
+                            st = await asyncio.to_thread(fetch_state, view.url)
+                            moving = [r for r in st["robots"].values()
+                                      if r.get("posture") and abs(r["posture"]["v_mps"]) > 0.05]
+                            if st["clock"] and len(moving) >= 1 and all("posture" in r for r in st["robots"].values()):
+                                break
+                            await asyncio.sleep(0.5)
+                    await screenshot(view.url, shot)
+                    return await asyncio.to_thread(fetch_state, view.url)
+                finally:
+                    await view.stop()
+        finally:
+            cell.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await cell
+
+    state = asyncio.run(main())
+    img = read_rgb(shot)
+    assert img.shape[:2] == (WINDOW[1], WINDOW[0])
+    floor_area = img[: WINDOW[1] - CHARTS_PX, : WINDOW[0] - SIDE_PX]
+    floor = pixels_of(floor_area, FLOOR_RGB)
+    assert floor.mean() > 0.4, f"the floor covers {floor.mean():.0%} of its canvas"
+    fy, fx = np.nonzero(floor)
+    for rid, rgb in ROBOT_RGB.items():
+        mask = pixels_of(floor_area, rgb)
+        assert mask.sum() > 300, f"robot {rid} is not drawn ({mask.sum()} px of its colour)"
+        ys, xs = np.nonzero(mask)
+        assert fx.min() <= xs.mean() <= fx.max() and fy.min() <= ys.mean() <= fy.max(), rid
+    assert state["clock"]["t_s"] > 0 and state["tasks"], state["clock"]
+    # Where the page puts R1 and R2 follows the scenario's floor: their order along x is the postures'.
+    xs_px = {rid: float(np.nonzero(pixels_of(floor_area, rgb))[1].mean()) for rid, rgb in ROBOT_RGB.items()}
+    x_m = {rid: state["robots"][rid]["posture"]["x_m"] for rid in ROBOT_RGB}
+    if abs(x_m["R1"] - x_m["R2"]) > 1.0:  # clearly apart (they move between the shot and this read)
+        assert (xs_px["R1"] < xs_px["R2"]) == (x_m["R1"] < x_m["R2"]), (xs_px, x_m)
