@@ -140,8 +140,11 @@ def rights_for(p: Principal, k: Keys) -> Rights:
         return Rights(put=(str(k.all_robots("posture")), str(k.clock()), k.events(PLANT_EVENTS_SOURCE)),
                       liveliness_token=(k.alive("plant", "plant"),), read_keys=reads, read_queries=read_queries)
     if p.role == "blackboard":
+        # It re-publishes what it commits through the acknowledged put, and nothing else: the keys some role
+        # may write that way (not postures: only the plant puts those).
+        republished = (str(k.scenario()), str(k.all_states("order")), str(k.all_tasks()))
         served = (k.everything(), str(k.blackboard_put()), str(k.blackboard_stats()))
-        return Rights(put=stored, declare_queryable=served, reply=(*reads,), serves=reads,
+        return Rights(put=republished, declare_queryable=served, reply=(*reads,), serves=reads,
                       liveliness_token=(k.alive("blackboard", p.id),), read_keys=reads, read_queries=read_queries)
     if p.role == "launcher":
         return Rights(query=acked, acked_put=(str(k.scenario()),), read_keys=reads, read_queries=read_queries)

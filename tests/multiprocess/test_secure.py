@@ -29,7 +29,7 @@ from bus.messages import (
 from bus.session import BusSettings, load_secure
 from deploy.secure import init_secure
 from fabcore.scenario import load_scenario
-from tests.conftest import REPO, Cell, free_port, run
+from tests.conftest import REPO, Cell, Proc, free_port, run
 
 pytestmark = pytest.mark.multiprocess
 
@@ -47,12 +47,12 @@ class SecureCell(Cell):
         return BusSettings(site=self.site, mode="client", connect=(self.endpoint,),
                            secure=load_secure(self.secure_dir, username=username))
 
-    def start_router(self) -> None:
-        self.spawn("router", "router", "--secure", str(self.secure_dir), "--listen", self.endpoint, "--site",
+    def start_router(self) -> Proc:
+        return self.spawn("router", "router", "--secure", str(self.secure_dir), "--listen", self.endpoint, "--site",
                    self.site)
 
-    def start_blackboard(self, db: Path | None = None) -> None:
-        self.spawn("blackboard", "blackboard", "--secure", str(self.secure_dir), "--connect", self.endpoint,
+    def start_blackboard(self, db: Path | None = None) -> Proc:
+        return self.spawn("blackboard", "blackboard", "--secure", str(self.secure_dir), "--connect", self.endpoint,
                    "--site", self.site, "--db", str(self.tmp / "bb.sqlite3"))
 
     def router_log(self) -> str:
@@ -108,7 +108,7 @@ def posture(robot_id: str) -> Posture:
 
 
 def cmd(robot_id: str, k: int) -> RobotCmd:
-    return RobotCmd(robot_id=robot_id, k=k, v_mps=0.1, omega_radps=0.0)
+    return RobotCmd(robot_id=robot_id, k=k, v_mps=0.1, omega_radps=0.0, active=True)
 
 
 def test_no_credentials_wrong_password_and_plain_tcp_are_refused(secure_cell: SecureCell) -> None:
