@@ -6,12 +6,17 @@ use: read them from the blackboard) or all robots' starts and goals (centralized
 Provides:
 
 - ``SpaceTimePlanner.plan_against(higher, start, goal)``: one robot's shortest path in space-time
-  against ``Reservations`` of all higher-priority paths: no vertex, swap or diagonal-cross conflict,
-  no cell within ``clearance_m`` of another robot, waiting allowed, robots parked at their goals.
-  Raises ``StartBlocked``, ``GoalBlocked`` or ``NoPathFound``; it proves "no path within the
-  horizon" fast: static reachability first, goals taken by parked robots, and once every
-  higher-priority robot is parked the remaining search is static (time is collapsed), so the
-  search space is finite; ``max_expansions`` bounds it as well.
+  against a reservation table of all higher-priority paths (``reservations()``): no vertex, swap or
+  diagonal-cross conflict, no cell within ``clearance_m`` of another robot, waiting allowed, robots
+  parked at their goals. Raises ``StartBlocked``, ``GoalBlocked`` or ``NoPathFound``; it proves "no
+  path" fast: static reachability first, goals taken by parked robots, goals sealed off by parked
+  robots; ``max_expansions`` bounds the search. Two searches with the same semantics and the same
+  (optimal) arrival times, chosen by ``SpaceTimeParams.search``:
+  ``"sipp"`` (default): safe-interval path planning (``sipp.py``), one state per cell and safe
+  interval, exact distance-field heuristic from a batched numpy BFS;
+  ``"time_expanded"`` (the former planner, the benchmark's baseline): ``TimeExpandedPlanner``, A*
+  over (cell, step) against ``Reservations``; once every higher-priority robot is parked the
+  remaining search is static (time is collapsed), so its search space is finite too.
 - ``plan_all``: the centralized driver looping over robots by priority, with seeded restarts that
   move a failed robot to the front.
 - ``plan_paper``: the paper's method. Every robot plans its individual optimal path (A*); groups of
@@ -31,7 +36,9 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from agents.robot.navigation.astar import AStarParams, GridPlanner
+from agents.robot.navigation.distfield import BatchDistanceFields
 from agents.robot.navigation.grid import Cell, Connectivity, DistanceFields, GridMap, TimedPath
+from agents.robot.navigation.sipp import SafeIntervalTable, SippPlanner, sealed_off
 from agents.robot.navigation.validate import Conflict, find_conflicts
 from fabcore.errors import GoalBlocked, NoPathFound, PlanningError, StartBlocked
 
@@ -40,10 +47,12 @@ _NEVER = 1 << 60
 
 @dataclass(frozen=True, kw_only=True)
 class SpaceTimeParams:
-    """Tuning of space-time A*.
+    """Tuning of the space-time search.
 
-    ``max_expansions`` bounds one search (then ``NoPathFound``); a search still running after
-    ``proof_after_expansions`` first checks whether parked robots seal the goal off for good.
+    ``search``: ``"sipp"`` (safe intervals, the default) or ``"time_expanded"`` (A* over (cell,
+    step), the former planner). ``max_expansions`` bounds one search (then ``NoPathFound``); a
+    search still running after ``proof_after_expansions`` first checks whether parked robots seal
+    the goal off for good.
     ``clearance_m``: cells whose centre is closer than this to a higher-priority robot's cell are
     reserved with it (0: the cell only; use the safe distance δ for real robots).
     """
@@ -54,8 +63,11 @@ class SpaceTimeParams:
     max_expansions: int = 40_000
     proof_after_expansions: int = 2_000
     clearance_m: float = 0.0
+    search: Literal["sipp", "time_expanded"] = "sipp"
 
     def __post_init__(self) -> None:
+        if self.search not in ("sipp", "time_expanded"):
+            raise ValueError("search must be 'sipp' or 'time_expanded'")
         if self.connectivity not in (4, 8):
             raise ValueError("connectivity must be 4 or 8")
         if not self.dt_s > 0.0 or self.horizon_steps < 1 or self.max_expansions < 1:
@@ -141,8 +153,8 @@ class Reservations:
         self.n_paths += 1
 
 
-class SpaceTimePlanner:
-    """Space-time A* (unit-time steps, waiting allowed) against higher-priority reservations."""
+class TimeExpandedPlanner:
+    """Space-time A* over (cell, step) (unit-time steps, waiting allowed) against ``Reservations``."""
 
     def __init__(self, grid: GridMap, *, params: SpaceTimeParams,
                  distances: DistanceFields | None = None) -> None:
@@ -260,25 +272,68 @@ class SpaceTimePlanner:
 
 
     def _sealed_off(self, res: Reservations, s: int, g: int) -> bool:
-        """True if the goal's region among never-parked cells can only be entered through parked
-        cells that the robot cannot reach before they are parked (a sound proof of no path)."""
-        park = res.park_from
-        adj = self.grid.adjacency(self.params.connectivity)
-        region = {g}
-        stack = [g]
-        while stack:
-            u = stack.pop()
-            for v in adj[u]:
-                if v not in region and park[v] == _NEVER:
-                    region.add(v)
-                    stack.append(v)
-        if s in region:
-            return False
-        from_start = self.grid.bfs_steps(self.grid.cell_of(s), self.params.connectivity)
-        for c in range(self.grid.n_cells):
-            if park[c] < _NEVER and 0 <= from_start[c] < park[c] and any(v in region for v in adj[c]):
-                return False
-        return True
+        return sealed_off(self.grid, self.grid.adjacency(self.params.connectivity), res.park_from, s, g,
+                          self.params.connectivity)
+
+
+Table = Reservations | SafeIntervalTable
+
+
+class SpaceTimePlanner:
+    """One robot's space-time search against the higher-priority robots' reservations.
+
+    Requires a grid and ``SpaceTimeParams`` (optionally the distance fields to share between
+    planners of the same grid and connectivity). Provides ``reservations(paths, start_steps)``, a
+    table of the kind the chosen search uses, and ``plan_against(table_or_paths, start, goal)``.
+    """
+
+    def __init__(self, grid: GridMap, *, params: SpaceTimeParams,
+                 distances: DistanceFields | None = None) -> None:
+        if distances is not None and (distances.grid is not grid
+                                      or distances.connectivity != params.connectivity):
+            raise ValueError("distances must belong to the same grid and connectivity")
+        self.grid = grid
+        self.params = params
+        self.distances = distances or BatchDistanceFields(grid, params.connectivity)
+        self._sipp: SippPlanner | None = None
+        self._te: TimeExpandedPlanner | None = None
+        if params.search == "sipp":
+            self._sipp = SippPlanner(grid, params=params, distances=self.distances)
+        else:
+            self._te = TimeExpandedPlanner(grid, params=params, distances=self.distances)
+
+    @property
+    def expansions(self) -> int:
+        """Expansions of the last ``plan_against`` call (diagnostics)."""
+        return self._sipp.expansions if self._sipp is not None else self._engine_te().expansions
+
+    def _engine_te(self) -> TimeExpandedPlanner:
+        assert self._te is not None
+        return self._te
+
+    def reservations(self, paths: Sequence[TimedPath | Sequence[Cell]] = (),
+                     start_steps: Sequence[int] | None = None) -> Table:
+        """A reservation table (with this planner's clearance) holding ``paths``; ``start_steps[k]``
+        is the step at which ``paths[k]`` occupies its first cell (negative: it started earlier)."""
+        if self._sipp is not None:
+            return self._sipp.table(paths, start_steps)
+        return self._engine_te().reservations(paths, start_steps)
+
+    def plan_against(self, higher: Table | Sequence[TimedPath], start: Cell, goal: Cell) -> TimedPath:
+        """Earliest-arrival path from ``start`` (at step 0) to ``goal``, conflict-free against ``higher``.
+
+        The robot parks at the goal: the goal is only entered for good once no higher-priority
+        robot passes it any more.
+        """
+        if not isinstance(higher, Reservations | SafeIntervalTable):
+            higher = self.reservations(higher)
+        if self._sipp is not None:
+            if not isinstance(higher, SafeIntervalTable):
+                raise TypeError("the sipp search needs a SafeIntervalTable (use reservations())")
+            return self._sipp.plan_against(higher, start, goal)
+        if not isinstance(higher, Reservations):
+            raise TypeError("the time-expanded search needs Reservations (use reservations())")
+        return self._engine_te().plan_against(higher, start, goal)
 
 
 def plan_against(
@@ -353,6 +408,8 @@ def plan_all(
         raise ValueError("starts and goals differ in length")
     planner = SpaceTimePlanner(grid, params=params.spacetime, distances=distances)
     dist = planner.distances
+    if isinstance(dist, BatchDistanceFields):
+        dist.prefetch(goals)
     m = len(starts)
     rng = random.Random(params.seed)
     order = list(range(m))
