@@ -15,6 +15,11 @@ liveliness on. Provides ``Launcher``:
 - ``stop()`` sends SIGTERM to every process group in reverse start order, waits, then
   SIGKILLs what is left.
 
+``Launcher(..., secure=DIR)`` (``microfab run --secure DIR``) adds ``--secure DIR`` to the argv of every
+child whose spec takes bus flags (``ProcSpec.bus_flags``, true by default: every ``microfab`` subcommand
+that joins the bus): each child then authenticates with its own credential from DIR (its kind and id pick
+it, see ``bus.session.identity_from_args``).
+
 Children are spawned without ``preexec_fn`` (a fork of a threaded process may deadlock before exec): each
 child asks for SIGTERM on the launcher's death itself (``bus.runtime.die_with_parent``).
 """
@@ -29,6 +34,7 @@ import signal
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from bus.protocol import MessageBus
 from bus.runtime import EXIT_CRASHED, PARENT_PID_ENV
@@ -48,6 +54,7 @@ class ProcSpec:
     env: dict[str, str] = field(default_factory=dict)
     max_restarts: int = 0  # restarts after a crash (0: a crash is final)
     restart_delay_s: float = 1.0
+    bus_flags: bool = True  # a microfab subcommand that takes the bus flags (--secure is added to it)
 
 
 def python_module_argv(*args: str) -> list[str]:
@@ -70,8 +77,10 @@ class Running:
 
 
 class Launcher:
-    def __init__(self, bus: MessageBus | None, *, sink: Callable[[str], None] | None = None) -> None:
+    def __init__(self, bus: MessageBus | None, *, sink: Callable[[str], None] | None = None,
+                 secure: Path | None = None) -> None:
         self.bus = bus
+        self.secure = secure
         self.sink = sink or (lambda line: print(line, file=sys.stderr, flush=True))
         self.running: list[Running] = []
         self._stopping = False
@@ -83,10 +92,17 @@ class Launcher:
                 return
             self.sink(f"[{name}] {line.decode(errors='replace').rstrip()}")
 
+    def argv_of(self, spec: ProcSpec) -> list[str]:
+        """The argv ``spec`` is started with: its own, plus ``--secure DIR`` in a secure launch."""
+        argv = list(spec.argv)
+        if self.secure is not None and spec.bus_flags and "--secure" not in argv:
+            argv += ["--secure", str(self.secure)]
+        return argv
+
     async def _spawn(self, spec: ProcSpec) -> tuple[asyncio.subprocess.Process, list[asyncio.Task[None]]]:
         env = {**os.environ, **spec.env, PARENT_PID_ENV: str(os.getpid())}
         proc = await asyncio.create_subprocess_exec(
-            *spec.argv,
+            *self.argv_of(spec),
             stdin=asyncio.subprocess.DEVNULL,
             stdout=asyncio.subprocess.PIPE,
             stderr=asyncio.subprocess.PIPE,
