@@ -1,20 +1,37 @@
-"""NMPC benchmark: closed-loop solve times of our NMPC against CasADi Opti + ipopt on the same problem.
+"""NMPC benchmark: per-step cost of our NMPC (full solve and real-time iteration) against baselines, same run.
 
-Requires: the installed project (casadi with fatrop and ipopt); ``scenarios/paper.toml`` for the limits.
-Provides: a table (or ``--json``) of closed-loop solve time p50 / p95 / max for K = 20, 30, 40 with one and
-three higher-priority neighbours: our NMPC (``agents.robot.navigation.nmpc.Nmpc``, fatrop, warm-started)
-and a baseline — the same NLP written with ``casadi.Opti`` and solved by ipopt with its default options
-(printing off; primal warm start from the shifted last solution, as an Opti user would) — in the same run,
-with the ratio at p50 and both closed-loop minimum distances; then the long-term trajectory optimisation
-time for 100 steps against 3 higher-priority robots. ``--plots DIR`` runs the Figure-5 scene (steps A-F)
-and writes its PNGs.
+Requires: the installed project (casadi with fatrop, ipopt and hpipm); ``scenarios/paper.toml`` for the limits;
+optionally do-mpc (PyPI ``do-mpc``; without it its column says why it is missing).
+Provides: a table (or ``--json``) of closed-loop per-step cost p50 / p95 for K = 20, 30, 40 with one and three
+higher-priority neighbours, every controller stepped in the same loop, tick by tick in turn (so machine load
+hits all of them alike):
 
-Run: ``/work/venv/bin/python bench/mpc.py [--json] [--ticks 150] [--plots DIR] [--plant kinematic|mujoco]``
+* ``full`` — our NMPC (``agents.robot.navigation.nmpc.Nmpc``, ``mode="full"``): fatrop, warm-started; the cost
+  is the whole ``step`` call (step B's preparation, the solve, the result);
+* ``rti`` — the same controller with ``mode="rti"``: one Gauss-Newton QP per tick (hpipm) with the full-solve
+  fallback; the cost is the whole ``step`` call, fallback ticks included; ``rti%`` is the share of ticks the
+  real-time iteration was accepted;
+* ``bare`` — the baseline the targets refer to: the reference OCP written as directly as possible, one
+  ``casadi.nlpsol`` with fatrop and its default options: the paper's state q = [x, y, θ, s, d] with its Euler
+  steps (Eq. 5, 8-9, s and d too) plus the previous input (needed for Eq. 10 in fatrop's stage form), inputs
+  [v, ω, σ], the same cost, limits and softened R ≥ δ constraints, primal warm start from the shifted last
+  solution. Its parameters come from a twin ``Nmpc.prepare`` (not timed); the cost is the solver call alone;
+* ``same`` — our own NLP (``Nmpc.ocp``) solved by a bare fatrop call with our warm-start options, parameters and
+  warm start built outside the timing: the floor for ``full`` (``full/same`` is our Python overhead);
+* ``do-mpc`` — the same scene with do-mpc (discrete model, the same cost, limits and softened constraints; its
+  own NLP and ipopt, warm-started by do-mpc); the cost is ``make_step``.
+
+Ratios printed: ``full/bare``, ``rti/bare`` (target: full within 1.2x of bare; RTI p50 <= 0.6 ms at K = 30 with
+3 neighbours), ``full/same`` and ``do-mpc/full``, each at p50. Then the long-term trajectory optimisation time
+for 100 steps against 3 higher-priority robots. ``--plots DIR`` runs the Figure-5 scene (steps A-F) and writes
+its PNGs (``--mode`` picks the NMPC mode there).
+
+Run: ``.venv/bin/python bench/mpc.py [--json] [--ticks 150] [--horizons 30] [--neighbours 3] [--no-dompc]
+[--plots DIR] [--plant kinematic|mujoco] [--mode full|rti]``
 
 The robot under test drives R1's Figure-5 route, (1.0, 3.3) -> (5.0, 1.0), on the kinematic plant; the
 neighbours are higher-priority robots on straight lines at 0.4 m/s whose predictions are exact (the first is
-R2's Figure-5 route). Solve time = the solver call; "step" adds our Python preparation (step B). Timings on
-a shared machine are noisy: run it a few times and compare medians.
+R2's Figure-5 route). Timings on a shared machine are noisy: run it a few times and compare the ratios.
 """
 
 from __future__ import annotations
@@ -29,15 +46,18 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import time  # noqa: E402
-from dataclasses import asdict, dataclass  # noqa: E402
-from typing import Any  # noqa: E402
+import warnings  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from dataclasses import asdict, dataclass, field  # noqa: E402
+from typing import Any, Literal, Protocol  # noqa: E402
 
 import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
 from agents.robot.drivetrain import Bodies, KinematicBodies, SimBodies, SimFloor  # noqa: E402
 from agents.robot.leg import Leg  # noqa: E402
-from agents.robot.navigation.nmpc import NSTAGE_P, NX, NeighbourPrediction, Nmpc, NmpcParams  # noqa: E402
+from agents.robot.navigation.nmpc import NeighbourPrediction, Nmpc, NmpcParams, Prepared  # noqa: E402
+from agents.robot.navigation.nmpc_ocp import NSTAGE_P  # noqa: E402
 from agents.robot.navigation.trajopt import TrajectoryOptimizer, TrajOptParams  # noqa: E402
 from agents.robot.navigation.unicycle import UnicycleModel  # noqa: E402
 from agents.robot.params import RobotParams  # noqa: E402
@@ -55,6 +75,7 @@ MOVERS = (
     ((5.0, 2.6), (1.0, 2.6), 0.0),  # against R1, crossing its route behind it
     ((4.0, 0.3), (4.0, 3.7), 0.0),  # crossing R1's route ahead of it
 )
+CONTROLLERS = ("full", "rti", "bare", "same", "do-mpc")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -63,9 +84,11 @@ class BenchSettings:
     neighbours: tuple[int, ...] = (1, 3)
     ticks: int = 150
     trajopt_repeats: int = 5
+    dompc: bool = True
     json: bool = False
     plots: str | None = None
     plant: str = "kinematic"
+    mode: Literal["full", "rti"] = "full"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -73,10 +96,24 @@ class LoopStats:
     p50_ms: float
     p95_ms: float
     max_ms: float
-    step_p50_ms: float
     min_distance_m: float
     failures: int
     reached: bool
+    rti_share: float = math.nan  # the rti controller: share of ticks the real-time iteration was accepted
+    note: str = ""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Tick:
+    v_mps: float
+    omega_radps: float
+    cost_s: float
+    ok: bool
+    rti: bool = False
+
+
+class Controller(Protocol):
+    def tick(self, x_m: float, y_m: float, yaw_rad: float, neighbours: list[NeighbourPrediction]) -> Tick: ...
 
 
 def mover(i: int, t_s: float) -> np.ndarray:
@@ -96,109 +133,308 @@ def predictions(m: int, t_s: float, n: int, dtau_s: float) -> list[NeighbourPred
     ]
 
 
-class OptiBaseline:
-    """The same NLP as ``Nmpc`` (same model functions, parameters and constraints) via ``casadi.Opti`` + ipopt
-    defaults. Step B (segments, v_D, neighbour slots) is delegated to a twin ``Nmpc`` so that both solve
-    exactly the same problem."""
+class Ours:
+    """Our NMPC, timed over the whole ``step`` call."""
+
+    def __init__(self, ctrl: Nmpc, mode: Literal["full", "rti"]) -> None:
+        self.ctrl, self.mode = ctrl, mode
+
+    def tick(self, x_m: float, y_m: float, yaw_rad: float, neighbours: list[NeighbourPrediction]) -> Tick:
+        t0 = time.perf_counter()
+        r = self.ctrl.step(x_m, y_m, yaw_rad, neighbours=neighbours, mode=self.mode)
+        dt = time.perf_counter() - t0
+        return Tick(v_mps=r.v_mps, omega_radps=r.omega_radps, cost_s=dt, ok=r.ok, rti=r.mode == "rti")
+
+
+def _shift(prev: np.ndarray | None, nvar: int, stage_w: int, x_init: np.ndarray, nx: int) -> np.ndarray:
+    """Shift an interleaved [X_0, U_0, ..., X_N] solution by one stage and put the measured state first."""
+    if prev is None:
+        w0 = np.zeros(nvar)
+        for k in range((nvar + stage_w - 1) // stage_w):
+            w0[k * stage_w : k * stage_w + nx] = x_init
+        return w0
+    w0 = np.concatenate([prev[stage_w:], prev[-stage_w:]])[:nvar]
+    w0[:nx] = x_init
+    return w0
+
+
+class BareFatrop:
+    """The reference OCP written directly (see the module docstring): state [x, y, θ, s, d, v_prev, ω_prev],
+    input [v, ω, σ], one ``nlpsol`` with fatrop's defaults; timed over the solver call alone."""
+
+    NXB = 7
 
     def __init__(self, twin: Nmpc) -> None:
         self.twin = twin
         p, n, m = twin.params, twin.horizon_steps, twin.params.max_neighbours
         model = twin.model
-        opti = ca.Opti()
-        X = opti.variable(NX, n + 1)
-        U = opti.variable(3, n)
-        P = opti.parameter(twin.parameter_size)
-        stage = [P[k * NSTAGE_P : (k + 1) * NSTAGE_P] for k in range(n + 1)]
+        nx, nu = self.NXB, 3
+        self.nvar = (n + 1) * nx + n * nu
+        self.stage_w = nx + nu
+        w = ca.SX.sym("w", self.nvar)
+        npar = (n + 1) * NSTAGE_P + 2 * m * n + nx
+        par = ca.SX.sym("p", npar)
+        xs = [w[k * self.stage_w : k * self.stage_w + nx] for k in range(n + 1)]
+        us = [w[k * self.stage_w + nx : (k + 1) * self.stage_w] for k in range(n)]
+        sp = [par[k * NSTAGE_P : (k + 1) * NSTAGE_P] for k in range(n + 1)]
         nb0 = (n + 1) * NSTAGE_P
-        x_init = P[nb0 + 2 * m * n :]
+        x_init = par[npar - nx :]
         r2 = (p.delta_m + p.safety_margin_m) ** 2
-        cost: ca.MX = ca.MX(0)
-        opti.subject_to(X[:, 0] == x_init)
+        cost = ca.SX(0)
+        g: list[ca.SX] = []
+        lbg: list[float] = []
+        ubg: list[float] = []
+        eq: list[bool] = []
+        ng: list[int] = []
         for k in range(n):
-            x, u, sp, spn = X[:, k], U[:, k], stage[k], stage[k + 1]
+            x, u = xs[k], us[k]
             v, om, sig = u[0], u[1], u[2]
-            cost += p.w_lateral * X[4, k + 1] ** 2
-            cost += p.w_progress * (v * ca.cos(x[2] - sp[2]) - sp[3]) ** 2
+            cost += p.w_lateral * xs[k + 1][4] ** 2
+            cost += p.w_progress * (v * ca.cos(x[2] - sp[k][2]) - sp[k][3]) ** 2
             cost += p.w_input_rate * ((v - x[5]) ** 2 + (om - x[6]) ** 2) + p.w_omega * om**2
             cost += p.w_slack_l1 * sig + p.w_slack_l2 * sig**2
-            q_next = model.step(x[:5], u[:2], sp[2], p.dtau_s)
-            sd_next = model.reframe(q_next[3:5], sp[0:2], sp[2], spn[0:2], spn[2])
-            opti.subject_to(X[:, k + 1] == ca.vertcat(q_next[:3], sd_next, v, om))
-            opti.subject_to(opti.bounded(-p.a_x_max_mps2, (v - x[5]) / p.dtau_s, p.a_x_max_mps2))
-            w_dot = p.omega_dot_max_radps2
-            opti.subject_to(opti.bounded(-w_dot, (om - x[6]) / p.dtau_s, w_dot))
-            opti.subject_to(opti.bounded(-p.a_y_max_mps2, v * om, p.a_y_max_mps2))
-            opti.subject_to(opti.bounded(-p.v_max_mps, v, p.v_max_mps))
-            opti.subject_to(opti.bounded(-p.omega_max_radps, om, p.omega_max_radps))
-            opti.subject_to(sig >= 0)
+            q_next = model.step(x[:5], u[:2], sp[k][2], p.dtau_s)  # Eq. 8-9 on q = [x, y, θ, s, d]
+            sd_next = model.reframe(q_next[3:5], sp[k][0:2], sp[k][2], sp[k + 1][0:2], sp[k + 1][2])
+            g.append(xs[k + 1] - ca.vertcat(q_next[:3], sd_next, v, om))
+            lbg += [0.0] * nx
+            ubg += [0.0] * nx
+            eq += [True] * nx
+            rows = 3 + m
+            if k == 0:
+                g.append(x - x_init)
+                lbg += [0.0] * nx
+                ubg += [0.0] * nx
+                eq += [True] * nx
+                rows += nx
+            g.append(ca.vertcat((v - x[5]) / p.dtau_s, (om - x[6]) / p.dtau_s, v * om))
+            lbg += [-p.a_x_max_mps2, -p.omega_dot_max_radps2, -p.a_y_max_mps2]
+            ubg += [p.a_x_max_mps2, p.omega_dot_max_radps2, p.a_y_max_mps2]
+            eq += [False] * 3
             for j in range(m):
                 o = nb0 + 2 * (j * n + k)
-                opti.subject_to(ca.sumsqr(q_next[0:2] - P[o : o + 2]) + sig >= r2)
-        opti.minimize(cost)
-        opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes"})
-        self.opti, self.X, self.U, self.P = opti, X, U, P
-        self._pred: np.ndarray | None = None
-        self._xs: np.ndarray | None = None
-        self._us: np.ndarray | None = None
+                g.append(ca.sumsqr(q_next[0:2] - par[o : o + 2]) + sig)
+                lbg.append(r2)
+                ubg.append(math.inf)
+                eq.append(False)
+            ng.append(rows)
+        ng.append(0)
+        self.lbg, self.ubg = np.array(lbg), np.array(ubg)
+        v_min = -p.v_max_mps if p.allow_reverse else 0.0
+        self.lbx, self.ubx = np.full(self.nvar, -np.inf), np.full(self.nvar, np.inf)
+        for k in range(n):
+            o = k * self.stage_w + nx
+            self.lbx[o : o + 3] = [v_min, -p.omega_max_radps, 0.0]
+            self.ubx[o : o + 3] = [p.v_max_mps, p.omega_max_radps, np.inf]
+        opts = {"structure_detection": "manual", "nx": [nx] * (n + 1), "nu": [nu] * n + [0], "ng": ng, "N": n,
+                "equality": eq, "expand": True, "print_time": False, "error_on_fail": False,
+                "fatrop": {"print_level": 0}}
+        self.solver = ca.nlpsol("bare_fatrop", "fatrop", {"x": w, "p": par, "f": cost, "g": ca.vertcat(*g)}, opts)
+        self.nx = nx
+        self._w: np.ndarray | None = None
 
-    def step(self, x_m: float, y_m: float, yaw_rad: float, neighbours: list[NeighbourPrediction]) -> tuple:
-        pr = self.twin.prepare(x_m, y_m, yaw_rad, neighbours=neighbours, estimate_xy_m=self._pred)
-        self.opti.set_value(self.P, pr.par)
+    def tick(self, x_m: float, y_m: float, yaw_rad: float, neighbours: list[NeighbourPrediction]) -> Tick:
         n = self.twin.horizon_steps
-        if self._xs is None:
-            self.opti.set_initial(self.X, np.repeat(pr.x_init[:, None], n + 1, axis=1))
-            self.opti.set_initial(self.U, np.zeros((3, n)))
-        else:
-            xs = np.hstack([self._xs[:, 1:], self._xs[:, -1:]])
-            xs[:, 0] = pr.x_init
-            self.opti.set_initial(self.X, xs)
-            assert self._us is not None
-            self.opti.set_initial(self.U, np.hstack([self._us[:, 1:], self._us[:, -1:]]))
+        est = None if self._w is None else self._w[np.arange(n + 1)[:, None] * self.stage_w + np.arange(2)]
+        pr: Prepared = self.twin.prepare(x_m, y_m, yaw_rad, neighbours=neighbours, estimate_xy_m=est)
+        x_init = np.array([*pr.x_init[:3], pr.s_m, pr.d_m, *pr.x_init[3:5]])
+        par = np.concatenate([pr.par[: pr.par.size - pr.x_init.size], x_init])
+        w0 = _shift(self._w, self.nvar, self.stage_w, x_init, self.nx)
         t0 = time.perf_counter()
-        try:
-            sol = self.opti.solve()
-            ok = True
-        except RuntimeError:
-            sol = self.opti.debug  # type: ignore[assignment]
-            ok = False
+        sol = self.solver(x0=w0, p=par, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
         dt = time.perf_counter() - t0
-        xs = np.asarray(sol.value(self.X)).reshape(NX, n + 1)
-        us = np.asarray(sol.value(self.U)).reshape(3, n)
-        self._xs, self._us, self._pred = xs, us, xs[:2].T.copy()
-        v, om = float(us[0, 0]), float(us[1, 0])
+        ok = bool(self.solver.stats().get("success", False))
+        w = np.asarray(sol["x"], dtype=float).ravel()
+        self._w = w if ok else None
+        v, om = float(w[self.nx]), float(w[self.nx + 1])
+        v, om = _clip_like_ours(self.twin.params, pr.x_init[3:5], v, om)
         self.twin.note_applied(v, om)
-        return v, om, dt, ok
+        return Tick(v_mps=v, omega_radps=om, cost_s=dt, ok=ok)
 
 
-def closed_loop(ctrl: Nmpc | OptiBaseline, m: int, ticks: int, model: UnicycleModel) -> LoopStats:
-    p = ctrl.params if isinstance(ctrl, Nmpc) else ctrl.twin.params
+class SameNlp:
+    """Our own NLP (``Nmpc.ocp``) and warm-start options, one bare fatrop call timed alone."""
+
+    def __init__(self, twin: Nmpc) -> None:
+        self.twin = twin
+        ocp, p = twin.ocp, twin.params
+        opts = {"structure_detection": "manual", **ocp.structure, "equality": ocp.equality, "expand": True,
+                "print_time": False, "error_on_fail": False,
+                "fatrop": {"print_level": 0, "max_iter": p.max_iter, "tol": p.tol, "mu_init": p.mu_init,
+                           "bound_push": p.bound_push}}
+        cold = dict(opts, fatrop={"print_level": 0, "tol": p.tol})
+        self.warm_solver = ca.nlpsol("same_warm", "fatrop", ocp.nlp, opts)
+        self.cold_solver = ca.nlpsol("same_cold", "fatrop", ocp.nlp, cold)
+        lay = ocp.layout
+        self.stage_w = int(lay.x_idx[1, 0])
+        self._w: np.ndarray | None = None
+
+    def tick(self, x_m: float, y_m: float, yaw_rad: float, neighbours: list[NeighbourPrediction]) -> Tick:
+        ocp = self.twin.ocp
+        lay = ocp.layout
+        est = None if self._w is None else self._w[lay.x_idx[:, :2]]
+        pr = self.twin.prepare(x_m, y_m, yaw_rad, neighbours=neighbours, estimate_xy_m=est)
+        w0 = _shift(self._w, lay.nvar, self.stage_w, pr.x_init, pr.x_init.size)
+        solver = self.warm_solver if self._w is not None else self.cold_solver
+        t0 = time.perf_counter()
+        sol = solver(x0=w0, p=pr.par, lbx=ocp.lbx, ubx=ocp.ubx, lbg=ocp.lbg, ubg=ocp.ubg)
+        dt = time.perf_counter() - t0
+        ok = bool(solver.stats().get("success", False))
+        w = np.asarray(sol["x"], dtype=float).ravel()
+        self._w = w if ok else None
+        u = w[lay.u_idx[0]]
+        v, om = _clip_like_ours(self.twin.params, pr.x_init[3:5], float(u[0]), float(u[1]))
+        self.twin.note_applied(v, om)
+        return Tick(v_mps=v, omega_radps=om, cost_s=dt, ok=ok)
+
+
+def _clip_like_ours(p: NmpcParams, u_prev: np.ndarray, v: float, om: float) -> tuple[float, float]:
+    dv, dom = p.a_x_max_mps2 * p.dtau_s, p.omega_dot_max_radps2 * p.dtau_s
+    v = float(np.clip(np.clip(v, u_prev[0] - dv, u_prev[0] + dv), -p.v_max_mps, p.v_max_mps))
+    om = float(np.clip(np.clip(om, u_prev[1] - dom, u_prev[1] + dom), -p.omega_max_radps, p.omega_max_radps))
+    if abs(v * om) > p.a_y_max_mps2:
+        om = math.copysign(p.a_y_max_mps2 / max(abs(v), 1e-9), om)
+    return v, om
+
+
+class DoMpc:
+    """The same scene with do-mpc 5 (discrete model; its own NLP, ipopt, warm start); timed over ``make_step``.
+    Stage segments, v_D and neighbour positions are time-varying parameters filled from a twin ``prepare``."""
+
+    def __init__(self, twin: Nmpc) -> None:
+        import do_mpc  # imported here: an optional dependency of this benchmark only
+
+        self.twin = twin
+        p, n, m = twin.params, twin.horizon_steps, twin.params.max_neighbours
+        self.n, self.m = n, m
+        model = do_mpc.model.Model("discrete", "SX")
+        x = model.set_variable("_x", "x")
+        y = model.set_variable("_x", "y")
+        th = model.set_variable("_x", "th")
+        vp = model.set_variable("_x", "vp")
+        wp = model.set_variable("_x", "wp")
+        v = model.set_variable("_u", "v")
+        om = model.set_variable("_u", "om")
+        sig = model.set_variable("_u", "sig")
+        ax = model.set_variable("_tvp", "ax")
+        ay = model.set_variable("_tvp", "ay")
+        phi = model.set_variable("_tvp", "phi")
+        vd = model.set_variable("_tvp", "vd")
+        nb = model.set_variable("_tvp", "nb", shape=(max(2 * m, 1), 1))  # neighbours at k+1
+        model.set_rhs("x", x + p.dtau_s * v * ca.cos(th))
+        model.set_rhs("y", y + p.dtau_s * v * ca.sin(th))
+        model.set_rhs("th", th + p.dtau_s * om)
+        model.set_rhs("vp", v)
+        model.set_rhs("wp", om)
+        model.set_expression("lat", -(x - ax) * ca.sin(phi) + (y - ay) * ca.cos(phi))
+        model.setup()
+        # The objective and constraints are written on the model's own symbols after setup.
+        xs, us, tv = model.x, model.u, model.tvp
+        x, y, th, vp, wp = xs["x"], xs["y"], xs["th"], xs["vp"], xs["wp"]
+        v, om, sig = us["v"], us["om"], us["sig"]
+        phi, vd, nb = tv["phi"], tv["vd"], tv["nb"]
+        lat = model.aux["lat"]
+        xn, yn = x + p.dtau_s * v * ca.cos(th), y + p.dtau_s * v * ca.sin(th)
+        mpc = do_mpc.controller.MPC(model)
+        mpc.settings.n_horizon = n
+        mpc.settings.t_step = p.dtau_s
+        mpc.settings.store_full_solution = False
+        mpc.settings.nlpsol_opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0}
+        lterm = (p.w_lateral * lat**2 + p.w_progress * (v * ca.cos(th - phi) - vd) ** 2
+                 + p.w_input_rate * ((v - vp) ** 2 + (om - wp) ** 2) + p.w_omega * om**2
+                 + p.w_slack_l1 * sig + p.w_slack_l2 * sig**2)
+        mpc.set_objective(lterm=lterm, mterm=p.w_lateral * lat**2)
+        v_min = -p.v_max_mps if p.allow_reverse else 0.0
+        for name, lo, hi in (("v", v_min, p.v_max_mps), ("om", -p.omega_max_radps, p.omega_max_radps),
+                             ("sig", 0.0, 1e3)):
+            mpc.bounds["lower", "_u", name] = lo
+            mpc.bounds["upper", "_u", name] = hi
+        mpc.set_nl_cons("ax_hi", (v - vp) / p.dtau_s, ub=p.a_x_max_mps2)
+        mpc.set_nl_cons("ax_lo", -(v - vp) / p.dtau_s, ub=p.a_x_max_mps2)
+        mpc.set_nl_cons("wd_hi", (om - wp) / p.dtau_s, ub=p.omega_dot_max_radps2)
+        mpc.set_nl_cons("wd_lo", -(om - wp) / p.dtau_s, ub=p.omega_dot_max_radps2)
+        mpc.set_nl_cons("ay_hi", v * om, ub=p.a_y_max_mps2)
+        mpc.set_nl_cons("ay_lo", -v * om, ub=p.a_y_max_mps2)
+        r2 = (p.delta_m + p.safety_margin_m) ** 2
+        for j in range(m):
+            mpc.set_nl_cons(f"col{j}", r2 - (xn - nb[2 * j]) ** 2 - (yn - nb[2 * j + 1]) ** 2 - sig, ub=0.0)
+        self._tvp = mpc.get_tvp_template()
+        self._pr: Prepared | None = None
+        mpc.set_tvp_fun(self._tvp_fun)
+        mpc.setup()
+        self.mpc = mpc
+        self._started = False
+
+    def _tvp_fun(self, t_now: float) -> Any:
+        pr = self._pr
+        if pr is None:  # do-mpc checks the template's shape at set-up
+            return self._tvp
+        nb = pr.nb_xy  # (m, n, 2) for k = 1..n
+        for k in range(self.n + 1):
+            st = pr.stage[k]
+            self._tvp["_tvp", k, "ax"], self._tvp["_tvp", k, "ay"] = st[0], st[1]
+            self._tvp["_tvp", k, "phi"], self._tvp["_tvp", k, "vd"] = st[2], st[3]
+            if self.m:
+                self._tvp["_tvp", k, "nb"] = nb[:, min(k, self.n - 1), :].ravel()
+        return self._tvp
+
+    def tick(self, x_m: float, y_m: float, yaw_rad: float, neighbours: list[NeighbourPrediction]) -> Tick:
+        self._pr = pr = self.twin.prepare(x_m, y_m, yaw_rad, neighbours=neighbours)
+        x0 = pr.x_init.reshape(-1, 1)
+        if not self._started:
+            self.mpc.x0 = x0
+            self.mpc.set_initial_guess()
+            self._started = True
+        t0 = time.perf_counter()
+        u0 = np.asarray(self.mpc.make_step(x0), dtype=float).ravel()
+        dt = time.perf_counter() - t0
+        ok = bool(self.mpc.solver_stats.get("success", False))
+        v, om = _clip_like_ours(self.twin.params, pr.x_init[3:5], float(u0[0]), float(u0[1]))
+        self.twin.note_applied(v, om)
+        return Tick(v_mps=v, omega_radps=om, cost_s=dt, ok=ok)
+
+
+@dataclass
+class _Run:
+    ctrl: Controller
+    q: np.ndarray
+    costs: list[float] = field(default_factory=list)
+    dmin: float = math.inf
+    failures: int = 0
+    rti: int = 0
+
+
+def closed_loops(ctrls: dict[str, Controller], p: NmpcParams, m: int, ticks: int,
+                 model: UnicycleModel) -> dict[str, LoopStats]:
+    """Every controller on its own kinematic plant, stepped in turn at each tick."""
     n = p.horizon_steps
-    q = np.array([PATH_R1[0, 0], PATH_R1[0, 1], 0.0, 0.0, 0.0])
-    times, steps = [], []
-    dmin = math.inf
-    failures = 0
+    start = np.array([PATH_R1[0, 0], PATH_R1[0, 1], 0.0, 0.0, 0.0])
+    runs = {name: _Run(ctrl=c, q=start.copy()) for name, c in ctrls.items()}
     for k in range(ticks):
         t = k * p.dtau_s
         nbs = predictions(m, t, n, p.dtau_s)
-        t0 = time.perf_counter()
-        if isinstance(ctrl, Nmpc):
-            r = ctrl.step(q[0], q[1], q[2], neighbours=nbs)
-            v, om, dt, ok = r.v_mps, r.omega_radps, r.solve_time_s, r.ok
-        else:
-            v, om, dt, ok = ctrl.step(q[0], q[1], q[2], nbs)
-        steps.append(time.perf_counter() - t0)
-        times.append(dt)
-        failures += 0 if ok else 1
-        q = model.step_np(q, np.array([v, om]), 0.0, p.dtau_s)
-        for i in range(m):
-            dmin = min(dmin, float(np.linalg.norm(q[:2] - mover(i, t + p.dtau_s))))
-    ms = np.array(times) * 1e3
-    return LoopStats(
-        p50_ms=float(np.percentile(ms, 50)), p95_ms=float(np.percentile(ms, 95)), max_ms=float(np.max(ms)),
-        step_p50_ms=float(np.percentile(np.array(steps) * 1e3, 50)), min_distance_m=dmin, failures=failures,
-        reached=bool(np.linalg.norm(q[:2] - PATH_R1[-1]) < 0.1),
-    )
+        for r in runs.values():
+            tk = r.ctrl.tick(float(r.q[0]), float(r.q[1]), float(r.q[2]), nbs)
+            r.costs.append(tk.cost_s)
+            r.failures += 0 if tk.ok else 1
+            r.rti += 1 if tk.rti else 0
+            r.q = model.step_np(r.q, np.array([tk.v_mps, tk.omega_radps]), 0.0, p.dtau_s)
+            for i in range(m):
+                r.dmin = min(r.dmin, float(np.linalg.norm(r.q[:2] - mover(i, t + p.dtau_s))))
+    out = {}
+    for name, r in runs.items():
+        ms = np.array(r.costs) * 1e3
+        out[name] = LoopStats(
+            p50_ms=float(np.percentile(ms, 50)), p95_ms=float(np.percentile(ms, 95)), max_ms=float(np.max(ms)),
+            min_distance_m=r.dmin, failures=r.failures,
+            reached=bool(np.linalg.norm(r.q[:2] - PATH_R1[-1]) < 0.1),
+            rti_share=r.rti / ticks if name == "rti" else math.nan,
+        )
+    return out
+
+
+def _missing(reason: str) -> LoopStats:
+    return LoopStats(p50_ms=math.nan, p95_ms=math.nan, max_ms=math.nan, min_distance_m=math.nan, failures=0,
+                     reached=False, note=reason)
 
 
 def bench_trajopt(scenario: Scenario, repeats: int) -> dict[str, float]:
@@ -225,7 +461,7 @@ def bench_trajopt(scenario: Scenario, repeats: int) -> dict[str, float]:
             "max_ms": float(np.max(times)), "iterations_p50": float(np.median(its)), "min_clearance_m": clear}
 
 
-def run_plots(scenario: Scenario, out_dir: str, plant_kind: str) -> list[Path]:
+def run_plots(scenario: Scenario, out_dir: str, plant_kind: str, mode: Literal["full", "rti"]) -> list[Path]:
     """The Figure-5 scene: robot 2 from (1.0, 0.7) to M2's dock, robot 1 from (1.0, 3.3) to M3's dock, driven
     by the cell's own steps-A-F loop (``agents.robot.simrun.run_legs``)."""
     import asyncio
@@ -248,13 +484,18 @@ def run_plots(scenario: Scenario, out_dir: str, plant_kind: str) -> list[Path]:
     floor = SimFloor(bodies, list(starts), period_s=scenario.motion.dtau_s)
     legs = []
     for i, rid in enumerate(("R2", "R1")):
-        c = Nmpc(model, params=NmpcParams.from_scenario(scenario, rid, max_neighbours=params.max_neighbours))
+        c = Nmpc(model, params=NmpcParams.from_scenario(scenario, rid, max_neighbours=params.max_neighbours,
+                                                        mode=mode))
         goal = (float(routes[rid][-1][0]), float(routes[rid][-1][1]))
         legs.append(Leg(c, robot_id=rid, goal_xy_m=goal, waypoints_xy_m=routes[rid], params=params,
                         priority=Priority(started_s=float(i), tiebreak=0.5, robot_id=rid), start=floor.posture(rid)))
     log = asyncio.run(run_legs(floor, legs, scenario=scenario, params=params, max_ticks=400))
-    title = f"Figure 5 scene on the {plant_kind} plant, min R12 {log.distance_m().min():.3f} m"
+    title = f"Figure 5 scene on the {plant_kind} plant ({mode}), min R12 {log.distance_m().min():.3f} m"
     return write_motion_plots(motion_trace(log, scenario), Path(out_dir), prefix="fig5", title=title)
+
+
+def _ratio(a: LoopStats, b: LoopStats) -> float:
+    return a.p50_ms / b.p50_ms if b.p50_ms > 0 and math.isfinite(b.p50_ms) else math.nan
 
 
 def main(settings: BenchSettings) -> int:
@@ -264,28 +505,63 @@ def main(settings: BenchSettings) -> int:
     for n in settings.horizons:
         for m in settings.neighbours:
             params = NmpcParams.from_scenario(scenario, "R1", max_neighbours=m, horizon_steps=n)
-            ctrl, twin = Nmpc(model, params=params), Nmpc(model, params=params)
-            ctrl.set_path(PATH_R1)
-            twin.set_path(PATH_R1)
-            ours = closed_loop(ctrl, m, settings.ticks, model)
-            base = closed_loop(OptiBaseline(twin), m, settings.ticks, model)
-            rows.append({"K": n, "neighbours": m, "ours": asdict(ours), "baseline": asdict(base),
-                         "ratio_p50": base.p50_ms / ours.p50_ms})
+
+            def twin(_p: NmpcParams = params) -> Nmpc:
+                c = Nmpc(model, params=_p)
+                c.set_path(PATH_R1)
+                return c
+
+            ctrls: dict[str, Controller] = {"full": Ours(twin(), "full"), "rti": Ours(twin(), "rti"),
+                                            "bare": BareFatrop(twin()), "same": SameNlp(twin())}
+            skipped: dict[str, LoopStats] = {}
+            if settings.dompc:
+                maker: Callable[[], Controller] = lambda: DoMpc(twin())  # noqa: E731
+                try:
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")  # do-mpc warns about its optional extras on import
+                        ctrls["do-mpc"] = maker()
+                except ImportError as err:
+                    skipped["do-mpc"] = _missing(f"do-mpc not installed ({err}); pip install do-mpc")
+            else:
+                skipped["do-mpc"] = _missing("skipped (--no-dompc)")
+            stats = {**closed_loops(ctrls, params, m, settings.ticks, model), **skipped}
+            rows.append({
+                "K": n, "neighbours": m, **{k: asdict(v) for k, v in stats.items()},
+                "full_over_bare": _ratio(stats["full"], stats["bare"]),
+                "rti_over_bare": _ratio(stats["rti"], stats["bare"]),
+                "full_over_same": _ratio(stats["full"], stats["same"]),
+                "dompc_over_full": _ratio(stats["do-mpc"], stats["full"]),
+            })
     traj = bench_trajopt(scenario, settings.trajopt_repeats)
-    plots = [str(p) for p in run_plots(scenario, settings.plots, settings.plant)] if settings.plots else []
+    plots = ([str(p) for p in run_plots(scenario, settings.plots, settings.plant, settings.mode)]
+             if settings.plots else [])
     if settings.json:
         print(json.dumps({"nmpc": rows, "trajopt": traj, "plots": plots}, indent=2))
         return 0
-    print("closed-loop NMPC solve time [ms]: ours (fatrop) vs baseline (Opti + ipopt defaults), same problem")
-    print(f"{'K':>3} {'nb':>3} | {'p50':>6} {'p95':>6} {'max':>6} {'step50':>6} {'dmin':>6} {'fail':>4} |"
-          f" {'p50':>7} {'p95':>7} {'max':>7} {'dmin':>6} {'fail':>4} | {'ratio':>6}")
+    print("closed-loop NMPC per-step cost [ms] p50/p95 (every controller in the same loop; see the docstring)")
+    head = " ".join(f"{c:>13}" for c in CONTROLLERS)
+    print(f"{'K':>3} {'nb':>3} | {head} | {'rti%':>4} {'full/bare':>9} {'rti/bare':>8} {'full/same':>9}"
+          f" {'dompc/full':>10}")
     for r in rows:
-        o: dict[str, Any] = r["ours"]  # type: ignore[assignment]
-        b: dict[str, Any] = r["baseline"]  # type: ignore[assignment]
-        print(f"{r['K']:>3} {r['neighbours']:>3} | {o['p50_ms']:6.2f} {o['p95_ms']:6.2f} {o['max_ms']:6.2f}"
-              f" {o['step_p50_ms']:6.2f} {o['min_distance_m']:6.3f} {o['failures']:>4} |"
-              f" {b['p50_ms']:7.2f} {b['p95_ms']:7.2f} {b['max_ms']:7.2f} {b['min_distance_m']:6.3f}"
-              f" {b['failures']:>4} | {r['ratio_p50']:5.1f}x")
+        cells = []
+        for c in CONTROLLERS:
+            s: dict[str, Any] = r[c]  # type: ignore[assignment]
+            cells.append(f"{s['p50_ms']:6.2f}/{s['p95_ms']:6.2f}")
+        rti: dict[str, Any] = r["rti"]  # type: ignore[assignment]
+        print(f"{r['K']:>3} {r['neighbours']:>3} | {' '.join(cells)} | {100 * rti['rti_share']:4.0f}"
+              f" {r['full_over_bare']:8.2f}x {r['rti_over_bare']:7.2f}x {r['full_over_same']:8.2f}x"
+              f" {r['dompc_over_full']:9.2f}x")
+    print("closed loop: min distance to a neighbour [m] (delta = "
+          f"{scenario.delta_m}), failed ticks, goal reached")
+    for r in rows:
+        parts = []
+        for c in CONTROLLERS:
+            s = r[c]  # type: ignore[assignment]
+            parts.append(f"{c} {s['min_distance_m']:.3f}/{s['failures']}/{'y' if s['reached'] else 'n'}")
+        print(f"{r['K']:>3} {r['neighbours']:>3} | " + "  ".join(parts))
+    notes = {r[c]["note"] for r in rows for c in CONTROLLERS if r[c]["note"]}  # type: ignore[index]
+    for note in sorted(notes):
+        print(f"note: {note}")
     print(f"trajectory optimisation, {traj['steps']} steps vs {traj['higher']} higher-priority robots: "
           f"p50 {traj['p50_ms']:.1f} ms, max {traj['max_ms']:.1f} ms, "
           f"{traj['iterations_p50']:.0f} iterations, "
@@ -301,8 +577,10 @@ if __name__ == "__main__":
     ap.add_argument("--ticks", type=int, default=150, help="closed-loop ticks per configuration")
     ap.add_argument("--horizons", type=int, nargs="+", default=[20, 30, 40])
     ap.add_argument("--neighbours", type=int, nargs="+", default=[1, 3])
+    ap.add_argument("--no-dompc", action="store_true", help="leave do-mpc out")
     ap.add_argument("--plots", metavar="DIR", help="run the Figure-5 scene and write its PNGs into DIR")
     ap.add_argument("--plant", choices=["kinematic", "mujoco"], default="kinematic", help="plant for --plots")
+    ap.add_argument("--mode", choices=["full", "rti"], default="full", help="NMPC mode for --plots")
     a = ap.parse_args()
     sys.exit(main(BenchSettings(horizons=tuple(a.horizons), neighbours=tuple(a.neighbours), ticks=a.ticks,
-                                json=a.json, plots=a.plots, plant=a.plant)))
+                                dompc=not a.no_dompc, json=a.json, plots=a.plots, plant=a.plant, mode=a.mode)))

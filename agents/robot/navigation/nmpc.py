@@ -1,30 +1,30 @@
 """Real-time NMPC for path following with collision avoidance (paper Eq. 5-13).
 
-Requires: casadi (fatrop and/or ipopt plugins), numpy, ``fabcore.errors``; a ``UnicycleModel``.
-Provides: ``NmpcParams`` (frozen tuning), ``Nmpc`` (solver built once per robot; ``set_path`` then
-``step`` each tick), ``NmpcResult`` (command, status, predicted states Q*, solve time),
-``NmpcStatus``, and ``NeighbourPrediction`` (a higher-priority robot's predicted positions).
+Requires: casadi (fatrop, ipopt and hpipm plugins), numpy, ``fabcore.errors``; a ``UnicycleModel``.
+Provides: ``NmpcParams`` (frozen tuning; ``mode`` selects the full solve or the real-time iteration),
+``Nmpc`` (solvers built once per robot; ``set_path`` then ``step`` each tick), ``NmpcResult`` (command,
+status, predicted states Q*, solve time, which mode produced it), ``NmpcStatus``, ``NeighbourPrediction``
+(a higher-priority robot's predicted positions) and ``Prepared`` (one tick's numeric problem data).
 
-Formulation (one tick, horizon N, step Δτ):
+The optimal control problem is ``nmpc_ocp.build_ocp`` (its docstring has the formulation): stage
+variables ``X_k = [x, y, θ, v_prev, ω_prev]``, ``U_k = [v, ω, σ]``; each stage follows the path segment
+assigned to it (its anchor, angle φ_k and desired speed v_D,k are parameters), re-assigned every tick from
+the shifted previous prediction, so multi-segment paths and corners need no rebuild.
 
-* stage variables interleaved ``[X_0, U_0, X_1, U_1, ..., X_N]`` (fatrop's stage structure);
-  ``X_k = [x, y, θ, s, d, v_prev, ω_prev]`` — the paper's ``q`` plus the previously applied input,
-  so that the input-rate limits (Eq. 10) are path constraints of one stage;
-  ``U_k = [v, ω, σ]`` with ``σ >= 0`` the collision slack of the next position.
-* dynamics: the model's Euler step (Eq. 8-9) with the stage's segment angle ``φ_k``, followed by a
-  frame change of (s, d) to stage k+1's segment (identity when both stages follow the same
-  segment): multi-segment paths and corners are handled by assigning each stage a segment
-  (parameters), re-anchored every tick from the shifted previous prediction.
-* cost: ``Σ w_v (v cos(θ−φ_k) − v_D,k)² + w_d d_k²`` (Eq. 11 with the progress speed ṡ projected
-  on the path) plus small input-rate and turn-rate regularisation and the slack penalty.
-  ``v_D,k`` tapers to zero at the path's end (braking within ``a_x``).
-* constraints: ``|v| <= v_max``, ``|ω| <= ω_max`` (bounds), ``|Δv/Δτ| <= a_x,max``,
-  ``|Δω/Δτ| <= ω̇_max``, ``|v ω| <= a_y,max`` (Eq. 7, 10) and, for each neighbour slot j and
-  k = 1..N, ``‖p_k − p_j*(k)‖² + σ_{k−1} >= (δ + margin)²`` (Eq. 13, softened).
-  Unused neighbour slots are parked far away.
+Two modes (``NmpcParams.mode``, or ``step(mode=...)``):
 
-A solver failure (after the ipopt fallback) never raises: ``step`` returns
-``NmpcStatus.FAILED_BRAKING`` and a braking command within the a_x and ω̇ limits.
+* ``"full"``: the NLP solved to convergence by fatrop (warm-started from the shifted previous solution with
+  a small initial barrier; on failure the cold variant, then ipopt if ``fallback_ipopt``).
+* ``"rti"``: one real-time iteration per tick — the Gauss-Newton QP of the NLP linearised at the shifted
+  previous solution, solved by hpipm, all in one CasADi call (``Ocp.make_rti``). Its result is accepted
+  only if the QP solved, used no collision slack, its predicted inputs keep ``|v ω| <= a_y,max`` within
+  ``rti_ay_tol_mps2``, and the nonlinear rollout of its inputs keeps at least ``δ + rti_min_clearance_m``
+  from every neighbour; otherwise (and whenever there is no previous solution to linearise at) the tick is
+  solved in full, and ``NmpcResult.rti_fallback`` says why. The input bounds and the rate limits are
+  linear, so the QP holds them exactly (up to its tolerance; the command is clipped to them in both modes).
+
+A solver failure (after the fallbacks) never raises: ``step`` returns ``NmpcStatus.FAILED_BRAKING`` and a
+braking command within the a_x and ω̇ limits.
 """
 
 from __future__ import annotations
@@ -40,20 +40,34 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.robot.navigation.nmpc_ocp import NSTAGE_P, NU, NX, Layout, Ocp, build_ocp
 from agents.robot.navigation.unicycle import UnicycleModel
 from fabcore.errors import ControlError
 
-FloatArray = NDArray[np.float64]
+__all__ = [
+    "NSTAGE_P", "NU", "NX", "NeighbourPrediction", "Nmpc", "NmpcMode", "NmpcParams", "NmpcResult", "NmpcStatus",
+    "Prepared",
+]
 
-NX = 7  # x, y, θ, s, d, v_prev, ω_prev
-NU = 3  # v, ω, σ
-NSTAGE_P = 4  # anchor x, anchor y, φ, v_D
-FAR_M = 1.0e3
+FloatArray = NDArray[np.float64]
+NmpcMode = Literal["full", "rti"]
+#: Unused neighbour slots are parked this far from the robot on both axes: beyond any position reachable
+#: within a horizon, and near enough to keep the QP well scaled (its squared distance well below
+#: ``nmpc_ocp.QP_BOUND``).
+FAR_M = 10.0
 
 
 @dataclass(frozen=True, kw_only=True)
 class NmpcParams:
-    """Tuning of the NMPC. Units in the names; limits are the robot's (Eq. 7, 10)."""
+    """Tuning of the NMPC. Units in the names; limits are the robot's (Eq. 7, 10).
+
+    ``mode``: ``"full"`` (solve every tick to convergence) or ``"rti"`` (one QP per tick with a full-solve
+    fallback; see the module docstring). ``rti_ay_tol_mps2``: how far the linearised QP's predicted
+    ``|v ω|`` may exceed ``a_y_max_mps2`` before the tick is solved in full (the command itself is always
+    clipped to the limit). ``rti_min_clearance_m``: the nonlinear rollout of an accepted RTI keeps at least
+    ``δ`` plus this from every neighbour (at most ``safety_margin_m``: the rest of the margin absorbs the
+    linearisation error of the later stages).
+    """
 
     horizon_steps: int = 30
     dtau_s: float = 0.1
@@ -70,6 +84,11 @@ class NmpcParams:
     max_neighbours: int = 1
     solver: Literal["fatrop", "ipopt"] = "fatrop"
     fallback_ipopt: bool = True
+    mode: NmpcMode = "full"
+    rti_qp_solver: str = "hpipm"
+    rti_qp_options: tuple[tuple[str, Any], ...] = ()
+    rti_ay_tol_mps2: float = 0.02
+    rti_min_clearance_m: float = 0.025
     w_progress: float = 10.0
     w_lateral: float = 5.0
     w_input_rate: float = 0.1
@@ -90,6 +109,12 @@ class NmpcParams:
             raise ControlError("max_neighbours must be >= 0")
         if self.dtau_s <= 0:
             raise ControlError("dtau_s must be positive")
+        if self.mode not in ("full", "rti"):
+            raise ControlError(f"mode must be 'full' or 'rti', got {self.mode!r}")
+        if not 0.0 <= self.rti_min_clearance_m <= self.safety_margin_m:
+            raise ControlError("rti_min_clearance_m must be within [0, safety_margin_m]")
+        if self.rti_ay_tol_mps2 < 0.0:
+            raise ControlError("rti_ay_tol_mps2 must be >= 0")
 
     @classmethod
     def from_scenario(
@@ -125,7 +150,7 @@ def _status_of(stats: dict[str, Any]) -> str:
 class NmpcStatus(enum.Enum):
     """Outcome of one NMPC tick."""
 
-    OK = "ok"  # converged, collision constraints met without slack
+    OK = "ok"  # converged (or an accepted real-time iteration), collision constraints met without slack
     OK_SLACK = "ok_slack"  # converged but a collision slack is active (model mismatch)
     OK_FALLBACK = "ok_fallback"  # the primary solver failed, ipopt solved it
     FAILED_BRAKING = "failed_braking"  # no solution: the command brakes within limits
@@ -147,7 +172,11 @@ class NeighbourPrediction:
 
 @dataclass(frozen=True, kw_only=True)
 class NmpcResult:
-    """One tick of the NMPC: the command u*(0), the predicted states Q*, and diagnostics."""
+    """One tick of the NMPC: the command u*(0), the predicted states Q*, and diagnostics.
+
+    ``mode``: what produced the command — ``"rti"`` (an accepted real-time iteration) or ``"full"``;
+    ``rti_fallback``: why a tick asked for in RTI mode was solved in full ("" if it was not).
+    """
 
     status: NmpcStatus
     v_mps: float
@@ -165,6 +194,8 @@ class NmpcResult:
     remaining_m: float
     neighbours_used: tuple[str, ...] = ()
     message: str = ""
+    mode: NmpcMode = "full"
+    rti_fallback: str = ""
 
     @property
     def ok(self) -> bool:
@@ -175,8 +206,9 @@ class NmpcResult:
 class Prepared:
     """The numeric data of one tick's NLP (see ``Nmpc.prepare``)."""
 
-    par: FloatArray  # the packed parameter vector
-    x_init: FloatArray  # [x, y, θ, s, d, v_prev, ω_prev]
+    par: FloatArray  # the packed parameter vector (``Layout``)
+    x_init: FloatArray  # [x, y, θ, v_prev, ω_prev]
+    stage: FloatArray  # (N+1, NSTAGE_P): anchor x, anchor y, φ, v_D per stage
     nb_xy: FloatArray  # (max_neighbours, N, 2) neighbour positions for k = 1..N
     neighbours_used: tuple[str, ...]
     s_m: float
@@ -192,6 +224,10 @@ class _Path:
     phi: FloatArray  # (M-1,)
     length: FloatArray  # (M-1,)
     tail: FloatArray = field(default_factory=lambda: np.zeros(0))  # length of the segments after i
+    cos_phi: FloatArray = field(default_factory=lambda: np.zeros(0))
+    sin_phi: FloatArray = field(default_factory=lambda: np.zeros(0))
+    cum_start: FloatArray = field(default_factory=lambda: np.zeros(0))  # path length up to segment i
+    table: FloatArray = field(default_factory=lambda: np.zeros((0, 6)))  # anchor x, y, φ, cos φ, sin φ, tail
 
     @classmethod
     def from_waypoints(cls, waypoints: FloatArray) -> _Path:
@@ -206,9 +242,12 @@ class _Path:
         d = np.diff(w, axis=0)
         length = np.linalg.norm(d, axis=1)
         tail = np.concatenate([np.cumsum(length[::-1])[::-1][1:], [0.0]])
+        phi = np.arctan2(d[:, 1], d[:, 0])
+        c, s = np.cos(phi), np.sin(phi)
         return cls(
-            waypoints=w, anchors=w[1:].copy(), starts=w[:-1].copy(),
-            phi=np.arctan2(d[:, 1], d[:, 0]), length=length, tail=tail,
+            waypoints=w, anchors=w[1:].copy(), starts=w[:-1].copy(), phi=phi, length=length, tail=tail,
+            cos_phi=c, sin_phi=s, cum_start=np.concatenate([[0.0], np.cumsum(length)[:-1]]),
+            table=np.column_stack([w[1:], phi, c, s, tail]),
         )
 
     @property
@@ -216,24 +255,42 @@ class _Path:
         return len(self.phi)
 
     def sd(self, i: int, xy: FloatArray) -> tuple[float, float]:
-        dx, dy = xy[0] - self.anchors[i, 0], xy[1] - self.anchors[i, 1]
-        c, s = math.cos(self.phi[i]), math.sin(self.phi[i])
+        dx, dy = float(xy[0] - self.anchors[i, 0]), float(xy[1] - self.anchors[i, 1])
+        c, s = float(self.cos_phi[i]), float(self.sin_phi[i])
         return dx * c + dy * s, -dx * s + dy * c
-
-    def seg_dist(self, i: int, xy: FloatArray) -> float:
-        a, b = self.starts[i], self.anchors[i]
-        t = float(np.clip(np.dot(xy - a, b - a) / (self.length[i] ** 2), 0.0, 1.0))
-        return float(np.linalg.norm(xy - (a + t * (b - a))))
 
     def advance(self, i: int, xy: FloatArray) -> int:
         """Segment index for a point, never going back from ``i``."""
-        while i < self.n_seg - 1:
-            s, _ = self.sd(i, xy)
-            if s >= 0.0 or self.seg_dist(i + 1, xy) < self.seg_dist(i, xy):
-                i += 1
-            else:
-                break
-        return i
+        return int(self.walk(i, xy[None, :])[0])
+
+    def walk(self, i0: int, pts: FloatArray) -> NDArray[np.int64]:
+        """Segment index of each point of ``pts`` (K, 2) in order, starting at ``i0`` and never going back:
+        move on while the point is past a segment's end or nearer to the next segment."""
+        n_seg = self.n_seg
+        if i0 >= n_seg - 1:  # the last segment (or the only one): nowhere further to go
+            return np.full(len(pts), i0, dtype=np.int64)
+        # Only the segments within reach of the points can be entered (vectorised over that window; twice
+        # the straight-line reach covers zigzagging paths).
+        far = float(np.max(np.linalg.norm(pts - self.starts[i0], axis=1)))
+        reach = 2.0 * (far + float(self.length[i0])) + 1.0
+        i_end = int(np.searchsorted(self.cum_start, self.cum_start[i0] + reach, side="right")) + 1
+        i_end = min(max(i_end, i0 + 2), n_seg)
+        a, b = self.starts[i0:i_end], self.anchors[i0:i_end]
+        rel = pts[:, None, :] - b[None, :, :]
+        s_all = (rel[..., 0] * self.cos_phi[i0:i_end] + rel[..., 1] * self.sin_phi[i0:i_end]).tolist()
+        ab = b - a
+        t = np.clip(np.einsum("kij,ij->ki", pts[:, None, :] - a[None, :, :], ab) / (self.length[i0:i_end] ** 2),
+                    0.0, 1.0)
+        near = a[None, :, :] + t[..., None] * ab[None, :, :]
+        dist = np.linalg.norm(pts[:, None, :] - near, axis=2).tolist()
+        out = np.empty(len(pts), dtype=np.int64)
+        j, last = 0, i_end - i0 - 1
+        for k in range(len(pts)):
+            sk, dk = s_all[k], dist[k]
+            while j < last and (sk[j] >= 0.0 or dk[j + 1] < dk[j]):
+                j += 1
+            out[k] = i0 + j
+        return out
 
     def remaining(self, i: int, xy: FloatArray) -> float:
         s, _ = self.sd(i, xy)
@@ -244,9 +301,9 @@ class Nmpc:
     """Path-following NMPC with soft collision constraints against higher-priority robots.
 
     Requires: a ``UnicycleModel`` and ``NmpcParams``; a path via ``set_path`` before ``step``.
-    Provides: ``step(x_m, y_m, yaw_rad, neighbours=...) -> NmpcResult``; the solver is built once in
-    the constructor and reused (every changing quantity is a parameter); warm start from the shifted
-    previous solution.
+    Provides: ``step(x_m, y_m, yaw_rad, neighbours=..., mode=...) -> NmpcResult``; the solvers are built once
+    in the constructor (the RTI function on first use) and reused (every changing quantity is a
+    parameter); warm start from the shifted previous solution.
     """
 
     def __init__(self, model: UnicycleModel, *, params: NmpcParams) -> None:
@@ -254,125 +311,41 @@ class Nmpc:
         self.params = params
         self._n = params.horizon_steps
         self._m = params.max_neighbours
-        self._build()
+        self._ocp: Ocp = build_ocp(model, params)
+        self._lay: Layout = self._ocp.layout
+        self._solvers: dict[str, ca.Function] = {}
+        self._solvers[params.solver] = self._make_solver(params.solver)
+        if params.solver == "fatrop":
+            self._solvers["fatrop_warm"] = self._make_solver("fatrop_warm")
+        if params.fallback_ipopt and params.solver != "ipopt":
+            self._solvers["ipopt"] = self._make_solver("ipopt")
+        self._rti: ca.Function | None = self._make_rti() if params.mode == "rti" else None
         self._path: _Path | None = None
         self._seg = 0
         self._u_prev = np.zeros(2)
-        self._x_warm: FloatArray | None = None
-        self._lam_g_warm: FloatArray | None = None
-        self._lam_x_warm: FloatArray | None = None
+        self._w_warm: FloatArray | None = None
+        self._lam_g_warm: ca.DM | None = None
+        self._lam_x_warm: ca.DM | None = None
+        self._rti_failures = 0
+        self._bounds = {k: ca.DM(v) for k, v in (("lbx", self._ocp.lbx), ("ubx", self._ocp.ubx),
+                                                  ("lbg", self._ocp.lbg), ("ubg", self._ocp.ubg))}
+        lay = self._lay
+        # Positions of the shifted previous prediction used as stage estimates 1..N (X_2..X_N, X_N again).
+        self._est_idx = lay.x_idx[np.r_[2 : self._n + 1, self._n], 0:2]
+        self._theta1_idx = int(lay.x_idx[1, 2])
+        self._k1 = np.arange(1, self._n + 1)
+        self._pos_idx = lay.x_idx[1:, 0:2]  # X_1..X_N positions
+        self._sig_idx = lay.u_idx[:, 2]
 
     # ------------------------------------------------------------------ build
-    def _build(self) -> None:
-        p, n, m = self.params, self._n, self._m
-        model = self.model
-        nvar = (n + 1) * NX + n * NU
-        w = ca.SX.sym("w", nvar)
-        np_par = (n + 1) * NSTAGE_P + 2 * m * n + NX
-        par = ca.SX.sym("p", np_par)
-
-        def xk(k: int) -> ca.SX:
-            o = k * (NX + NU)
-            return w[o : o + NX]
-
-        def uk(k: int) -> ca.SX:
-            o = k * (NX + NU) + NX
-            return w[o : o + NU]
-
-        def stage_p(k: int) -> ca.SX:
-            o = k * NSTAGE_P
-            return par[o : o + NSTAGE_P]
-
-        def nb_xy(k: int, j: int) -> ca.SX:  # k = 1..n
-            o = (n + 1) * NSTAGE_P + 2 * (j * n + (k - 1))
-            return par[o : o + 2]
-
-        x_init = par[np_par - NX :]
-        r2 = (p.delta_m + p.safety_margin_m) ** 2
-        g: list[ca.SX] = []
-        lbg: list[float] = []
-        ubg: list[float] = []
-        eq: list[bool] = []
-        cost: ca.SX = ca.SX(0)
-        for k in range(n + 1):
-            x = xk(k)
-            sp = stage_p(k)
-            if k > 0:
-                cost += p.w_lateral * x[4] ** 2
-            if k == n:
-                break
-            u = uk(k)
-            v, om, sig = u[0], u[1], u[2]
-            # Eq. 11: projected speed on the path tracks v_D; d is kept small (d_k for k >= 1 above).
-            cost += p.w_progress * (v * ca.cos(x[2] - sp[2]) - sp[3]) ** 2
-            cost += p.w_input_rate * ((v - x[5]) ** 2 + (om - x[6]) ** 2) + p.w_omega * om**2
-            cost += p.w_slack_l1 * sig + p.w_slack_l2 * sig**2
-            # Eq. 8-9 then the frame change to the next stage's segment.
-            q_next = model.step(x[:5], u[:2], sp[2], p.dtau_s)
-            spn = stage_p(k + 1)
-            sd_next = model.reframe(q_next[3:5], sp[0:2], sp[2], spn[0:2], spn[2])
-            x_next = ca.vertcat(q_next[:3], sd_next, v, om)
-            g.append(xk(k + 1) - x_next)
-            lbg += [0.0] * NX
-            ubg += [0.0] * NX
-            eq += [True] * NX
-            # Stage-0 path constraint: the measured initial state (after stage 0's dynamics rows,
-            # as fatrop's stage layout requires).
-            if k == 0:
-                g.append(x - x_init)
-                lbg += [0.0] * NX
-                ubg += [0.0] * NX
-                eq += [True] * NX
-            # Eq. 10 (a_x, ω̇) and Eq. 7 (a_y) as path constraints of stage k.
-            g.append(ca.vertcat((v - x[5]) / p.dtau_s, (om - x[6]) / p.dtau_s, v * om))
-            lbg += [-p.a_x_max_mps2, -p.omega_dot_max_radps2, -p.a_y_max_mps2]
-            ubg += [p.a_x_max_mps2, p.omega_dot_max_radps2, p.a_y_max_mps2]
-            eq += [False] * 3
-            # Eq. 13, softened: position at k+1 expressed through (x_k, u_k) keeps it a stage-k constraint.
-            for j in range(m):
-                dxy = q_next[0:2] - nb_xy(k + 1, j)
-                g.append(ca.sumsqr(dxy) + sig)
-                lbg.append(r2)
-                ubg.append(ca.inf)
-                eq.append(False)
-        gg = ca.vertcat(*g)
-        nlp: dict[str, Any] = {"x": w, "p": par, "f": cost, "g": gg}
-        self._lbg = np.array(lbg)
-        self._ubg = np.array(ubg)
-        v_min = -p.v_max_mps if p.allow_reverse else 0.0
-        lbx = np.full(nvar, -np.inf)
-        ubx = np.full(nvar, np.inf)
-        for k in range(n):
-            o = k * (NX + NU) + NX
-            lbx[o : o + NU] = [v_min, -p.omega_max_radps, 0.0]
-            ubx[o : o + NU] = [p.v_max_mps, p.omega_max_radps, np.inf]
-        self._lbx, self._ubx = lbx, ubx
-        self._nvar = nvar
-        self._np = np_par
-        self._solvers: dict[str, ca.Function] = {}
-        self._nlp = nlp
-        self._eq = eq
-        self._solvers[p.solver] = self._make_solver(p.solver)
-        if p.solver == "fatrop":
-            self._solvers["fatrop_warm"] = self._make_solver("fatrop_warm")
-        if p.fallback_ipopt and p.solver != "ipopt":
-            self._solvers["ipopt"] = self._make_solver("ipopt")
-
     def _make_solver(self, name: str) -> ca.Function:
-        p, n = self.params, self._n
+        p, ocp = self.params, self._ocp
         if name in ("fatrop", "fatrop_warm"):
             mu, push = (p.mu_init, p.bound_push) if name == "fatrop_warm" else (1e-1, 1e-2)
-            ng = []
-            per = 3 + self._m
-            for k in range(n + 1):
-                ng.append((NX if k == 0 else 0) + (per if k < n else 0))
             opts: dict[str, Any] = {
                 "structure_detection": "manual",
-                "nx": [NX] * (n + 1),
-                "nu": [NU] * n + [0],
-                "ng": ng,
-                "N": n,
-                "equality": self._eq,
+                **ocp.structure,
+                "equality": ocp.equality,
                 "expand": True,
                 "print_time": False,
                 "error_on_fail": False,
@@ -385,7 +358,7 @@ class Nmpc:
                     **dict(p.fatrop_options),
                 },
             }
-            return ca.nlpsol(f"nmpc_{name}", "fatrop", self._nlp, opts)
+            return ca.nlpsol(f"nmpc_{name}", "fatrop", ocp.nlp, opts)
         opts_ipopt: dict[str, Any] = {
             "expand": True,
             "print_time": False,
@@ -403,21 +376,32 @@ class Nmpc:
                 "hessian_approximation": "exact",
             },
         }
-        return ca.nlpsol("nmpc_ipopt", "ipopt", self._nlp, opts_ipopt)
+        return ca.nlpsol("nmpc_ipopt", "ipopt", ocp.nlp, opts_ipopt)
+
+    def _make_rti(self) -> ca.Function:
+        p = self.params
+        qp_opts = dict(p.rti_qp_options)
+        if p.rti_qp_solver == "hpipm" and "hpipm" not in qp_opts:
+            # Absolute-residual speed mode with tolerances a real-time iteration needs (not 1e-8).
+            tol = 1e-5
+            qp_opts["hpipm"] = {"mode": "speed_abs", "res_g_max": tol, "res_b_max": tol, "res_d_max": tol,
+                                "res_m_max": tol}
+        return self._ocp.make_rti(p.rti_qp_solver, qp_options=qp_opts)
 
     # ------------------------------------------------------------------ path and state
     def set_path(self, waypoints_xy_m: FloatArray | Sequence[Sequence[float]]) -> None:
         """Set the path to follow (world waypoints, last one the goal); resets the warm start."""
         self._path = _Path.from_waypoints(np.asarray(waypoints_xy_m, dtype=float))
         self._seg = 0
-        self._x_warm = None
-        self._lam_g_warm = None
-        self._lam_x_warm = None
+        self._forget()
 
     def reset(self, *, v_mps: float = 0.0, omega_radps: float = 0.0) -> None:
         """Forget the warm start and set the previously applied command."""
         self._u_prev = np.array([v_mps, omega_radps], dtype=float)
-        self._x_warm = None
+        self._forget()
+
+    def _forget(self) -> None:
+        self._w_warm = None
         self._lam_g_warm = None
         self._lam_x_warm = None
 
@@ -434,7 +418,12 @@ class Nmpc:
     @property
     def parameter_size(self) -> int:
         """Length of the packed parameter vector (``Prepared.par``)."""
-        return self._np
+        return self._lay.npar
+
+    @property
+    def ocp(self) -> Ocp:
+        """The optimal control problem this controller solves (for baselines that solve the same one)."""
+        return self._ocp
 
     # ------------------------------------------------------------------ step
     def step(
@@ -445,71 +434,133 @@ class Nmpc:
         *,
         neighbours: Sequence[NeighbourPrediction] = (),
         solver: str | None = None,
+        mode: NmpcMode | None = None,
     ) -> NmpcResult:
         """One tick (steps B-C/E): solve from the measured posture, return u*(0) and Q*.
 
         ``neighbours``: predictions of higher-priority robots aligned with this tick; those within
         ``neighbour_radius_m`` (nearest first, at most ``max_neighbours``) become constraints.
-        Never raises for solver trouble: a failure returns ``FAILED_BRAKING`` with a braking command.
+        ``mode`` overrides ``NmpcParams.mode`` for this tick. Never raises for solver trouble: a failure
+        returns ``FAILED_BRAKING`` with a braking command.
         """
         if self._path is None:
             raise ControlError("Nmpc.step called before set_path")
-        p, n, path = self.params, self._n, self._path
+        p = self.params
         if not all(math.isfinite(float(a)) for a in (x_m, y_m, yaw_rad)):
-            bad = np.array([x_m, y_m, yaw_rad, 0.0, 0.0, self._u_prev[0], self._u_prev[1]], dtype=float)
+            bad = np.array([x_m, y_m, yaw_rad, self._u_prev[0], self._u_prev[1]], dtype=float)
             return self._brake(bad, 0.0, solver or p.solver, {}, "non-finite posture", math.nan,
                                math.nan, math.nan, ())
-        pr = self.prepare(x_m, y_m, yaw_rad, neighbours=neighbours)
-        par, x_init, nb_xy, used = pr.par, pr.x_init, pr.nb_xy, pr.neighbours_used
-        s0, d0, xy0, u_prev = pr.s_m, pr.d_m, pr.xy_m, x_init[5:7]
-        name = solver or p.solver
-        warm = self._x_warm is not None
         t0 = time.perf_counter()
+        pr = self.prepare(x_m, y_m, yaw_rad, neighbours=neighbours)
+        fallback_reason = ""
+        if (mode or p.mode) == "rti":
+            if self._w_warm is None:
+                fallback_reason = "no previous solution"
+            else:
+                res, fallback_reason = self._step_rti(pr, t0)
+                if res is not None:
+                    return res
+        return self._step_full(pr, t0, solver or p.solver, fallback_reason)
+
+    def _step_full(self, pr: Prepared, t0: float, name: str, rti_fallback: str) -> NmpcResult:
+        p, path = self.params, self._path
+        assert path is not None
+        par, x_init, used = pr.par, pr.x_init, pr.neighbours_used
+        warm = self._w_warm is not None
         # The primary solver (fatrop: a warm-start variant with a small initial barrier); on failure
         # the cold variant from a cold guess, then ipopt (cold) if the fallback is enabled.
         first = name + "_warm" if (name == "fatrop" and warm) else name
-        sol, stats, msg = self._solve(first, self._initial_guess(x_init, nb_xy, par), par)
+        sol, stats, msg = self._solve(first, self._initial_guess(pr), par)
         fallback = False
         if sol is None and first != name:
-            sol, stats, msg2 = self._solve(name, self._initial_guess(x_init, nb_xy, par, cold=True), par)
+            sol, stats, msg2 = self._solve(name, self._initial_guess(pr, cold=True), par)
             msg = msg if sol is None else msg + "; cold retry ok"
             msg = msg + "; " + msg2 if msg2 else msg
         if sol is None and p.fallback_ipopt and name != "ipopt":
-            sol, stats, msg2 = self._solve("ipopt", self._initial_guess(x_init, nb_xy, par, cold=True), par)
+            sol, stats, msg2 = self._solve("ipopt", self._initial_guess(pr, cold=True), par)
             fallback = sol is not None
             msg = msg + ("; ipopt: " + msg2 if sol is None else "")
             name = "ipopt"
-        dt = time.perf_counter() - t0
-        rem0 = path.remaining(self._seg, xy0)
+        if rti_fallback:
+            msg = f"rti fallback: {rti_fallback}" + ("; " + msg if msg else "")
         if sol is None:
-            return self._brake(x_init, dt, name, stats, msg, rem0, s0, d0, used)
+            dt = time.perf_counter() - t0
+            rem0 = path.remaining(self._seg, pr.xy_m)
+            return self._brake(x_init, dt, name, stats, msg, rem0, pr.s_m, pr.d_m, used, rti_fallback)
         wopt = np.asarray(sol["x"], dtype=float).ravel()
-        self._x_warm = wopt
-        self._lam_g_warm = np.asarray(sol["lam_g"], dtype=float).ravel()
-        self._lam_x_warm = np.asarray(sol["lam_x"], dtype=float).ravel()
-        states = self._x_warm_states()
-        inputs = self._warm_inputs()
-        v_cmd, om_cmd = float(inputs[0, 0]), float(inputs[0, 1])
-        # Clip to the bounds (solver tolerance) so the model-side limits hold to 1e-9.
-        dv, dom = p.a_x_max_mps2 * p.dtau_s, p.omega_dot_max_radps2 * p.dtau_s
-        v_cmd = float(np.clip(v_cmd, u_prev[0] - dv, u_prev[0] + dv))
-        om_cmd = float(np.clip(om_cmd, u_prev[1] - dom, u_prev[1] + dom))
-        v_cmd = float(np.clip(v_cmd, -p.v_max_mps, p.v_max_mps))
-        om_cmd = float(np.clip(om_cmd, -p.omega_max_radps, p.omega_max_radps))
-        if abs(v_cmd * om_cmd) > p.a_y_max_mps2:
-            om_cmd = math.copysign(p.a_y_max_mps2 / max(abs(v_cmd), 1e-9), om_cmd)
-        self._u_prev = np.array([v_cmd, om_cmd])
-        slack = float(np.max(inputs[:, 2])) if n > 0 else 0.0
+        self._w_warm = wopt
+        self._lam_g_warm = sol["lam_g"]  # kept as DM: only an ipopt fallback reads them
+        self._lam_x_warm = sol["lam_x"]
+        inputs = self._lay.inputs(wopt)
+        slack = float(np.max(inputs[:, 2]))
         status = NmpcStatus.OK_SLACK if slack > 1e-4 else NmpcStatus.OK
         if fallback:
             status = NmpcStatus.OK_FALLBACK
+        return self._result(pr, t0, self._lay.states(wopt)[:, :3], inputs, status=status,
+                            iterations=int(stats.get("iter_count", -1)), solver=name,
+                            solver_status=_status_of(stats), slack=slack, message=msg, mode="full",
+                            rti_fallback=rti_fallback)
+
+    def _step_rti(self, pr: Prepared, t0: float) -> tuple[NmpcResult | None, str]:
+        """One real-time iteration; ``(None, reason)`` when its result is not accepted."""
+        p = self.params
+        if self._rti is None:
+            self._rti = self._make_rti()
+        w_lin = self._initial_guess(pr)
+        try:
+            out = self._rti(w_lin, pr.par)
+        except RuntimeError as err:  # the QP failed (error_on_fail) or an evaluation error
+            self._rti_failures += 1
+            return None, f"qp failed ({str(err).strip().splitlines()[-1][:120]})"
+        w_new = np.asarray(out[0], dtype=float).ravel()
+        roll = np.asarray(out[1], dtype=float)
+        ay_excess, clearance, slack = float(out[2]), float(out[3]), float(out[4])
+        if not (np.all(np.isfinite(w_new)) and np.all(np.isfinite(roll))):
+            return None, "non-finite qp result"
+        if slack > 1e-4:
+            return None, f"collision slack {slack:.2g} m^2 needed"
+        if ay_excess > p.rti_ay_tol_mps2:
+            return None, f"|v w| exceeds a_y by {ay_excess:.3f} m/s^2"
+        if clearance < p.rti_min_clearance_m:
+            return None, f"rollout clearance {clearance:.3f} m beyond delta"
+        inputs = self._lay.inputs(w_new)
+        states = self._lay.states(w_new)
+        states[:, :3] = roll  # the iterate made consistent with the model (its own linearisation defects)
+        w_new[self._lay.x_idx] = states
+        self._w_warm = w_new
+        self._lam_g_warm = self._lam_x_warm = None  # an ipopt fallback must not start from stale multipliers
+        return self._result(pr, t0, roll, inputs, status=NmpcStatus.OK, iterations=1,
+                            solver=f"rti-{p.rti_qp_solver}", solver_status="SOLVER_RET_SUCCESS",
+                            slack=slack, message="", mode="rti", rti_fallback=""), ""
+
+    def _result(self, pr: Prepared, t0: float, xyth: FloatArray, inputs: FloatArray, *, status: NmpcStatus,
+                iterations: int, solver: str, solver_status: str, slack: float, message: str,
+                mode: NmpcMode, rti_fallback: str) -> NmpcResult:
+        p = self.params
+        assert self._path is not None
+        u_prev = pr.x_init[3:5]
+        v_cmd, om_cmd = float(inputs[0, 0]), float(inputs[0, 1])
+        # Clip to the bounds (solver tolerance) so the model-side limits hold to 1e-9.
+        dv, dom = p.a_x_max_mps2 * p.dtau_s, p.omega_dot_max_radps2 * p.dtau_s
+        v_cmd = min(max(v_cmd, u_prev[0] - dv), u_prev[0] + dv)
+        om_cmd = min(max(om_cmd, u_prev[1] - dom), u_prev[1] + dom)
+        v_cmd = min(max(v_cmd, -p.v_max_mps), p.v_max_mps)
+        om_cmd = min(max(om_cmd, -p.omega_max_radps), p.omega_max_radps)
+        if abs(v_cmd * om_cmd) > p.a_y_max_mps2:
+            om_cmd = math.copysign(p.a_y_max_mps2 / max(abs(v_cmd), 1e-9), om_cmd)
+        self._u_prev = np.array([v_cmd, om_cmd])
+        # (s, d) of each predicted position in its stage's segment frame.
+        st = pr.stage
+        rel_x, rel_y = xyth[:, 0] - st[:, 0], xyth[:, 1] - st[:, 1]
+        c, s = np.cos(st[:, 2]), np.sin(st[:, 2])
+        states = np.column_stack([xyth, rel_x * c + rel_y * s, -rel_x * s + rel_y * c])
+        rem0 = self._path.remaining(self._seg, pr.xy_m)
         return NmpcResult(
-            status=status, v_mps=v_cmd, omega_radps=om_cmd,
-            predicted_states=states[:, :5].copy(), predicted_inputs=inputs[:, :2].copy(),
-            solve_time_s=dt, iterations=int(stats.get("iter_count", -1)), solver=name,
-            solver_status=_status_of(stats),
-            slack_max_m2=slack, segment_index=self._seg, s_m=s0, d_m=d0, remaining_m=rem0,
-            neighbours_used=used, message=msg,
+            status=status, v_mps=v_cmd, omega_radps=om_cmd, predicted_states=states,
+            predicted_inputs=inputs[:, :2].copy(), solve_time_s=time.perf_counter() - t0, iterations=iterations,
+            solver=solver, solver_status=solver_status, slack_max_m2=slack, segment_index=self._seg,
+            s_m=pr.s_m, d_m=pr.d_m, remaining_m=rem0, neighbours_used=pr.neighbours_used, message=message,
+            mode=mode, rti_fallback=rti_fallback,
         )
 
     def prepare(
@@ -529,46 +580,45 @@ class Nmpc:
         """
         if self._path is None:
             raise ControlError("Nmpc.prepare called before set_path")
-        p, n, path = self.params, self._n, self._path
+        p, n, path, lay = self.params, self._n, self._path, self._lay
         xy0 = np.array([x_m, y_m], dtype=float)
-        self._seg = path.advance(self._seg, xy0)
         # Position estimates per stage: the shifted previous prediction (the current posture first).
-        est = np.repeat(xy0[None, :], n + 1, axis=0)
+        est = np.empty((n + 1, 2))
+        est[0] = xy0
+        prev_theta: float | None = None
         if estimate_xy_m is not None:
             pred = np.asarray(estimate_xy_m, dtype=float)[:, :2]
             est[1:n] = pred[2 : n + 1]
             est[n] = pred[n]
-        elif self._x_warm is not None:
-            xs = self._x_warm_states()
-            est[1:n] = xs[2 : n + 1, :2]
-            est[n] = xs[n, :2]
-        segs = np.empty(n + 1, dtype=int)
-        i = self._seg
-        stage = np.empty((n + 1, NSTAGE_P))
+        elif self._w_warm is not None:
+            est[1:] = self._w_warm[self._est_idx]
+            prev_theta = float(self._w_warm[self._theta1_idx])
+        else:
+            est[1:] = xy0
+        segs = path.walk(self._seg, est)
+        self._seg = seg0 = int(segs[0])
+        tab = path.table[segs]
+        rel = est - tab[:, 0:2]
+        rem = tab[:, 5] - (rel[:, 0] * tab[:, 3] + rel[:, 1] * tab[:, 4])
         a_dec = p.goal_decel_fraction * p.a_x_max_mps2
-        for k in range(n + 1):
-            i = path.advance(i, est[k]) if k > 0 else i
-            segs[k] = i
-            rem = path.remaining(i, est[k])
-            vd = min(p.v_desired_mps, math.sqrt(2.0 * a_dec * abs(rem)))
-            stage[k] = [path.anchors[i, 0], path.anchors[i, 1], path.phi[i], vd if rem > 0 else 0.0]
-        s0, d0 = path.sd(self._seg, xy0)
-        u_prev = np.clip(
-            self._u_prev,
-            [-p.v_max_mps if p.allow_reverse else 0.0, -p.omega_max_radps],
-            [p.v_max_mps, p.omega_max_radps],
-        )
-        # The measured heading, unwrapped near the path angle so that cos/sin stay smooth.
-        phi0 = path.phi[self._seg]
-        th0 = phi0 + math.atan2(math.sin(yaw_rad - phi0), math.cos(yaw_rad - phi0))
-        x_init = np.array([x_m, y_m, th0, s0, d0, u_prev[0], u_prev[1]])
-        nb_par, used = self._neighbour_params(xy0, neighbours)
-        par = np.concatenate([stage.ravel(), nb_par, x_init])
-        return Prepared(
-            par=par, x_init=x_init, nb_xy=nb_par.reshape(self._m, n, 2), neighbours_used=used,
-            s_m=s0, d_m=d0, xy_m=xy0,
-        )
-
+        par = np.empty(lay.npar)
+        stage = par[: lay.nb_offset].reshape(n + 1, NSTAGE_P)
+        stage[:, 0:3] = tab[:, 0:3]
+        stage[:, 3] = np.minimum(p.v_desired_mps, np.sqrt(2.0 * a_dec * np.abs(rem))) * (rem > 0.0)
+        s0, d0 = path.sd(seg0, xy0)
+        v_lo = -p.v_max_mps if p.allow_reverse else 0.0
+        u_prev = (min(max(float(self._u_prev[0]), v_lo), p.v_max_mps),
+                  min(max(float(self._u_prev[1]), -p.omega_max_radps), p.omega_max_radps))
+        # The measured heading, unwrapped near the previous prediction's (continuity of the warm start), or
+        # near the path angle, so that cos/sin stay smooth.
+        ref = prev_theta if prev_theta is not None else float(path.phi[seg0])
+        th0 = ref + math.atan2(math.sin(yaw_rad - ref), math.cos(yaw_rad - ref))
+        x_init = par[lay.x_init_offset :]
+        x_init[:] = (x_m, y_m, th0, u_prev[0], u_prev[1])
+        nb = par[lay.nb_offset : lay.x_init_offset].reshape(self._m, n, 2)
+        used = self._neighbour_params(xy0, neighbours, nb)
+        return Prepared(par=par, x_init=x_init, stage=stage, nb_xy=nb, neighbours_used=used, s_m=s0, d_m=d0,
+                        xy_m=xy0)
 
     def note_applied(self, v_mps: float, omega_radps: float) -> None:
         """Tell the controller that a different command was applied (e.g. an override)."""
@@ -579,7 +629,7 @@ class Nmpc:
         solver = self._solvers.get(name)
         if solver is None:
             solver = self._solvers[name] = self._make_solver(name)
-        kw: dict[str, Any] = dict(x0=x0, p=par, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
+        kw: dict[str, Any] = dict(x0=x0, p=par, **self._bounds)
         if self._lam_g_warm is not None and name == "ipopt":
             kw["lam_g0"] = self._lam_g_warm
             kw["lam_x0"] = self._lam_x_warm
@@ -588,106 +638,97 @@ class Nmpc:
         except RuntimeError as err:  # CasADi raises RuntimeError on evaluation errors
             return None, {}, f"{name}: {err}"
         stats = solver.stats()
-        wopt = np.asarray(sol["x"], dtype=float).ravel()
-        if not stats.get("success", False) or not np.all(np.isfinite(wopt)):
+        if not stats.get("success", False) or not np.all(np.isfinite(np.asarray(sol["x"]))):
             return None, stats, f"{name}: {_status_of(stats)}"
         return sol, stats, ""
 
-    def _x_warm_states(self) -> FloatArray:
-        assert self._x_warm is not None
-        n = self._n
-        idx = np.arange(n + 1)[:, None] * (NX + NU) + np.arange(NX)[None, :]
-        states: FloatArray = self._x_warm[idx]
-        return states
-
-    def _warm_inputs(self) -> FloatArray:
-        assert self._x_warm is not None
-        n = self._n
-        idx = np.arange(n)[:, None] * (NX + NU) + NX + np.arange(NU)[None, :]
-        inputs: FloatArray = self._x_warm[idx]
-        return inputs
-
-    def _initial_guess(
-        self, x_init: FloatArray, nb_xy: FloatArray, par: FloatArray, *, cold: bool = False
-    ) -> FloatArray:
-        n, p = self._n, self.params
-        w0 = np.zeros(self._nvar)
-        if self._x_warm is not None and not cold:
-            xs = self._x_warm_states()
-            us = self._warm_inputs()
-            xs = np.vstack([xs[1:], xs[-1:]])
-            us = np.vstack([us[1:], us[-1:]])
-            xs[0] = x_init
+    def _initial_guess(self, pr: Prepared, *, cold: bool = False) -> FloatArray:
+        n, p, lay = self._n, self.params, self._lay
+        r2 = (p.delta_m + p.safety_margin_m) ** 2
+        if self._w_warm is not None and not cold:
+            # Shift the interleaved [X_0, U_0, ..., X_N] by one stage (the last input and state repeated).
+            w, sw, xn = self._w_warm, NX + NU, n * (NX + NU)
+            w0 = np.empty_like(w)
+            w0[: xn - sw] = w[sw:xn]
+            w0[xn - sw : xn - NU] = w[xn:]
+            w0[xn - NU : xn] = w[xn - NU : xn]
+            w0[xn:] = w[xn:]
+            w0[:NX] = pr.x_init
+            if self._m > 0:
+                d2 = np.min(np.sum((w0[self._pos_idx][None, :, :] - pr.nb_xy) ** 2, axis=2), axis=0)
+                w0[self._sig_idx] = np.maximum(r2 - d2, 0.0) * 1.01
+            return w0
         else:
             # Cold: roll the model out straight ahead, speeding up within a_x towards each stage's v_D.
-            stage = par[: (n + 1) * NSTAGE_P].reshape(n + 1, NSTAGE_P)
+            stage = pr.stage
             xs = np.empty((n + 1, NX))
             us = np.zeros((n, NU))
-            xs[0] = x_init
-            v = float(x_init[5])
+            xs[0] = pr.x_init
+            v = float(pr.x_init[3])
             dv = 0.9 * p.a_x_max_mps2 * p.dtau_s
             r_m = p.delta_m + p.safety_margin_m
+            nb_xy = pr.nb_xy
             for k in range(n):
-                v_try = float(np.clip(stage[k, 3], v - dv, v + dv))
-                q = self.model.step_np(xs[k, :5], np.array([v_try, 0.0]), float(stage[k, 2]), p.dtau_s)
+                x, y, th = float(xs[k, 0]), float(xs[k, 1]), float(xs[k, 2])
+                v_try = min(max(float(stage[k, 3]), v - dv), v + dv)
+                nxt = np.array([x + p.dtau_s * v_try * math.cos(th), y + p.dtau_s * v_try * math.sin(th)])
                 if self._m > 0:
                     d_now = float(np.min(np.linalg.norm(nb_xy[:, k] - xs[k, :2], axis=1)))
-                    d_next = float(np.min(np.linalg.norm(nb_xy[:, k] - q[:2], axis=1)))
+                    d_next = float(np.min(np.linalg.norm(nb_xy[:, k] - nxt, axis=1)))
                     if d_next < r_m and d_next < d_now:  # do not guess a path into a neighbour: brake
-                        v_try = float(np.clip(0.0, v - dv, v + dv))
-                        q = self.model.step_np(xs[k, :5], np.array([v_try, 0.0]), float(stage[k, 2]), p.dtau_s)
+                        v_try = min(max(0.0, v - dv), v + dv)
+                        nxt = np.array([x + p.dtau_s * v_try * math.cos(th), y + p.dtau_s * v_try * math.sin(th)])
                 v = v_try
                 us[k, 0] = v
-                sd = self.model.path_coords_np(q[0], q[1], stage[k + 1, :2], float(stage[k + 1, 2]))
-                xs[k + 1] = [q[0], q[1], q[2], sd[0], sd[1], v, 0.0]
+                xs[k + 1] = [nxt[0], nxt[1], th, v, 0.0]
         # Slack guess that makes every collision constraint hold at the guessed positions.
         if self._m > 0:
-            r2 = (self.params.delta_m + self.params.safety_margin_m) ** 2
-            d2 = np.min(np.sum((xs[None, 1:, :2] - nb_xy) ** 2, axis=2), axis=0)
+            d2 = np.min(np.sum((xs[None, 1:, :2] - pr.nb_xy) ** 2, axis=2), axis=0)
             us[:, 2] = np.maximum(r2 - d2, 0.0) * 1.01
-        for k in range(n + 1):
-            o = k * (NX + NU)
-            w0[o : o + NX] = xs[k]
-            if k < n:
-                w0[o + NX : o + NX + NU] = us[k]
-        return w0
+        return lay.pack(xs, us)
 
     def _neighbour_params(
-        self, xy0: FloatArray, neighbours: Sequence[NeighbourPrediction]
-    ) -> tuple[FloatArray, tuple[str, ...]]:
+        self, xy0: FloatArray, neighbours: Sequence[NeighbourPrediction], out: FloatArray
+    ) -> tuple[str, ...]:
+        """Fill ``out`` (max_neighbours, N, 2) with the nearest neighbours' positions for k = 1..N (unused slots
+        parked far away); returns the ids used."""
         n, m = self._n, self._m
-        out = np.empty((m, n, 2))
         cand = []
+        radius = self.params.neighbour_radius_m
+        x0, y0 = float(xy0[0]), float(xy0[1])
         for nb in neighbours:
             xy = np.asarray(nb.xy_m, dtype=float)
-            if xy.ndim != 2 or xy.shape[0] == 0 or not np.all(np.isfinite(xy[:, :2])):
+            if xy.ndim != 2 or xy.shape[0] == 0:
                 continue
-            xy = xy[min(max(int(nb.shift_steps), 0), len(xy) - 1) :]
-            dist = float(np.linalg.norm(xy[0, :2] - xy0))
-            if dist <= self.params.neighbour_radius_m:
-                cand.append((dist, nb.robot_id, xy[:, :2]))
+            xy = xy[min(max(int(nb.shift_steps), 0), len(xy) - 1) :, :2]
+            dist = math.hypot(float(xy[0, 0]) - x0, float(xy[0, 1]) - y0)
+            if dist <= radius and math.isfinite(float(xy.sum())):
+                cand.append((dist, nb.robot_id, xy))
         cand.sort(key=lambda c: c[0])
         used = []
         for j in range(m):
             if j < len(cand):
                 xy = cand[j][2]
-                idx = np.minimum(np.arange(1, n + 1), len(xy) - 1)
-                out[j] = xy[idx]
+                if len(xy) > n:
+                    out[j] = xy[1 : n + 1]
+                else:
+                    out[j] = xy[np.minimum(self._k1, len(xy) - 1)]
                 used.append(cand[j][1])
             else:
-                out[j] = xy0 + FAR_M * (j + 1)
-        return out.ravel(), tuple(used)
+                out[j] = (x0 + FAR_M, y0 + FAR_M)
+        return tuple(used)
 
     def _brake(
         self, x_init: FloatArray, dt: float, name: str, stats: dict[str, Any], msg: str,
-        rem: float, s0: float, d0: float, used: tuple[str, ...],
+        rem: float, s0: float, d0: float, used: tuple[str, ...], rti_fallback: str = "",
     ) -> NmpcResult:
         p, n = self.params, self._n
-        v_prev, om_prev = float(x_init[5]), float(x_init[6])
+        v_prev, om_prev = float(x_init[3]), float(x_init[4])
         dv = p.a_x_max_mps2 * p.dtau_s
         dom = p.omega_dot_max_radps2 * p.dtau_s
-        q = x_init[:5].copy()
         phi = float(self._path.phi[self._seg]) if self._path is not None else 0.0
+        q = np.array([x_init[0], x_init[1], x_init[2], s0 if math.isfinite(s0) else 0.0,
+                      d0 if math.isfinite(d0) else 0.0])
         states = [q.copy()]
         inputs = []
         v, om = v_prev, om_prev
@@ -699,14 +740,12 @@ class Nmpc:
             states.append(q.copy())
         v_cmd, om_cmd = inputs[0]
         self._u_prev = np.array([v_cmd, om_cmd])
-        self._x_warm = None
-        self._lam_g_warm = None
-        self._lam_x_warm = None
+        self._forget()
         return NmpcResult(
             status=NmpcStatus.FAILED_BRAKING, v_mps=v_cmd, omega_radps=om_cmd,
             predicted_states=np.array(states), predicted_inputs=np.array(inputs),
             solve_time_s=dt, iterations=int(stats.get("iter_count", -1)), solver=name,
             solver_status=_status_of(stats),
             slack_max_m2=float("nan"), segment_index=self._seg, s_m=s0, d_m=d0, remaining_m=rem,
-            neighbours_used=used, message=msg or "solver failed",
+            neighbours_used=used, message=msg or "solver failed", rti_fallback=rti_fallback,
         )
