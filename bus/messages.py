@@ -169,6 +169,12 @@ class RobotState(Message):
     t_s: float
     odometer_m: float = 0.0
     detail: str = ""
+    # The wait-for graph (agents/robot/stall.py): the robot standing at my goal, what the goal is, where, and
+    # since when (simulated s) I wait for it; None when I am not waiting for anyone.
+    waiting_for: Id | None = None
+    waiting_on: str = ""
+    waiting_goal_m: tuple[float, float] | None = None
+    waiting_since_s: float | None = None
 
 
 class MachineState(Message):

@@ -34,7 +34,7 @@ from blackboard.client import Blackboard
 from blackboard.memory import serving_blackboard
 from blackboard.store import Store
 from bus.memory import MemoryBus, MemoryNetwork
-from bus.messages import OrderState, Posture, TaskRecord
+from bus.messages import AgentEvent, OrderState, Posture, TaskRecord
 from bus.session import BusSettings
 from fabcore.scenario import Machine, Scenario, Station
 from plant.node import PlantNode, PlantNodeSettings
@@ -72,6 +72,10 @@ class InProcessResult:
     faults: list[FaultRecord] = field(default_factory=list)
     final_postures: dict[str, Posture] = field(default_factory=dict)
     dock_crowd: dict[str, int] = field(default_factory=dict)  # most robots on one dock at once, per place
+    events: list[AgentEvent] = field(default_factory=list)  # every agent event of the run, in order
+
+    def agent_events(self, what: str) -> list[AgentEvent]:
+        return [e for e in self.events if e.what == what]
 
     @property
     def all_orders_done(self) -> bool:
@@ -264,9 +268,18 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
     try:
         node = PlantNode(plant_bus, sim, scenario, settings=PlantNodeSettings(
             bus=BusSettings(site=site), mode="lockstep", max_rtf=st.max_rtf, max_sim_s=st.max_sim_s,
-            wait_for_robots_s=60.0))
+            wait_for_agents=True, wait_for_agents_s=60.0))
         orders_sub = observer.subscribe(observer.keys.all_states("order"), OrderState, mode="latest")
         clock_sub = observer.subscribe(observer.keys.clock(), mode="latest")
+        events: list[AgentEvent] = []
+        events_sub = observer.subscribe_raw(observer.keys.all_events())
+
+        async def collect_events() -> None:
+            while True:
+                raw = await events_sub.next_raw()
+                with contextlib.suppress(ValueError):
+                    ev = AgentEvent.model_validate_json(raw.payload)
+                    events.append(ev)
 
         async def until_orders_end() -> None:
             async for r in orders_sub:
@@ -295,6 +308,7 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
             plant_task = tg.create_task(node.run())
             waiter = tg.create_task(until_orders_end())
             injector = tg.create_task(inject(tg))
+            collector = tg.create_task(collect_events())
             done, _ = await asyncio.wait({plant_task, waiter}, return_when=asyncio.FIRST_COMPLETED)
             timed_out = waiter not in done
             injector.cancel()
@@ -307,6 +321,7 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
                                 break
             plant_task.cancel()
             waiter.cancel()
+            collector.cancel()
             if cell.slots["blackboard"].task is None:  # the blackboard is down: bring it back to read it out
                 cell.slots["blackboard"].start(tg)
                 await observer.wait_alive([observer.keys.alive("blackboard", "bb")], timeout_s=10)
@@ -322,7 +337,8 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
     return InProcessResult(scenario=scenario, orders=orders, tasks=tasks, min_separation_m=sim.min_m,
                            min_separation_pair=sim.pair, contacts=sim.contacts, sim_s=float(sim.time_s),
                            wall_s=time.perf_counter() - t_wall, timed_out=timed_out, failed_agents=cell.failed,
-                           faults=records, final_postures=dict(sim.postures()), dock_crowd=dict(sim.dock_crowd))
+                           faults=records, final_postures=dict(sim.postures()), dock_crowd=dict(sim.dock_crowd),
+                           events=events)
 
 
 class _Done(Exception):

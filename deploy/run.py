@@ -34,8 +34,8 @@ log = logging.getLogger("microfab.run")
 
 DEFAULT_SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
 # Restart policy of the cell's processes: a process that crashes (killed by a signal, or an uncaught error:
-# exit code 70) is started again with the same id, at most this often; they resume from the blackboard.
-# The plant is not restarted yet: it does not resume its clock and postures from the blackboard.
+# exit code 70) is started again with the same id, at most this often; they resume from the blackboard (the
+# plant from the robots' stored postures: tick, simulated time, where each robot stands and what it carries).
 RESTARTS = 3
 
 
@@ -52,6 +52,8 @@ class RunSettings:
     progress_every_s: float = 5.0
     record_video: Path | None = None
     agent_log_level: str = "INFO"
+    resume: bool = False  # keep the run directory's blackboard (else every run starts from a fresh one)
+    start_concurrency: int = 4  # agent processes started at once (each waited for by its liveliness token)
 
 
 def free_port() -> int:
@@ -130,6 +132,10 @@ async def run_cell(settings: RunSettings) -> int:
     common = ["--connect", endpoint, "--site", site]
     launcher = Launcher(None)
     run_dir = RunDir(out)
+    if not settings.resume:
+        # A fresh blackboard: an earlier run's records in the same folder would be taken for this run's.
+        for stale in run_dir.blackboard_db.parent.glob(run_dir.blackboard_db.name + "*"):  # + -wal, -shm
+            stale.unlink()
     files = run_dir.writer()
     files.write_scenario(scenario)
     ok = True
@@ -150,28 +156,36 @@ async def run_cell(settings: RunSettings) -> int:
             recorder = Recorder(bus, files, tick_s=scenario.plant.control_period_s)
             rec_task = asyncio.create_task(recorder.run())
             plant_args = ["plant", *common, "--scenario", scen, "--max-rtf", str(settings.max_rtf),
-                          "--wait-for-robots"]
+                          "--wait-for-agents"]
             if settings.realtime:
                 plant_args.append("--realtime")
             if settings.record_video is not None:
                 plant_args += ["--record", str(settings.record_video)]
-            await launcher.start(ProcSpec(name="plant", ready_key=k.alive("plant", "plant"),
+            await launcher.start(ProcSpec(name="plant", ready_key=k.alive("plant", "plant"), max_restarts=RESTARTS,
                                           argv=python_module_argv(*plant_args)))
+            # Machines and robots, then orders, started a few at a time (each waited for by its token); the plant's
+            # clock starts when every one of them is up.
+            gate = asyncio.Semaphore(max(1, settings.start_concurrency))
+            ready_timeout_s = 60.0 + 5.0 * len(scenario.robots)
+
+            async def start(spec: ProcSpec) -> None:
+                async with gate:
+                    await launcher.start(spec)
+
             agents = ([("machine", m.id) for m in scenario.machines] + [("robot", r.id) for r in scenario.robots])
-            for kind, aid in agents:
-                # A robot may die: its tasks are re-auctioned and the cell goes on (the run still exits
-                # non-zero at the end). Infrastructure and machines are essential.
-                await launcher.start(ProcSpec(
-                    name=f"{kind}-{aid}", ready_key=k.alive(kind, aid), essential=kind != "robot",
-                    max_restarts=RESTARTS,
-                    argv=python_module_argv(kind, "--id", aid, *common, "--scenario", scen,
-                                            "--seed", str(settings.seed), "--log-level", settings.agent_log_level)))
+            # A robot may die: its tasks are re-auctioned and the cell goes on (the run still exits non-zero at the
+            # end). Infrastructure and machines are essential.
+            await asyncio.gather(*(start(ProcSpec(
+                name=f"{kind}-{aid}", ready_key=k.alive(kind, aid), essential=kind != "robot",
+                max_restarts=RESTARTS, ready_timeout_s=ready_timeout_s,
+                argv=python_module_argv(kind, "--id", aid, *common, "--scenario", scen,
+                                        "--seed", str(settings.seed), "--log-level", settings.agent_log_level)))
+                for kind, aid in agents))
             orders = [o.id for o in scenario.orders]
-            for oid in orders:
-                await launcher.start(ProcSpec(name=f"order-{oid}", ready_key=k.alive("order", oid), essential=False,
-                                              max_restarts=RESTARTS,
-                                              argv=python_module_argv("order", "--id", oid, *common,
-                                                                      "--scenario", scen)))
+            await asyncio.gather(*(start(ProcSpec(
+                name=f"order-{oid}", ready_key=k.alive("order", oid), essential=False, max_restarts=RESTARTS,
+                ready_timeout_s=ready_timeout_s,
+                argv=python_module_argv("order", "--id", oid, *common, "--scenario", scen))) for oid in orders))
             log.info("cell up: %d machines, %d robots, %d orders", len(scenario.machines), len(scenario.robots),
                      len(orders))
             failure = await _supervise(launcher, bus, bb, recorder, orders, settings, t_wall0)
@@ -203,8 +217,9 @@ async def run_cell(settings: RunSettings) -> int:
         log.error("run failed: %s", failure)
     metrics = write_report(out)
     log.info("report written to %s (ok=%s)", out, metrics.ok)
+    print(metrics.summary(), flush=True)  # the console ends with the run's summary and verdict
     if ok and not metrics.ok:
-        log.error("the report is not ok (a process did not stop cleanly?): %s", "; ".join(metrics.notes))
+        log.error("the run is not ok: %s", "; ".join(metrics.verdict or metrics.notes))
     return 0 if ok and metrics.ok else EXIT_FAILED
 
 
@@ -251,7 +266,7 @@ def _run(args: argparse.Namespace) -> int:
         scenario_path=args.scenario, out_dir=args.out or Path("out") / args.scenario.stem,
         realtime=args.realtime, port=args.port, max_rtf=args.max_rtf, max_sim_s=args.max_sim_s,
         max_wall_s=args.max_wall_s, seed=args.seed, record_video=args.record,
-        agent_log_level=args.agent_log_level,
+        agent_log_level=args.agent_log_level, resume=args.resume,
     )
     # A stopped run still stops its processes (one shared grace period each for users and infrastructure) and
     # writes its report before the watchdog would exit hard; it exits non-zero.
@@ -275,6 +290,8 @@ def build_subcommands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-wall-s", type=float, default=1800.0, help="stop after this much wall time")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--record", type=Path, default=None, help="also write a video of the run (.mp4/.gif)")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the blackboard of an earlier run in --out (default: every run starts from a fresh one)")
     p.add_argument("--log-level", default="INFO")
     p.add_argument("--agent-log-level", default="INFO", help="log level of the machine and robot processes")
     p.set_defaults(func=_run, proc="run")

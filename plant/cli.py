@@ -30,7 +30,7 @@ def _plant(args: argparse.Namespace) -> int:
         max_rtf=None if args.max_rtf <= 0 else args.max_rtf,
         max_sim_s=args.max_sim_s,
         record=args.record,
-        wait_for_robots_s=args.wait_for_robots_s if args.wait_for_robots else None,
+        wait_for_agents=args.wait_for_agents, wait_for_agents_s=args.wait_for_agents_s,
     )
     return run_process(lambda: serve_plant(settings), name="plant")
 
@@ -49,9 +49,10 @@ def build_subcommands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
                    help="lock-step: cap on simulated/wall speed (0: as fast as possible)")
     p.add_argument("--max-sim-s", type=float, default=None, help="stop after this much simulated time")
     p.add_argument("--record", type=Path, default=None, help="write a video of the run (.mp4 or .gif)")
-    p.add_argument("--wait-for-robots", action="store_true",
-                   help="start the clock only once every robot of the scenario is alive")
-    p.add_argument("--wait-for-robots-s", type=float, default=120.0, help="how long to wait for them")
+    p.add_argument("--wait-for-agents", "--wait-for-robots", dest="wait_for_agents", action="store_true",
+                   help="start the clock only once every agent of the scenario (machines, robots, orders) is alive")
+    p.add_argument("--wait-for-agents-s", "--wait-for-robots-s", dest="wait_for_agents_s", type=float, default=None,
+                   help="how long to wait for them (default: 60 s + 5 s per agent)")
     p.set_defaults(func=_plant, proc="plant")
 
     # `microfab render ...` is dispatched before this parser (deploy/cli.py): listed here for --help.

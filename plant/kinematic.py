@@ -11,6 +11,7 @@ test tier runs on: deterministic, ~1000x faster than MuJoCo, no castor or wheel 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -53,6 +54,18 @@ class KinematicSim:
         if not (math.isfinite(v_mps) and math.isfinite(omega_radps)):
             raise PlantError(f"non-finite command for {robot_id!r}: v={v_mps}, omega={omega_radps}")
         self._u[i] = np.clip([v_mps, omega_radps], -self._limits[i], self._limits[i])
+
+    def restore(self, postures: Mapping[str, Posture], t_s: float) -> None:
+        """As ``PlantSim.restore``: listed robots at their stored x, y, yaw, at rest, carrying or not; time ``t_s``."""
+        for rid, p in postures.items():
+            i = self._robot(rid)
+            if not all(math.isfinite(c) for c in (p.x_m, p.y_m, p.yaw_rad)):
+                raise PlantError(f"cannot restore robot {rid!r} at a non-finite posture {p}")
+            self._pose[i] = (p.x_m, p.y_m, p.yaw_rad)
+            self._u[i] = 0.0
+            self._carrying[i] = p.carrying
+        self._t = float(t_s)
+        self._touching.clear()
 
     def step_for(self, duration_s: float) -> list[Contact]:
         n_sub = max(1, round(duration_s / self._substep_s))

@@ -24,18 +24,19 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal, Protocol
 
+from blackboard.client import Blackboard
 from blackboard.scenario import ScenarioSource, load_scenario_for_process
 from bus.bridge import Bus
-from bus.messages import Clock, ContactEvent, Posture, RobotCmd, RobotDropped
+from bus.messages import AgentEvent, Clock, ContactEvent, Posture, RobotCmd, RobotDropped
 from bus.periodic import Changed, poll_until
 from bus.protocol import MessageBus
 from bus.session import BusSettings
-from fabcore.errors import PlantError
+from fabcore.errors import BlackboardUnavailable, PlantError
 from fabcore.scenario import Scenario
 from plant.sim import Contact, PlantSim
 
@@ -48,6 +49,7 @@ Mode = Literal["lockstep", "realtime"]
 
 SCENARIO_TIMEOUT_S = 30.0
 GATE_POLL_S = 0.05  # lock-step: how often a tick still waiting looks for overdue robots
+RESUME_WAIT_S = 5.0  # how long a starting plant waits for a blackboard to resume from
 
 
 class PlantBody(Protocol):
@@ -72,6 +74,8 @@ class PlantBody(Protocol):
 
     def carrying(self, robot_id: str) -> bool: ...
 
+    def restore(self, postures: Mapping[str, Posture], t_s: float) -> None: ...
+
 
 @dataclass(frozen=True, kw_only=True)
 class PlantNodeSettings:
@@ -87,7 +91,11 @@ class PlantNodeSettings:
     record: Path | None = None
     record_fps: float = 10.0
     plant_id: str = "plant"
-    wait_for_robots_s: float | None = None
+    # Lock-step: start the clock only once every agent of the scenario (machines, robots, orders) is alive, waiting
+    # at most ``wait_for_agents_s`` (None: ``default_agent_wait_s``); simulated time and the makespan count from there.
+    wait_for_agents: bool = False
+    wait_for_agents_s: float | None = None
+    resume: bool = True  # go on from the blackboard's stored postures, if it holds this run's (see PlantNode.resume)
 
 
 @dataclass
@@ -221,6 +229,37 @@ class PlantNode:
         self.k += 1
         self.gate.next_tick()
 
+    # --- crash-only -----------------------------------------------------------------
+    async def resume(self, *, wait_s: float = RESUME_WAIT_S) -> bool:
+        """A plant (re)started on a blackboard holding this run's postures goes on from them: each robot where
+        its last stored posture says (at rest, carrying or not), the tick and simulated time of the newest one.
+        A blackboard that does not answer within ``wait_s`` (wall time: a process start) or holds no posture
+        past tick 0: a fresh start. Returns whether it resumed."""
+        bb = Blackboard(self.bus)
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                stored = await bb.get_many(self.keys.all_robots("posture"))
+                break
+            except BlackboardUnavailable as err:
+                if time.monotonic() >= deadline:
+                    log.warning("no blackboard to resume from (%s): starting fresh", err)
+                    return False
+                await asyncio.sleep(0.5)
+        postures = {r.v.robot_id: r.v for key, r in stored.items()
+                    if r.v.robot_id in self._robot_ids and key == self.keys.posture(r.v.robot_id)}
+        if not postures or max(p.k for p in postures.values()) == 0:
+            return False
+        newest = max(postures.values(), key=lambda p: p.k)
+        self.sim.restore(postures, newest.t_s)
+        self.k = newest.k
+        log.warning("resuming the run at k=%d (t=%.2f s) from %d stored postures", self.k, newest.t_s, len(postures))
+        self.bus.put(self.keys.events("plant"), AgentEvent(
+            source="plant", t_s=newest.t_s, what="plant_resumed",
+            detail={"k": self.k, "robots": sorted(postures), "carrying": sorted(r for r, p in postures.items()
+                                                                              if p.carrying)}), block=True)
+        return True
+
     # --- the clock ------------------------------------------------------------------
     async def run(self) -> None:
         dt = self.scenario.plant.control_period_s
@@ -231,6 +270,8 @@ class PlantNode:
             if not isinstance(self.sim, PlantSim):
                 raise PlantError(f"recording a video needs the MuJoCo plant, not {type(self.sim).__name__}")
             recorder = Recorder(self.sim, self.settings.record, self.settings.record_fps)
+        if self.settings.resume:
+            await self.resume()
         self.bus.declare_token(self.keys.alive("plant", self.settings.plant_id))
         log.info("plant up: %d robots, %s, tick %.3f s", len(self._robot_ids), self.settings.mode, dt)
         try:
@@ -246,11 +287,15 @@ class PlantNode:
                 recorder.close()
 
     async def _clock_loop(self, dt: float, recorder: Recorder | None) -> None:
-        if self.settings.wait_for_robots_s is not None:
-            # Simulated time starts when every robot of the scenario is up (their liveliness tokens).
-            await self.bus.wait_alive([self.keys.alive("robot", r) for r in sorted(self._robot_ids)],
-                                      timeout_s=self.settings.wait_for_robots_s)
-            log.info("all %d robots are up: the clock starts", len(self._robot_ids))
+        if self.settings.wait_for_agents:
+            # Simulated time starts when every agent of the scenario is up (their liveliness tokens): no dead time
+            # while processes start is counted in the makespan, and no order is released before it can bid.
+            tokens = agent_tokens(self.bus, self.scenario)
+            wait_s = self.settings.wait_for_agents_s
+            if wait_s is None:
+                wait_s = default_agent_wait_s(self.scenario)
+            await self.bus.wait_alive(tokens, timeout_s=wait_s)
+            log.info("all %d agents are up: the clock starts", len(tokens))
         wall0 = time.monotonic()
         t0 = self.sim.time_s
         self.publish()
@@ -284,6 +329,18 @@ class PlantNode:
 
         await poll_until(ready, interval_s=GATE_POLL_S, timeout_s=None, what=f"the commands for tick {self.k}",
                          wake=self._wake)
+
+
+def agent_tokens(bus: MessageBus, scenario: Scenario) -> list[str]:
+    """The liveliness keys of every agent of the scenario: machines, robots and orders."""
+    k = bus.keys
+    return ([k.alive("machine", m.id) for m in scenario.machines] + [k.alive("robot", r.id) for r in scenario.robots]
+            + [k.alive("order", o.id) for o in scenario.orders])
+
+
+def default_agent_wait_s(scenario: Scenario) -> float:
+    """How long the plant waits for the agents by default: a minute plus 5 s per agent (they start on few cores)."""
+    return 60.0 + 5.0 * (len(scenario.machines) + len(scenario.robots) + len(scenario.orders))
 
 
 class _Finished(Exception):

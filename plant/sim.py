@@ -13,6 +13,7 @@ build of MuJoCo).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import mujoco
@@ -325,6 +326,29 @@ class PlantSim:
         a = self._qpos_adr[self._robot(robot_id)]
         _, qx, qy, _ = (float(c) for c in self.data.qpos[a + 3 : a + 7])
         return math.acos(min(1.0, max(-1.0, 1.0 - 2.0 * (qx * qx + qy * qy))))
+
+    # Resume ------------------------------------------------------------------------------------------------
+    def restore(self, postures: Mapping[str, Posture], t_s: float) -> None:
+        """Start from stored postures (a restarted plant resuming a run): each listed robot placed at its x, y,
+        yaw on the floor, at rest, carrying its pallet or not; simulated time ``t_s``. Robots not listed stay at
+        their starts. Raises: PlantError on an unknown robot or a non-finite posture."""
+        d = self.data
+        for rid, p in postures.items():
+            i = self._robot(rid)
+            if not all(math.isfinite(c) for c in (p.x_m, p.y_m, p.yaw_rad)):
+                raise PlantError(f"cannot restore robot {rid!r} at a non-finite posture {p}")
+            a, j = self._qpos_adr[i], self._dof_adr[i]
+            d.qpos[a], d.qpos[a + 1] = p.x_m, p.y_m
+            d.qpos[a + 3 : a + 7] = (math.cos(p.yaw_rad / 2), 0.0, 0.0, math.sin(p.yaw_rad / 2))
+            d.qvel[j : j + 6] = 0.0
+            self._vw[i] = 0.0
+            self._vw_target[i] = 0.0
+            if p.carrying != bool(self._carrying[i]):
+                (self.attach_pallet if p.carrying else self.detach_pallet)(rid)
+        self._set_wheels()
+        d.time = float(t_s)
+        mujoco.mj_forward(self.model, d)
+        self._move_pallets()
 
     # Pallets ----------------------------------------------------------------------------------------------
     def attach_pallet(self, robot_id: str) -> None:

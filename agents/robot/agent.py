@@ -34,6 +34,18 @@ from agents.robot.navigation.nmpc import Nmpc, NmpcParams, NmpcResult, NmpcStatu
 from agents.robot.navigation.unicycle import UnicycleModel
 from agents.robot.navigator import LegPlan, Navigator
 from agents.robot.params import RobotParams
+from agents.robot.stall import (
+    StallParams,
+    Wait,
+    chain_from,
+    cycle_through,
+    describe,
+    free_spot,
+    holding_spots,
+    vacating,
+    wait_for_graph,
+    waiting_for_me,
+)
 from agents.robot.world import World
 from bus.messages import (
     Announce,
@@ -64,7 +76,8 @@ class RobotAgent:
     """One transport robot (see the module docstring)."""
 
     def __init__(self, ctx: AgentContext, spec: Robot, *, params: RobotParams | None = None,
-                 drivetrain: Drivetrain | None = None, nmpc: Nmpc | None = None) -> None:
+                 drivetrain: Drivetrain | None = None, nmpc: Nmpc | None = None,
+                 stall: StallParams | None = None) -> None:
         self.ctx = ctx
         self.spec = spec
         self.rid = spec.id
@@ -79,6 +92,18 @@ class RobotAgent:
         self.pricer = Pricer(ctx.scenario, spec, params=self.params, distance_m=self.nav.grid_distance_m)
         self.tiebreak = random.Random(f"{ctx.settings.seed}-{self.rid}").random()
         self.park_xy_m: XY = (spec.start.x_m, spec.start.y_m)
+        # Where a robot may stand out of the way: every robot's parking spot (its start), by name.
+        # Where a robot may stand out of the way: every robot's parking spot (its start), then holding spots on the
+        # free floor well away from the docks.
+        places: list[Machine | Station] = [*ctx.scenario.machines, *ctx.scenario.stations]
+        docks = [(pl.dock.x_m, pl.dock.y_m) for pl in places]
+        self.spots: dict[str, XY] = {f"{r.id}'s parking spot": (r.start.x_m, r.start.y_m)
+                                     for r in ctx.scenario.robots}
+        self.spots.update(holding_spots(ctx.scenario.floor.width_m, ctx.scenario.floor.height_m,
+                                        is_free=self.nav.is_free_xy, keep_away_m=self.params.dock_clear_m + 0.25,
+                                        keep_away_xy=docks + list(self.spots.values())))
+        self.stall = stall or StallParams()
+        self.waiting: Wait | None = None  # the robot standing at my goal, while I wait for it
         self.queue: list[TaskRecord] = []
         self.current: TaskRecord | None = None
         self.status: RobotStatus = "idle"
@@ -133,6 +158,11 @@ class RobotAgent:
     async def _follow_predictions(self) -> None:
         async for r in self.ctx.bus.subscribe(self.keys.all_robots("prediction"), mode="latest"):
             self.world.note_prediction(r.v)
+
+    async def _follow_states(self) -> None:
+        async for r in self.ctx.bus.subscribe(self.keys.all_states("robot"), mode="latest"):
+            if r.key == self.keys.state("robot", r.v.robot_id):
+                self.world.note_state(r.v)
 
     async def _follow_alive(self) -> None:
         async for key, alive in self.ctx.bus.watch_alive(self.keys.all_alive("robot")):
@@ -202,7 +232,9 @@ class RobotAgent:
     def publish_state(self) -> None:
         self.ctx.bb.put(self.keys.state("robot", self.rid), RobotState(
             robot_id=self.rid, status=self.status, task_id=self.current.task_id if self.current else None,
-            queue=[t.task_id for t in self.queue], t_s=self.ctx.clock.now_s, odometer_m=self.drivetrain.odometer_m))
+            queue=[t.task_id for t in self.queue], t_s=self.ctx.clock.now_s, odometer_m=self.drivetrain.odometer_m,
+            waiting_for=w.blocker if (w := self.waiting) else None, waiting_on=w.what if w else "",
+            waiting_goal_m=w.goal_xy_m if w else None, waiting_since_s=w.since_s if w else None))
 
     # --- legs ---------------------------------------------------------------------------------
     def _on_a_dock(self) -> bool:
@@ -234,8 +266,18 @@ class RobotAgent:
         loop = asyncio.get_running_loop()
         for attempt in range(1, self.params.max_plan_attempts + 1):
             try:
-                return await self._plan(goal_xy, prio)
+                plan = await self._plan(goal_xy, prio)
+                self._set_waiting(None)
+                return plan
             except PlanningError as err:
+                if isinstance(err, GoalBlocked):
+                    verdict = await self._on_blocked(goal_xy, purpose, task_id)
+                    if verdict == "given_up":
+                        break
+                    if verdict == "vacated":
+                        continue
+                else:
+                    self._set_waiting(None)
                 if attempt == 1 or attempt % 10 == 0:
                     log.warning("%s: no path to %s yet (%s); retrying", self.rid, goal_xy, err)
                 dead = self.world.dead_near(goal_xy)
@@ -261,6 +303,99 @@ class RobotAgent:
         log.error("%s: giving the leg to %s up: %s", self.rid, goal_xy, self.failure)
         self.ctx.emit("leg_failed", robot_id=self.rid, purpose=purpose, task_id=task_id or "", reason=self.failure)
         return None
+
+    # --- the stall detector (agents/robot/stall.py) ---------------------------------------------
+    def _set_waiting(self, wait: Wait | None) -> None:
+        before = self.waiting
+        self.waiting = wait
+        if (before is None) != (wait is None) or (before and wait and before.blocker != wait.blocker):
+            self.publish_state()
+
+    def _wait_graph(self) -> dict[str, Wait]:
+        graph = wait_for_graph(s for r, s in self.world.states.items() if r in self.world.alive)
+        if self.waiting is not None:
+            graph[self.rid] = self.waiting
+        return graph
+
+    async def _on_blocked(self, goal_xy: XY, purpose: LegPurpose, task_id: str | None) -> str:
+        """My goal is taken by another robot: note whom I wait for, and act on a stall. Returns "wait" (try
+        again later), "vacated" (I gave way: try again now) or "given_up" (``self.failure`` says why)."""
+        blocker = self.world.busy_goal(goal_xy)
+        now = self.ctx.clock.now_s
+        if blocker is None:
+            return "wait"
+        if self.waiting is None or self.waiting.blocker != blocker or self.waiting.goal_xy_m != goal_xy:
+            since = self.waiting.since_s if self.waiting is not None and self.waiting.goal_xy_m == goal_xy else now
+            self._set_waiting(Wait(robot_id=self.rid, blocker=blocker, what=self._place_at(goal_xy), since_s=since,
+                                   goal_xy_m=goal_xy))
+        wait = self.waiting
+        assert wait is not None
+        graph = self._wait_graph()
+        if now - wait.since_s >= self.stall.give_up_s:
+            self.failure = (f"stall unresolved after {self.stall.give_up_s:.0f} s: "
+                            f"{describe(graph, chain_from(graph, self.rid))}")
+            self.ctx.emit("stall_unresolved", robot_id=self.rid, task_id=task_id or "", graph=self.failure)
+            self._set_waiting(None)
+            return "given_up"
+        cycle = cycle_through(graph, self.rid)
+        if cycle is None or now - wait.since_s < self.stall.stall_s or vacating(graph, cycle) != self.rid:
+            return "wait"
+        text = describe(graph, cycle)
+        spot = free_spot(self.spots, here_xy=self._here(), clear_m=self.params.dock_clear_m,
+                         occupied_xy=self._others_xy(), avoid_xy=[w.goal_xy_m for w in graph.values()
+                                                                  if w.goal_xy_m is not None])
+        if spot is None:
+            self.failure = f"deadlock and no free parking spot to give way to: {text}"
+            log.error("%s: %s", self.rid, self.failure)
+            self.ctx.emit("stall_unresolved", robot_id=self.rid, task_id=task_id or "", graph=text)
+            self._set_waiting(None)
+            return "given_up"
+        log.warning("%s: stall for %.0f s: %s; I started waiting last: giving way to %s", self.rid,
+                    now - wait.since_s, text, spot[0])
+        self.ctx.emit("stall", robot_id=self.rid, task_id=task_id or "", graph=text, action=f"vacate to {spot[0]}")
+        self._set_waiting(None)
+        await self.drive_to(spot[1], "parking", task_id)
+        self.status = purpose
+        return "vacated"
+
+    def _others_xy(self) -> list[XY]:
+        return [(p.x_m, p.y_m) for r, p in self.world.postures.items() if r != self.rid and r in self.world.alive]
+
+    async def _make_way(self) -> bool:
+        """Idle: if someone has waited ``nudge_s`` for me, move to a free spot away from their goals. True if
+        I moved."""
+        graph = self._wait_graph()
+        waiters = waiting_for_me(graph, self.rid, now_s=self.ctx.clock.now_s, for_s=self.stall.nudge_s)
+        if not waiters:
+            return False
+        avoid = [w.goal_xy_m for w in graph.values() if w.goal_xy_m is not None]
+        spot = free_spot(self.spots, here_xy=self._here(), clear_m=self.params.dock_clear_m,
+                         occupied_xy=self._others_xy(), avoid_xy=avoid)
+        text = describe(graph, [w.robot_id for w in waiters])
+        if spot is None:
+            log.warning("%s: %s, but no parking spot is free to move to", self.rid, text)
+            return False
+        log.info("%s: %s: moving off to %s", self.rid, text, spot[0])
+        self.ctx.emit("stall", robot_id=self.rid, task_id="", graph=text, action=f"idle, moved to {spot[0]}")
+        await self.drive_to(spot[1], "parking", None)
+        return True
+
+    async def _wait_for_work(self) -> None:
+        """Until the queue holds a task, making way every ``check_every_s`` (simulated) for robots that wait
+        for me."""
+        while not self.queue:
+            woken = asyncio.ensure_future(self._queue_changed.wait())
+            tick = asyncio.ensure_future(self.ctx.clock.sleep(self.stall.check_every_s))
+            try:
+                await asyncio.wait({woken, tick}, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                woken.cancel()
+                tick.cancel()
+            self._queue_changed.clear()
+            if not self.queue and await self._make_way():
+                self.status = "idle"
+                self._publish_idle_path()
+                self.publish_state()
 
     def _place_at(self, xy: XY) -> str:
         """The id of the machine or station whose dock is at ``xy`` (else the coordinates)."""
@@ -363,9 +498,7 @@ class RobotAgent:
         self._publish_idle_path()
         self.publish_state()
         self._queue_changed.clear()
-        while not self.queue:
-            await self._queue_changed.wait()
-            self._queue_changed.clear()
+        await self._wait_for_work()
         return True
 
     async def _carry(self, task: TaskRecord) -> None:
@@ -453,5 +586,6 @@ class RobotAgent:
             tg.create_task(self._follow_trajectories())
             tg.create_task(self._follow_predictions())
             tg.create_task(self._follow_alive())
+            tg.create_task(self._follow_states())
             tg.create_task(self._follow_tasks())
             tg.create_task(self.execute())

@@ -27,7 +27,7 @@ import numpy as np
 from agents.robot.navigation.nmpc import NeighbourPrediction
 from agents.robot.navigator import OtherPath
 from agents.robot.params import RobotParams
-from bus.messages import PathMsg, Posture, PredictionMsg, Priority, TrajectoryMsg
+from bus.messages import PathMsg, Posture, PredictionMsg, Priority, RobotState, TrajectoryMsg
 from fabcore.scenario import Box, Scenario
 
 XY = tuple[float, float]
@@ -56,6 +56,7 @@ class World:
         self.trajectories: dict[str, TrajectoryMsg] = {}
         self.predictions: dict[str, PredictionMsg] = {}
         self.alive: set[str] = set()
+        self.states: dict[str, RobotState] = {}  # the others' published states (the wait-for graph's edges)
         self._changed = asyncio.Event()
 
     # --- feeding ----------------------------------------------------------------------
@@ -76,6 +77,10 @@ class World:
         if q.robot_id != self.me:
             self.predictions[q.robot_id] = q
             self._changed.set()
+
+    def note_state(self, st: RobotState) -> None:
+        if st.robot_id != self.me:
+            self.states[st.robot_id] = st
 
     def note_alive(self, robot_id: str, alive: bool) -> None:
         if robot_id == self.me:

@@ -38,3 +38,25 @@ def test_a_dock_holds_one_robot_at_a_time_and_idle_robots_park(one_mill: Scenari
     for r in one_mill.robots:
         p = res.final_postures[r.id]
         assert math.hypot(p.x_m - r.start.x_m, p.y_m - r.start.y_m) < tol, (r.id, p)
+
+
+@pytest.fixture(scope="module")
+def parked_at_the_mill(one_mill: Scenario) -> Scenario:
+    """``one_mill`` with a third robot whose parking spot (its start) is 0.6 m in front of M2's dock: valid
+    (a warning: a parked robot makes the dock busy), and a deadlock without the stall detector — the robots
+    carrying parts to M2 wait for R3, which waits for work."""
+    r3 = one_mill.robots[0].model_copy(update={"id": "R3", "start": one_mill.robots[0].start.model_copy(
+        update={"x_m": 4.4, "y_m": 3.0, "yaw_rad": 0.0})})
+    return one_mill.model_copy(update={"robots": [*one_mill.robots, r3]})
+
+
+@pytest.mark.timeout(660)
+def test_an_idle_robot_someone_waits_for_moves_off(parked_at_the_mill: Scenario) -> None:
+    res = run_cell(parked_at_the_mill)
+    assert_cell_ok(res)
+    stalls = res.agent_events("stall")
+    moved = [e for e in stalls if e.detail.get("robot_id") == "R3"
+             and str(e.detail.get("action", "")).startswith("idle, moved to")]
+    assert moved, [e.model_dump() for e in stalls]
+    assert "waits for R3 (M2's dock)" in str(moved[0].detail["graph"]), moved[0].detail
+    assert res.agent_events("stall_unresolved") == []

@@ -308,3 +308,31 @@ def test_scene_structure_per_robot() -> None:
     assert -body.castor_offset_m < com_x < 0.0
     for mid in ("M1", "M2", "M3", "IN1", "IN2", "OUT"):
         assert m.body(mid).id > 0
+
+
+# Resume (a restarted plant) ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("body", ["mujoco", "kinematic"])
+def test_restore_places_the_robots_at_rest_with_their_pallets_and_the_time(body: str) -> None:
+    from plant.kinematic import KinematicSim
+
+    scen = open_floor({"id": "R1", "start": {"x_m": 5.0, "y_m": 5.0}}, {"id": "R2", "start": {"x_m": 9.0, "y_m": 9.0}})
+    sim: Any = PlantSim(scen) if body == "mujoco" else KinematicSim(scen)
+    sim.set_command("R1", 0.4, 0.0)
+    sim.step_for(0.5)
+    stored = Posture(robot_id="R1", k=420, t_s=42.0, x_m=12.5, y_m=7.25, yaw_rad=2.0, v_mps=0.3, omega_radps=0.1,
+                     carrying=True)
+    sim.restore({"R1": stored}, 42.0)
+    assert sim.time_s == pytest.approx(42.0)
+    p = sim.posture("R1")
+    assert (p.x_m, p.y_m) == (pytest.approx(12.5, abs=1e-6), pytest.approx(7.25, abs=1e-6))
+    assert p.yaw_rad == pytest.approx(2.0, abs=1e-6) and sim.carrying("R1") and not sim.carrying("R2")
+    assert abs(p.v_mps) < 1e-6 and abs(p.omega_radps) < 1e-6
+    # At rest: without a new command the robot stays put; R2 (not listed) is where it was.
+    sim.step_for(1.0)
+    q = sim.posture("R1")
+    assert math.hypot(q.x_m - 12.5, q.y_m - 7.25) < 0.01, q
+    assert math.hypot(sim.posture("R2").x_m - 9.0, sim.posture("R2").y_m - 9.0) < 0.01
+    with pytest.raises(PlantError, match="R9"):
+        sim.restore({"R9": stored.model_copy(update={"robot_id": "R9"})}, 43.0)
