@@ -56,13 +56,14 @@ class KinematicSim:
         self._u[i] = np.clip([v_mps, omega_radps], -self._limits[i], self._limits[i])
 
     def restore(self, postures: Mapping[str, Posture], t_s: float) -> None:
-        """As ``PlantSim.restore``: listed robots at their stored x, y, yaw, at rest, carrying or not; time ``t_s``."""
+        """As ``PlantSim.restore``: listed robots at their stored x, y, yaw, moving with their stored v and ω,
+        carrying or not; time ``t_s``."""
         for rid, p in postures.items():
             i = self._robot(rid)
-            if not all(math.isfinite(c) for c in (p.x_m, p.y_m, p.yaw_rad)):
+            if not all(math.isfinite(c) for c in (p.x_m, p.y_m, p.yaw_rad, p.v_mps, p.omega_radps)):
                 raise PlantError(f"cannot restore robot {rid!r} at a non-finite posture {p}")
             self._pose[i] = (p.x_m, p.y_m, p.yaw_rad)
-            self._u[i] = 0.0
+            self._u[i] = np.clip([p.v_mps, p.omega_radps], -self._limits[i], self._limits[i])
             self._carrying[i] = p.carrying
         self._t = float(t_s)
         self._touching.clear()

@@ -253,6 +253,12 @@ class PlantNode:
         newest = max(postures.values(), key=lambda p: p.k)
         self.sim.restore(postures, newest.t_s)
         self.k = newest.k
+        # The robots that were moving drove in the lock-step: the next tick waits for their commands again (they
+        # answered this one to the plant that died).
+        for rid, p in postures.items():
+            if abs(p.v_mps) > 1e-3 or abs(p.omega_radps) > 1e-3:
+                self.gate.participants.add(rid)
+                self.gate.answered.add(rid)
         log.warning("resuming the run at k=%d (t=%.2f s) from %d stored postures", self.k, newest.t_s, len(postures))
         self.bus.put(self.keys.events("plant"), AgentEvent(
             source="plant", t_s=newest.t_s, what="plant_resumed",

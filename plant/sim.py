@@ -330,24 +330,30 @@ class PlantSim:
     # Resume ------------------------------------------------------------------------------------------------
     def restore(self, postures: Mapping[str, Posture], t_s: float) -> None:
         """Start from stored postures (a restarted plant resuming a run): each listed robot placed at its x, y,
-        yaw on the floor, at rest, carrying its pallet or not; simulated time ``t_s``. Robots not listed stay at
-        their starts. Raises: PlantError on an unknown robot or a non-finite posture."""
-        d = self.data
+        yaw on the floor, moving with its stored v and ω (chassis, wheels and drivers alike: no jump in speed;
+        the robot's next command takes over), carrying its pallet or not; simulated time ``t_s``. Robots not
+        listed stay at their starts. Raises: PlantError on an unknown robot or a non-finite posture."""
+        d, m = self.data, self.model
         for rid, p in postures.items():
             i = self._robot(rid)
-            if not all(math.isfinite(c) for c in (p.x_m, p.y_m, p.yaw_rad)):
+            if not all(math.isfinite(c) for c in (p.x_m, p.y_m, p.yaw_rad, p.v_mps, p.omega_radps)):
                 raise PlantError(f"cannot restore robot {rid!r} at a non-finite posture {p}")
             a, j = self._qpos_adr[i], self._dof_adr[i]
             d.qpos[a], d.qpos[a + 1] = p.x_m, p.y_m
             d.qpos[a + 3 : a + 7] = (math.cos(p.yaw_rad / 2), 0.0, 0.0, math.sin(p.yaw_rad / 2))
             d.qvel[j : j + 6] = 0.0
-            self._vw[i] = 0.0
-            self._vw_target[i] = 0.0
+            d.qvel[j] = p.v_mps * math.cos(p.yaw_rad)  # free joint: world-frame linear velocity
+            d.qvel[j + 1] = p.v_mps * math.sin(p.yaw_rad)
+            d.qvel[j + 5] = p.omega_radps  # body-frame angular velocity (about the vertical)
+            self._vw[i] = self._vw_target[i] = (p.v_mps, p.omega_radps)
+            turn = p.omega_radps * self._half_track
+            for act, wheel_v in ((self._act_left[i], p.v_mps - turn), (self._act_right[i], p.v_mps + turn)):
+                d.qvel[m.jnt_dofadr[m.actuator_trnid[act, 0]]] = wheel_v / self._wheel_radius
             if p.carrying != bool(self._carrying[i]):
                 (self.attach_pallet if p.carrying else self.detach_pallet)(rid)
         self._set_wheels()
         d.time = float(t_s)
-        mujoco.mj_forward(self.model, d)
+        mujoco.mj_forward(m, d)
         self._move_pallets()
 
     # Pallets ----------------------------------------------------------------------------------------------

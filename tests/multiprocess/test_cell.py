@@ -100,8 +100,10 @@ def _children(pid: int) -> dict[str, int]:
         except FileNotFoundError:
             continue
         args = [a.decode() for a in argv if a]
-        if "--id" in args:
-            roles[f"{args[args.index('deploy.cli') + 1]} {args[args.index('--id') + 1]}"] = int(c)
+        if "deploy.cli" not in args:
+            continue
+        role = args[args.index("deploy.cli") + 1]
+        roles[f"{role} {args[args.index('--id') + 1]}" if "--id" in args else role] = int(c)
     return roles
 
 
@@ -171,6 +173,62 @@ def test_killed_robot_is_restarted_its_task_reauctioned_and_the_order_completes(
     later = [r["event"] for r in records if r["event"].get("what") == "auction"
              and r["wall_s"] > victim["restarted_wall_s"] + 3.0 and r["event"]["detail"]["kind"] == "robot"]
     assert later and max(e["detail"]["bids"] for e in later) == 2, later
+
+
+@pytest.mark.timeout(960)
+def test_a_killed_plant_is_restarted_and_resumes_the_run_where_it_stood(tmp_path: Path) -> None:
+    """kill -9 of the plant while a robot carries a part: the launcher restarts it, it resumes from the stored
+    postures (tick, time, poses, the pallet on the robot), the robots go on and the run ends ok."""
+    scen = REPO / "scenarios" / "paper.toml"
+    out = tmp_path / "plant"
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", str(scen), "--out", str(out),
+                             "--port", str(port), "--max-rtf", "2"],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    seen: dict[str, Any] = {}
+
+    async def kill_the_plant_mid_carry() -> None:
+        settings = BusSettings(site="demo", mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+        async with Bus.open(settings) as bus:
+            sub = bus.subscribe(bus.keys.all_tasks(), TaskRecord, mode="fifo")
+            while True:
+                rec = (await sub.next(300)).v
+                if rec.kind == "transport" and rec.status == "picked_up" and rec.assignee:
+                    seen.update(robot=rec.assignee, task=rec.task_id)
+                    break
+            await asyncio.sleep(2.0)  # on its way with the part
+            clock = bus.subscribe(bus.keys.clock(), mode="latest")
+            seen["t_before_s"] = (await clock.next(30)).v.t_s
+            seen["pid"] = _children(proc.pid)["plant"]
+            watch = bus.watch_alive(bus.keys.alive("plant", "plant"), history=False)
+            os.kill(seen["pid"], signal.SIGKILL)
+            async with asyncio.timeout(90):
+                async for _, alive in watch:  # its token goes, then the restarted plant's comes
+                    if alive and "gone" in seen:
+                        break
+                    if not alive:
+                        seen["gone"] = True
+            seen["t_after_s"] = (await clock.next(60)).v.t_s
+            seen["new_pid"] = _children(proc.pid).get("plant")
+
+    try:
+        run(kill_the_plant_mid_carry(), 420)
+        _, err = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
+        subprocess.run(["pkill", "-f", f"tcp/127.0.0.1:{port}"], check=False)
+    assert seen["new_pid"] not in (None, seen["pid"]), "the launcher did not restart the plant"
+    # Simulated time went on from where it stood (not from 0).
+    assert seen["t_after_s"] >= seen["t_before_s"] - 0.5, seen
+    assert proc.returncode == 0, err[-3000:]
+    records = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    resumed = [r["event"] for r in records if r["event"].get("what") == "plant_resumed"]
+    assert resumed and seen["robot"] in resumed[0]["detail"]["carrying"], (resumed, seen)
+    tasks = {t["task_id"]: t for t in load(out, "tasks.json")}
+    assert tasks[seen["task"]]["status"] == "delivered"
+    assert load(out, "orders.json")[0]["status"] == "done"
 
 
 @pytest.mark.timeout(400)

@@ -44,8 +44,10 @@ def test_a_plant_started_on_a_blackboard_with_this_runs_postures_goes_on_from_th
             assert await n.resume(wait_s=2.0)
             assert n.k == 731 and n.sim.time_s == 73.1
             p1, p2 = n.sim.postures()["R1"], n.sim.postures()["R2"]
-            assert (p1.x_m, p1.y_m, p1.yaw_rad, p1.carrying) == (4.2, 2.2, 1.0, True) and p1.v_mps == 0.0
+            assert (p1.x_m, p1.y_m, p1.yaw_rad, p1.carrying) == (4.2, 2.2, 1.0, True) and p1.v_mps == 0.4
             assert (p2.x_m, p2.y_m, p2.carrying) == (2.0, 1.0, False)
+            # R1 was moving: the next tick waits for its command; R2 stood: not waited for.
+            assert n.gate.participants == {"R1"} and n.gate.ready()
             raw = await asyncio.wait_for(events.next_raw(), 2.0)
             assert b"plant_resumed" in raw.payload and b"731" in raw.payload
 

@@ -314,7 +314,7 @@ def test_scene_structure_per_robot() -> None:
 
 
 @pytest.mark.parametrize("body", ["mujoco", "kinematic"])
-def test_restore_places_the_robots_at_rest_with_their_pallets_and_the_time(body: str) -> None:
+def test_restore_places_the_robots_moving_as_stored_with_their_pallets_and_the_time(body: str) -> None:
     from plant.kinematic import KinematicSim
 
     scen = open_floor({"id": "R1", "start": {"x_m": 5.0, "y_m": 5.0}}, {"id": "R2", "start": {"x_m": 9.0, "y_m": 9.0}})
@@ -328,11 +328,14 @@ def test_restore_places_the_robots_at_rest_with_their_pallets_and_the_time(body:
     p = sim.posture("R1")
     assert (p.x_m, p.y_m) == (pytest.approx(12.5, abs=1e-6), pytest.approx(7.25, abs=1e-6))
     assert p.yaw_rad == pytest.approx(2.0, abs=1e-6) and sim.carrying("R1") and not sim.carrying("R2")
-    assert abs(p.v_mps) < 1e-6 and abs(p.omega_radps) < 1e-6
-    # At rest: without a new command the robot stays put; R2 (not listed) is where it was.
-    sim.step_for(1.0)
+    assert p.v_mps == pytest.approx(0.3, abs=1e-6) and p.omega_radps == pytest.approx(0.1, abs=1e-6)
+    # It drives on as it did (no jump in speed): after one tick, about 3 cm further along its heading.
+    sim.step_for(0.1)
     q = sim.posture("R1")
-    assert math.hypot(q.x_m - 12.5, q.y_m - 7.25) < 0.01, q
+    assert q.v_mps == pytest.approx(0.3, abs=0.03) and q.omega_radps == pytest.approx(0.1, abs=0.03), q
+    ahead = (q.x_m - 12.5) * math.cos(2.0) + (q.y_m - 7.25) * math.sin(2.0)
+    assert ahead == pytest.approx(0.03, abs=0.005), q
+    # R2 (not listed) is where it was.
     assert math.hypot(sim.posture("R2").x_m - 9.0, sim.posture("R2").y_m - 9.0) < 0.01
     with pytest.raises(PlantError, match="R9"):
         sim.restore({"R9": stored.model_copy(update={"robot_id": "R9"})}, 43.0)
