@@ -54,6 +54,7 @@ class RunSettings:
     agent_log_level: str = "INFO"
     resume: bool = False  # keep the run directory's blackboard (else every run starts from a fresh one)
     start_concurrency: int = 4  # agent processes started at once (each waited for by its liveliness token)
+    restart_delay_s: float = 1.0  # a crashed process is started again after this long (wall time)
 
 
 def free_port() -> int:
@@ -143,6 +144,7 @@ async def run_cell(settings: RunSettings) -> int:
     failure = ""
     try:
         await launcher.start(ProcSpec(name="router", infrastructure=True, max_restarts=RESTARTS,
+                                      restart_delay_s=settings.restart_delay_s,
                                       argv=python_module_argv("router", "--listen", endpoint, "--site", site)))
         async with Bus.open(BusSettings(site=site, mode="client", connect=(endpoint,))) as bus:
             launcher.bus = bus
@@ -150,6 +152,7 @@ async def run_cell(settings: RunSettings) -> int:
             await bus.wait_alive([k.alive("router", "router")], timeout_s=30)
             await launcher.start(ProcSpec(
                 name="blackboard", ready_key=k.alive("blackboard", "bb"), infrastructure=True, max_restarts=RESTARTS,
+                restart_delay_s=settings.restart_delay_s,
                 argv=python_module_argv("blackboard", *common, "--db", str(run_dir.blackboard_db))))
             bb = Blackboard(bus)
             await bb.put_acked(k.scenario(), scenario)
@@ -162,6 +165,7 @@ async def run_cell(settings: RunSettings) -> int:
             if settings.record_video is not None:
                 plant_args += ["--record", str(settings.record_video)]
             await launcher.start(ProcSpec(name="plant", ready_key=k.alive("plant", "plant"), max_restarts=RESTARTS,
+                                          restart_delay_s=settings.restart_delay_s,
                                           argv=python_module_argv(*plant_args)))
             # Machines and robots, then orders, started a few at a time (each waited for by its token); the plant's
             # clock starts when every one of them is up.
@@ -177,14 +181,14 @@ async def run_cell(settings: RunSettings) -> int:
             # end). Infrastructure and machines are essential.
             await asyncio.gather(*(start(ProcSpec(
                 name=f"{kind}-{aid}", ready_key=k.alive(kind, aid), essential=kind != "robot",
-                max_restarts=RESTARTS, ready_timeout_s=ready_timeout_s,
+                max_restarts=RESTARTS, ready_timeout_s=ready_timeout_s, restart_delay_s=settings.restart_delay_s,
                 argv=python_module_argv(kind, "--id", aid, *common, "--scenario", scen,
                                         "--seed", str(settings.seed), "--log-level", settings.agent_log_level)))
                 for kind, aid in agents))
             orders = [o.id for o in scenario.orders]
             await asyncio.gather(*(start(ProcSpec(
                 name=f"order-{oid}", ready_key=k.alive("order", oid), essential=False, max_restarts=RESTARTS,
-                ready_timeout_s=ready_timeout_s,
+                ready_timeout_s=ready_timeout_s, restart_delay_s=settings.restart_delay_s,
                 argv=python_module_argv("order", "--id", oid, *common, "--scenario", scen))) for oid in orders))
             log.info("cell up: %d machines, %d robots, %d orders", len(scenario.machines), len(scenario.robots),
                      len(orders))
@@ -266,7 +270,7 @@ def _run(args: argparse.Namespace) -> int:
         scenario_path=args.scenario, out_dir=args.out or Path("out") / args.scenario.stem,
         realtime=args.realtime, port=args.port, max_rtf=args.max_rtf, max_sim_s=args.max_sim_s,
         max_wall_s=args.max_wall_s, seed=args.seed, record_video=args.record,
-        agent_log_level=args.agent_log_level, resume=args.resume,
+        agent_log_level=args.agent_log_level, resume=args.resume, restart_delay_s=args.restart_delay_s,
     )
     # A stopped run still stops its processes (one shared grace period each for users and infrastructure) and
     # writes its report before the watchdog would exit hard; it exits non-zero.
@@ -290,6 +294,8 @@ def build_subcommands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-wall-s", type=float, default=1800.0, help="stop after this much wall time")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--record", type=Path, default=None, help="also write a video of the run (.mp4/.gif)")
+    p.add_argument("--restart-delay-s", type=float, default=1.0,
+                   help=f"a crashed process is restarted (same id, at most {RESTARTS} times) after this many seconds")
     p.add_argument("--resume", action="store_true",
                    help="keep the blackboard of an earlier run in --out (default: every run starts from a fresh one)")
     p.add_argument("--log-level", default="INFO")

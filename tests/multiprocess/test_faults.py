@@ -1,0 +1,175 @@
+"""The fault matrix on real processes (`microfab run`, zenoh over loopback TCP): in one run of
+``scenarios/paper.toml`` each process kind — a robot carrying a part, a machine processing one, the order, the
+plant, the blackboard and the router — suffers the same fault, one after another (each once the previous victim
+is back). Three runs, one per fault:
+
+- ``kill``: kill -9; the launcher restarts it after 1 s (deploy/run.py's restart policy);
+- ``kill-restart-3s``: kill -9; restarted after 3 s (``--restart-delay-s 3``);
+- ``stop-5s``: SIGSTOP, 5 s, SIGCONT (a paused process: its lease may lapse, its work must not be lost).
+
+Each run must end ok (exit 0: every order done, no contact, separation >= δ, no limit violation, no crash left
+unrestarted) with the run's invariants over the final blackboard (deploy/invariants.py), and every fault must
+have been applied. A failure prints the tail of the run's log and the faults applied so far.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from bus.bridge import Bus
+from bus.messages import OrderState, TaskRecord
+from bus.session import BusSettings
+from deploy.invariants import check_run
+from fabcore.scenario import load_scenario
+from tests.conftest import REPO, free_port, run
+
+pytestmark = [pytest.mark.multiprocess, pytest.mark.slow]
+
+KINDS = ("robot", "machine", "order", "plant", "blackboard", "router")
+RESTART_DELAY_S = {"kill": 1.0, "kill-restart-3s": 3.0, "stop-5s": 1.0}
+
+
+@dataclass
+class Applied:
+    kind: str
+    victim: str
+    pid: int
+    t_sim_s: float
+    wall_s: float
+    back_after_s: float | None = None
+
+
+@dataclass
+class Log:
+    applied: list[Applied] = field(default_factory=list)
+
+    def __str__(self) -> str:
+        return "; ".join(f"{a.kind} {a.victim} at t={a.t_sim_s:.1f} s (back after {a.back_after_s} s)"
+                         for a in self.applied)
+
+
+def children(pid: int) -> dict[str, int]:
+    """The run's processes by role: 'plant', 'router', 'blackboard', 'robot R1', 'order O1', ..."""
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout.split()
+    roles = {}
+    for c in out:
+        try:
+            args = [a.decode() for a in Path(f"/proc/{c}/cmdline").read_bytes().split(b"\0") if a]
+        except FileNotFoundError:
+            continue
+        if "deploy.cli" not in args:
+            continue
+        role = args[args.index("deploy.cli") + 1]
+        roles[f"{role} {args[args.index('--id') + 1]}" if "--id" in args else role] = int(c)
+    return roles
+
+
+async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, log: Log) -> None:
+    settings = BusSettings(site="demo", mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+    async with Bus.open(settings) as bus:
+        k = bus.keys
+        records: dict[str, TaskRecord] = {}
+        clock_t = [0.0]
+
+        async def follow_tasks() -> None:
+            async for r in bus.subscribe(k.all_tasks(), TaskRecord, mode="fifo"):
+                records[r.v.task_id] = r.v
+
+        async def follow_clock() -> None:
+            async for r in bus.subscribe(k.clock(), mode="latest"):
+                clock_t[0] = r.v.t_s
+
+        async def until(pred: Any, what: str, timeout_s: float = 300.0) -> Any:
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                got = pred()
+                if got:
+                    return got
+                await asyncio.sleep(0.1)
+            raise AssertionError(f"{mode}: no {what} within {timeout_s} s (applied: {log})")
+
+        def carrying_robot() -> str | None:
+            return next((r.assignee for r in records.values() if r.kind == "transport" and r.status == "picked_up"
+                         and r.assignee), None)
+
+        def processing_machine() -> str | None:
+            return next((r.assignee for r in records.values() if r.kind == "process" and r.status == "processing"
+                         and r.assignee), None)
+
+        followers = [asyncio.create_task(follow_tasks()), asyncio.create_task(follow_clock())]
+        try:
+            for kind in KINDS:
+                if kind == "robot":
+                    victim = f"robot {await until(carrying_robot, 'robot carrying a part')}"
+                elif kind == "machine":
+                    victim = f"machine {await until(processing_machine, 'machine processing a part')}"
+                elif kind == "order":
+                    victim = "order O1"
+                else:
+                    victim = kind
+                pid = (await until(lambda v=victim: children(proc.pid).get(v), f"process {victim}", 60.0))
+                alive_key = (k.alive("router", "router") if kind == "router" else
+                             k.alive("blackboard", "bb") if kind == "blackboard" else
+                             k.alive("plant", "plant") if kind == "plant" else
+                             k.alive(kind, victim.split()[1]))
+                a = Applied(kind=kind, victim=victim, pid=pid, t_sim_s=clock_t[0], wall_s=time.monotonic())
+                log.applied.append(a)
+                if mode == "stop-5s":
+                    os.kill(pid, signal.SIGSTOP)
+                    await asyncio.sleep(5.0)
+                    os.kill(pid, signal.SIGCONT)
+                    await until(lambda p=pid, v=victim: children(proc.pid).get(v) == p or
+                                children(proc.pid).get(v) is not None, f"{victim} after SIGCONT", 60.0)
+                else:
+                    os.kill(pid, signal.SIGKILL)
+                    await until(lambda p=pid, v=victim: children(proc.pid).get(v) not in (None, p),
+                                f"{victim} restarted", 90.0)
+                await bus.wait_alive([alive_key], timeout_s=90.0)
+                a.back_after_s = round(time.monotonic() - a.wall_s, 1)
+                await asyncio.sleep(2.0)
+        finally:
+            for f in followers:
+                f.cancel()
+
+
+@pytest.mark.timeout(1500)
+@pytest.mark.parametrize("mode", ["kill", "kill-restart-3s", "stop-5s"])
+def test_every_process_kind_survives_the_fault(mode: str, tmp_path: Path) -> None:
+    scen_path = REPO / "scenarios" / "paper.toml"
+    out = tmp_path / mode
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", str(scen_path), "--out", str(out),
+                             "--port", str(port), "--max-rtf", "0.7", "--restart-delay-s", str(RESTART_DELAY_S[mode])],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    log = Log()
+    err = ""
+    try:
+        try:
+            run(fault_every_kind(proc, port, mode, log), 900)
+        finally:
+            _, err = proc.communicate(timeout=900)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
+        subprocess.run(["pkill", "-f", f"tcp/127.0.0.1:{port}"], check=False)
+    tail = err[-4000:]
+    assert [a.kind for a in log.applied] == list(KINDS), (str(log), tail)
+    assert proc.returncode == 0, (str(log), tail)
+    scenario = load_scenario(scen_path)
+    tasks = {t["task_id"]: TaskRecord.model_validate(t) for t in json.loads((out / "tasks.json").read_text())}
+    orders = {o["order_id"]: OrderState.model_validate(o) for o in json.loads((out / "orders.json").read_text())}
+    assert check_run(scenario, tasks, orders) == [], (str(log), tail)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["ok"], (metrics["verdict"], str(log))
