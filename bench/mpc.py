@@ -225,7 +225,8 @@ class BareFatrop:
             o = k * self.stage_w + nx
             self.lbx[o : o + 3] = [v_min, -p.omega_max_radps, 0.0]
             self.ubx[o : o + 3] = [p.v_max_mps, p.omega_max_radps, np.inf]
-        opts = {"structure_detection": "manual", "nx": [nx] * (n + 1), "nu": [nu] * n + [0], "ng": ng, "N": n,
+        opts: dict[str, Any] = {
+                "structure_detection": "manual", "nx": [nx] * (n + 1), "nu": [nu] * n + [0], "ng": ng, "N": n,
                 "equality": eq, "expand": True, "print_time": False, "error_on_fail": False,
                 "fatrop": {"print_level": 0}}
         self.solver = ca.nlpsol("bare_fatrop", "fatrop", {"x": w, "p": par, "f": cost, "g": ca.vertcat(*g)}, opts)
@@ -257,7 +258,8 @@ class SameNlp:
     def __init__(self, twin: Nmpc) -> None:
         self.twin = twin
         ocp, p = twin.ocp, twin.params
-        opts = {"structure_detection": "manual", **ocp.structure, "equality": ocp.equality, "expand": True,
+        opts: dict[str, Any] = {
+                "structure_detection": "manual", **ocp.structure, "equality": ocp.equality, "expand": True,
                 "print_time": False, "error_on_fail": False,
                 "fatrop": {"print_level": 0, "max_iter": p.max_iter, "tol": p.tol, "mu_init": p.mu_init,
                            "bound_push": p.bound_push}}

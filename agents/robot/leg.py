@@ -88,7 +88,7 @@ class Leg:
         step_v = self.nmpc.params.a_x_max_mps2 * self.nmpc.params.dtau_s
         if self._last_v_mps is not None and abs(p.v_mps - self._last_v_mps) > 0.5 * step_v:
             self.nmpc.note_applied(p.v_mps, p.omega_radps)
-        return self.nmpc.step(p.x_m, p.y_m, p.yaw_rad, neighbours=neighbours)
+        return self.nmpc.step(p.x_m, p.y_m, p.yaw_rad, neighbours=neighbours, mode=self.params.nmpc_mode)
 
     def decide(self, p: Posture, res: NmpcResult) -> Decision:
         """Step F's command, and whether the leg is over (arrived, or stuck)."""

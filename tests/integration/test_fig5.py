@@ -4,13 +4,17 @@ Two robots' ``Leg`` controllers run the cell's own steps-A-F loop (``agents.robo
 ``agents.robot.simrun.run_legs``) with the cell's parameters (3 neighbour slots, machines as NMPC
 obstacles) on an in-process lock-step floor: the kinematic unicycle (the NMPC's own model, and with 10
 Euler sub-steps as a model mismatch) and the MuJoCo plant (``plant.sim.PlantSim``, differential drive
-with castor).
+with castor). Each runs with both NMPC modes (``RobotParams.nmpc_mode``): the full solve and the
+real-time iteration (one QP per tick, full-solve fallback) must give the same result: limits, δ, robot 1
+gives way and returns to its path.
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pytest
@@ -64,8 +68,12 @@ def fig5_scenario(scenario: Scenario) -> Scenario:
     return scenario.model_copy(update={"robots": robots})
 
 
-def run_fig5(scenario: Scenario, bodies: Bodies, routes: dict[str, np.ndarray]) -> LegRunLog:
-    params = RobotParams.from_scenario(scenario)
+Mode = Literal["full", "rti"]
+MODES: tuple[Mode, ...] = ("full", "rti")
+
+
+def run_fig5(scenario: Scenario, bodies: Bodies, routes: dict[str, np.ndarray], mode: Mode = "full") -> LegRunLog:
+    params = dataclasses.replace(RobotParams.from_scenario(scenario), nmpc_mode=mode)
     model = UnicycleModel()
     floor = SimFloor(bodies, list(FIG5_STARTS), period_s=scenario.motion.dtau_s)
     legs = []
@@ -96,6 +104,18 @@ def check_limits(log: LegRunLog, scenario: Scenario) -> None:
         assert all(r.status is not NmpcStatus.FAILED_BRAKING for r in log.results[rid])
 
 
+def check_mode(log: LegRunLog, mode: Mode) -> None:
+    """The mode asked for is the one that drove: in RTI mode most ticks are real-time iterations."""
+    for rid in log.ids:
+        res = log.results[rid]
+        rti = sum(r.mode == "rti" for r in res)
+        if mode == "full":
+            assert rti == 0 and all(not r.rti_fallback for r in res)
+        else:
+            assert rti >= 0.8 * len(res), f"{rid}: only {rti} of {len(res)} ticks were real-time iterations"
+            assert all(r.rti_fallback for r in res if r.mode == "full")
+
+
 def check_paper_result(log: LegRunLog, scenario: Scenario) -> None:
     check_limits(log, scenario)
     # Robot 2 keeps its path; robot 1 returns to its path after robot 2 has passed.
@@ -111,18 +131,22 @@ def check_paper_result(log: LegRunLog, scenario: Scenario) -> None:
     assert arrive["R2"] < arrive["R1"]
 
 
+@pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("substeps", [1, 10])
-def test_fig5_on_the_kinematic_plant(scenario: Scenario, substeps: int) -> None:
-    log = run_fig5(scenario, kinematic(substeps), straight_paths(scenario))
+def test_fig5_on_the_kinematic_plant(scenario: Scenario, substeps: int, mode: Mode) -> None:
+    log = run_fig5(scenario, kinematic(substeps), straight_paths(scenario), mode)
     check_paper_result(log, scenario)
+    check_mode(log, mode)
 
 
-def test_fig5_on_the_mujoco_plant(scenario: Scenario) -> None:
+@pytest.mark.parametrize("mode", MODES)
+def test_fig5_on_the_mujoco_plant(scenario: Scenario, mode: Mode) -> None:
     from plant.sim import PlantSim
 
     bodies = SimBodies(PlantSim(fig5_scenario(scenario)))
-    log = run_fig5(scenario, bodies, straight_paths(scenario))
+    log = run_fig5(scenario, bodies, straight_paths(scenario), mode)
     check_paper_result(log, scenario)
+    check_mode(log, mode)
     assert bodies.contacts == []
     for rid in log.ids:
         lim = scenario.robot(rid).limits
@@ -134,14 +158,16 @@ def test_fig5_on_the_mujoco_plant(scenario: Scenario) -> None:
         assert np.max(np.abs(v * om)) <= lim.a_y_max_mps2 + MEASURED_AY_TOL_MPS2
 
 
-def test_fig5_with_grid_like_paths_and_corners(scenario: Scenario) -> None:
+@pytest.mark.parametrize("mode", MODES)
+def test_fig5_with_grid_like_paths_and_corners(scenario: Scenario, mode: Mode) -> None:
     """The same crossing with grid-planner-like polylines (corners at 45°) and a sub-stepped plant."""
     routes = {
         "R2": np.array([[1.0, 0.7], [2.0, 0.7], [3.0, 1.7], [4.2, 1.7], [5.0, 3.0]]),
         "R1": np.array([[1.0, 3.3], [2.2, 3.3], [3.4, 2.0], [4.0, 1.0], [5.0, 1.0]]),
     }
-    log = run_fig5(scenario, kinematic(10), routes)
+    log = run_fig5(scenario, kinematic(10), routes, mode)
     check_limits(log, scenario)
+    check_mode(log, mode)
     for rid in log.ids:
         assert np.max(np.abs(log.lateral_offsets(rid))) < 0.15
         assert abs(log.lateral_offsets(rid)[-1]) < 0.02

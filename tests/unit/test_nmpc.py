@@ -10,6 +10,7 @@ import pytest
 
 from agents.robot.navigation.nmpc import NeighbourPrediction, Nmpc, NmpcParams, NmpcStatus
 from agents.robot.navigation.unicycle import UnicycleModel
+from fabcore.errors import ControlError
 from fabcore.scenario import load_scenario
 
 EPS = 1e-6
@@ -180,3 +181,124 @@ def test_late_prediction_is_shifted(model: UnicycleModel) -> None:
     r = c.step(0.0, 0.0, 0.0, neighbours=[late])
     assert r.neighbours_used == ("R2",)
     assert np.min(np.linalg.norm(r.predicted_states[1:, :2] - [0.5, 0.0], axis=1)) >= 0.45 - 1e-3
+
+
+# ---------------------------------------------------------------- real-time iteration (mode="rti")
+
+
+def _crossing(t: float) -> np.ndarray:
+    """Robot 2 of Figure 5, crossing (1.0, 3.3) -> (5.0, 1.0) from (1.0, 0.7) at 0.4 m/s."""
+    d = np.array([4.0, 2.3])
+    length = float(np.linalg.norm(d))
+    return np.array([1.0, 0.7]) + min(0.4 * t, length) * d / length
+
+
+def test_rti_follows_a_path_with_corners_within_the_limits(model: UnicycleModel) -> None:
+    p = NmpcParams(max_neighbours=1, mode="rti")
+    c = Nmpc(model, params=p)
+    path = np.array([[0.5, 0.5], [2.5, 0.5], [2.5, 2.0], [1.0, 3.0]])
+    c.set_path(path)
+    q = np.array([0.5, 0.5, 0.0, 0.0, 0.0])
+    cmds, segs, results = [], [], []
+    for _ in range(250):
+        r = c.step(q[0], q[1], q[2])
+        assert r.ok
+        results.append(r)
+        cmds.append((r.v_mps, r.omega_radps))
+        segs.append(r.segment_index)
+        q = model.step_np(q, np.array([r.v_mps, r.omega_radps]), 0.0, p.dtau_s)
+    _check_limits(np.array(cmds), p)
+    assert segs == sorted(segs) and segs[-1] == 2
+    assert np.linalg.norm(q[:2] - path[-1]) < 0.05
+    # The first tick has nothing to linearise at: solved in full, and says why.
+    assert results[0].mode == "full" and results[0].rti_fallback == "no previous solution"
+    rti = [r for r in results if r.mode == "rti"]
+    assert len(rti) >= 0.9 * len(results)
+    assert all(r.iterations == 1 and r.solver == "rti-hpipm" and r.status is NmpcStatus.OK for r in rti)
+    assert all(r.predicted_states.shape == (p.horizon_steps + 1, 5) for r in rti)
+    # Its predicted inputs keep the limits too (a_y up to the tolerance that triggers the fallback).
+    for r in rti:
+        u = r.predicted_inputs
+        assert np.max(np.abs(u[:, 0])) <= p.v_max_mps + 1e-6
+        assert np.max(np.abs(u[:, 1])) <= p.omega_max_radps + 1e-6
+        assert np.max(np.abs(u[:, 0] * u[:, 1])) <= p.a_y_max_mps2 + p.rti_ay_tol_mps2
+
+
+def test_rti_keeps_delta_from_a_crossing_neighbour(model: UnicycleModel) -> None:
+    p = NmpcParams(max_neighbours=1, mode="rti")
+    c = Nmpc(model, params=p)
+    c.set_path([[1.0, 3.3], [5.0, 1.0]])
+    q = np.array([1.0, 3.3, 0.0, 0.0, 0.0])
+    dmin = math.inf
+    cmds, modes = [], []
+    for k in range(160):
+        t = k * p.dtau_s
+        pred = np.array([_crossing(t + p.dtau_s * j) for j in range(p.horizon_steps + 1)])
+        r = c.step(q[0], q[1], q[2], neighbours=[NeighbourPrediction(robot_id="R2", xy_m=pred)])
+        assert r.ok
+        modes.append(r.mode)
+        cmds.append((r.v_mps, r.omega_radps))
+        if r.mode == "rti":
+            # An accepted iteration's prediction (the model's rollout) keeps δ plus the stated clearance.
+            gap = np.linalg.norm(r.predicted_states[1:, :2] - pred[1:], axis=1)
+            assert np.min(gap) >= p.delta_m + p.rti_min_clearance_m - 1e-9
+        q = model.step_np(q, np.array([r.v_mps, r.omega_radps]), 0.0, p.dtau_s)
+        dmin = min(dmin, float(np.linalg.norm(q[:2] - _crossing(t + p.dtau_s))))
+    assert dmin >= p.delta_m
+    assert np.linalg.norm(q[:2] - (5.0, 1.0)) < 0.05
+    assert modes.count("rti") >= 0.8 * len(modes)
+    _check_limits(np.array(cmds), p)
+
+
+def test_rti_falls_back_to_the_full_solve_when_the_qp_fails(model: UnicycleModel) -> None:
+    """A QP stopped after one interior-point iteration is unfinished: every tick is solved in full instead."""
+    p = NmpcParams(max_neighbours=1, mode="rti", rti_qp_options=(("hpipm", {"mode": "speed_abs", "iter_max": 1}),))
+    c = Nmpc(model, params=p)
+    c.set_path([[0.0, 0.0], [3.0, 0.0]])
+    q = np.array([0.0, 0.0, 0.0, 0.0, 0.0])
+    cmds = []
+    for k in range(20):
+        r = c.step(q[0], q[1], q[2])
+        assert r.status is NmpcStatus.OK and r.mode == "full" and r.solver == "fatrop"
+        if k > 0:
+            assert r.rti_fallback.startswith("qp failed"), r.rti_fallback
+            assert "rti fallback: qp failed" in r.message
+        cmds.append((r.v_mps, r.omega_radps))
+        q = model.step_np(q, np.array([r.v_mps, r.omega_radps]), 0.0, p.dtau_s)
+    _check_limits(np.array(cmds), p)
+    assert q[0] > 0.2  # it drove on (full solves), speeding up within a_x
+
+
+def test_rti_falls_back_when_a_neighbour_appears_inside_delta(model: UnicycleModel) -> None:
+    """Linearised at a plan made without it, a neighbour that appears closer than δ + margin makes the QP
+    infeasible without slack: the tick is solved in full, which keeps the problem feasible with the slack
+    and does not push towards the neighbour."""
+    p = NmpcParams(max_neighbours=1, mode="rti")
+    c = Nmpc(model, params=p)
+    c.set_path([[0.0, 0.0], [3.0, 0.0]])
+    q = np.array([0.0, 0.0, 0.0, 0.0, 0.0])
+    for _ in range(15):
+        r = c.step(q[0], q[1], q[2])
+        q = model.step_np(q, np.array([r.v_mps, r.omega_radps]), 0.0, p.dtau_s)
+    assert r.mode == "rti" and r.v_mps > 0.1
+    v_before = r.v_mps
+    blocker = NeighbourPrediction(robot_id="R2", xy_m=np.array([[q[0] + 0.3, q[1]]]))
+    r = c.step(q[0], q[1], q[2], neighbours=[blocker])
+    assert r.mode == "full" and r.rti_fallback.startswith("collision slack")
+    assert r.status is NmpcStatus.OK_SLACK and r.slack_max_m2 > 0.0
+    assert r.v_mps < v_before - 0.5 * p.a_x_max_mps2 * p.dtau_s  # it brakes, within a_x
+
+
+def test_mode_is_chosen_per_controller_or_per_step(model: UnicycleModel) -> None:
+    c = Nmpc(model, params=NmpcParams(max_neighbours=1))  # mode "full"
+    c.set_path([[0.0, 0.0], [3.0, 0.0]])
+    assert c.step(0.0, 0.0, 0.0).mode == "full"
+    r = c.step(0.0, 0.0, 0.0, mode="rti")  # built on first use, linearised at the previous solution
+    assert r.mode == "rti" and r.ok
+    assert c.step(0.0, 0.0, 0.0, mode="full").mode == "full"
+    with pytest.raises(ControlError):
+        c.step(0.0, 0.0, 0.0, mode="fast")  # type: ignore[arg-type]
+    with pytest.raises(ControlError):
+        NmpcParams(mode="fast")  # type: ignore[arg-type]
+    with pytest.raises(ControlError):
+        NmpcParams(rti_min_clearance_m=0.1, safety_margin_m=0.05)

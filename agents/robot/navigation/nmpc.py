@@ -55,6 +55,9 @@ NmpcMode = Literal["full", "rti"]
 #: within a horizon, and near enough to keep the QP well scaled (its squared distance well below
 #: ``nmpc_ocp.QP_BOUND``).
 FAR_M = 10.0
+#: A real-time iteration whose QP solution violates the QP's own constraints by more is taken as failed
+#: (hpipm runs to 1e-5 absolute residuals; an infeasible or unfinished QP is far above this).
+RTI_QP_FEAS_TOL = 1e-4
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -326,7 +329,6 @@ class Nmpc:
         self._w_warm: FloatArray | None = None
         self._lam_g_warm: ca.DM | None = None
         self._lam_x_warm: ca.DM | None = None
-        self._rti_failures = 0
         self._bounds = {k: ca.DM(v) for k, v in (("lbx", self._ocp.lbx), ("ubx", self._ocp.ubx),
                                                   ("lbg", self._ocp.lbg), ("ubg", self._ocp.ubg))}
         lay = self._lay
@@ -445,6 +447,8 @@ class Nmpc:
         """
         if self._path is None:
             raise ControlError("Nmpc.step called before set_path")
+        if mode is not None and mode not in ("full", "rti"):
+            raise ControlError(f"mode must be 'full' or 'rti', got {mode!r}")
         p = self.params
         if not all(math.isfinite(float(a)) for a in (x_m, y_m, yaw_rad)):
             bad = np.array([x_m, y_m, yaw_rad, self._u_prev[0], self._u_prev[1]], dtype=float)
@@ -509,14 +513,15 @@ class Nmpc:
         w_lin = self._initial_guess(pr)
         try:
             out = self._rti(w_lin, pr.par)
-        except RuntimeError as err:  # the QP failed (error_on_fail) or an evaluation error
-            self._rti_failures += 1
+        except RuntimeError as err:  # an evaluation error inside the iteration
             return None, f"qp failed ({str(err).strip().splitlines()[-1][:120]})"
         w_new = np.asarray(out[0], dtype=float).ravel()
         roll = np.asarray(out[1], dtype=float)
-        ay_excess, clearance, slack = float(out[2]), float(out[3]), float(out[4])
-        if not (np.all(np.isfinite(w_new)) and np.all(np.isfinite(roll))):
-            return None, "non-finite qp result"
+        ay_excess, clearance, slack, violation = float(out[2]), float(out[3]), float(out[4]), float(out[5])
+        if not (math.isfinite(violation) and np.all(np.isfinite(w_new)) and np.all(np.isfinite(roll))):
+            return None, "qp failed (non-finite result)"
+        if violation > RTI_QP_FEAS_TOL:
+            return None, f"qp failed (its solution violates its constraints by {violation:.2g})"
         if slack > 1e-4:
             return None, f"collision slack {slack:.2g} m^2 needed"
         if ay_excess > p.rti_ay_tol_mps2:

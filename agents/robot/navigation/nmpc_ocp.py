@@ -68,6 +68,8 @@ RTI_OUT = (
     "ay_excess",  # max_k |v_k ω_k| − a_y,max of the new iterate (<= 0: the limit holds)
     "clearance",  # min over k >= 1 and slots of ‖rollout_k − p_j*(k)‖ − δ (m)
     "slack",  # max_k σ_k of the new iterate
+    "qp_violation",  # max violation of the QP's own (linearised) constraints and bounds by its solution
+    "lam_a",  # the QP's constraint multipliers
 )
 
 
@@ -132,7 +134,9 @@ class Ocp:
 
         The QP is solved in the step Δw: ``min ½ Δwᵀ H Δw + ∇ᵀ Δw`` with the Gauss-Newton Hessian
         ``H = 2 Jᵣᵀ Jᵣ + reg·I``, s.t. the linearised constraints and the bounds shifted by ``w_lin``. A QP
-        the solver reports as failed raises ``RuntimeError`` from the call (``error_on_fail``).
+        solver's status is not visible from inside a CasADi graph (and ``error_on_fail`` would print the whole
+        QP), so the function returns how far the QP's solution violates the QP's own constraints: a failed
+        or infeasible QP shows there (``qp_violation``), or as non-finite numbers.
         """
         lay = self.layout
         w, par = self.nlp["x"], self.nlp["p"]
@@ -142,7 +146,7 @@ class Ocp:
         g = self.nlp["g"]
         jg = ca.jacobian(g, w)
         lin = ca.Function("nmpc_rti_lin", [w, par], [hess, ca.densify(grad), jg, ca.densify(g)])
-        opts: dict[str, Any] = {"error_on_fail": True, "print_time": False}
+        opts: dict[str, Any] = {"error_on_fail": False, "print_time": False}
         if qp_solver in ("hpipm", "fatrop"):
             opts.update(self.structure)
         if qp_solver == "fatrop":
@@ -161,15 +165,19 @@ class Ocp:
         lbg, ubg = ca.DM(np.maximum(self.lbg, -big)), ca.DM(np.minimum(self.ubg, big))
         lbx, ubx = ca.DM(np.maximum(self.lbx, -big)), ca.DM(np.minimum(self.ubx, big))
         # Every input given: a conic called inside an MX graph sees an absent input as a null pointer.
-        sol = qp(h=h_m, g=g_m, a=a_m, lba=lbg - gv_m, uba=ubg - gv_m, lbx=lbx - wm, ubx=ubx - wm,
+        lba, uba, lbdx, ubdx = lbg - gv_m, ubg - gv_m, lbx - wm, ubx - wm
+        sol = qp(h=h_m, g=g_m, a=a_m, lba=lba, uba=uba, lbx=lbdx, ubx=ubdx,
                  x0=ca.DM.zeros(lay.nvar), lam_x0=ca.DM.zeros(lay.nvar), lam_a0=ca.DM.zeros(self.lbg.size))
-        w_new = wm + sol["x"]
+        dw = sol["x"]
+        adw = ca.mtimes(a_m, dw)
+        viol = ca.mmax(ca.vertcat(lba - adw, adw - uba, lbdx - dw, dw - ubdx, 0.0))
+        w_new = wm + dw
         roll = self.rollout(w_new, pm)
         ay, clear, slack = self.diagnostics(w_new, pm, roll)
         # NOTE: lam_a is an output so that the QP's multiplier buffer exists (casadi's hpipm interface
         # writes it unconditionally; a null buffer crashes).
-        return ca.Function("nmpc_rti", [wm, pm], [w_new, roll, ay, clear, slack, sol["lam_a"]], ["w_lin", "p"],
-                           [*RTI_OUT, "lam_a"])
+        return ca.Function("nmpc_rti", [wm, pm], [w_new, roll, ay, clear, slack, viol, sol["lam_a"]],
+                           ["w_lin", "p"], list(RTI_OUT))
 
 
 def build_ocp(model: UnicycleModel, p: NmpcParams) -> Ocp:
