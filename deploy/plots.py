@@ -8,11 +8,15 @@ backend switch, no display); numpy; the typed run (``deploy.rundir``), its serie
 Provides:
 
 - ``write_report_pictures(run_dir, contents, series, metrics, dpi=...) -> dict[str, PlotOutcome]``:
-  gantt.png (one row per robot and machine, bars coloured by order), trajectories.png (driven paths
-  over the floor layout), separation.png (R_ij(t) of the closest pairs against δ) and inputs.png
+  gantt.png (one row per robot and machine, bars coloured by order; a robot's bars name the transport,
+  ``IN2 → M3``, and its travel to the pickup starts when it leaves, not when it was awarded: the wait
+  between is a thin line), trajectories.png (driven paths over the floor layout with time marks, and
+  the planned grid paths with marks at the same times when the run's recording ``run.mcap`` is in the
+  directory: Figure 5a's comparison), separation.png (R_ij(t) of the closest pairs against δ) and inputs.png
   (measured v, ω, a_x, a_y against their limits). A picture with nothing to draw is skipped (and an
   old file of that name removed); one that fails to draw is reported as failed, never raised.
-- ``draw_gantt``, ``draw_trajectories``, ``draw_separation``, ``draw_inputs``: the four pictures alone.
+- ``draw_gantt``, ``draw_trajectories``, ``draw_separation``, ``draw_inputs``: the four pictures alone;
+  ``report_segments`` (the Gantt bars as drawn), ``PlannedPath`` and ``planned_paths`` (from a recording).
 - ``MotionTrace`` / ``RobotMotion`` / ``MotionLimits``: a closed-loop run of a few robots (e.g. the
   paper's Figure 5), and ``write_motion_plots(trace, out_dir) -> list[Path]`` writing
   ``<prefix>_trajectories.png``, ``<prefix>_distance.png`` and ``<prefix>_inputs.png``.
@@ -21,8 +25,8 @@ Provides:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, replace
 from itertools import combinations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, Protocol
@@ -30,6 +34,7 @@ from typing import TYPE_CHECKING, Any, Literal, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from bus.messages import PathMsg, TaskRecord
 from deploy.metrics import (
     CmdTrack,
     ConstraintViolations,
@@ -40,6 +45,7 @@ from deploy.metrics import (
     RunSeries,
     Track,
     acceleration_x,
+    gantt_segments,
 )
 from deploy.rundir import RunContents, RunDir
 from fabcore.errors import MicrofabError
@@ -51,6 +57,9 @@ if TYPE_CHECKING:
 FloatArray = NDArray[np.float64]
 
 DEFAULT_DPI = 110
+#: The run's recording in a run directory (``deploy.record``; ``microfab run`` writes it): the planned paths
+#: of trajectories.png come from it.
+RECORDING_NAME = "run.mcap"
 MOTION_PLOT_NAMES: tuple[str, ...] = ("trajectories", "distance", "inputs")
 
 
@@ -87,8 +96,12 @@ def _colours(n: int) -> list[tuple[float, float, float, float]]:
 # The run report's pictures
 # ---------------------------------------------------------------------------------------
 def draw_gantt(path: Path, segments: Sequence[GanttSegment], robot_rows: Sequence[str],
-               machine_rows: Sequence[str], order_ids: Sequence[str], *, dpi: int = DEFAULT_DPI) -> Path:
-    """The task assignment diagram: robots travel (hatched) and carry, machines process; red dashed: cut short."""
+               machine_rows: Sequence[str], order_ids: Sequence[str], *, dpi: int = DEFAULT_DPI,
+               waits: Sequence[GanttSegment] = ()) -> Path:
+    """The task assignment diagram: robots travel to the pickup (hatched) and carry (solid, labelled with the
+    transport, e.g. ``IN2 → M3``), machines process; ``waits`` (awarded, not moving yet) are thin lines, not
+    bars; red dashed: cut short."""
+    from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
     rows = [*robot_rows, *machine_rows]
@@ -96,7 +109,11 @@ def draw_gantt(path: Path, segments: Sequence[GanttSegment], robot_rows: Sequenc
     fig = _figure(11.0, 1.2 + 0.55 * len(rows))
     ax = fig.add_subplot(1, 1, 1)
     y_of = {r: len(rows) - 1 - i for i, r in enumerate(rows)}
-    t_max = max((s.t1_s for s in segments), default=1.0)
+    t_max = max((s.t1_s for s in [*segments, *waits]), default=1.0)
+    for w in waits:
+        if w.row in y_of and w.t1_s > w.t0_s:
+            ax.plot([w.t0_s, w.t1_s], [y_of[w.row]] * 2, color=colour.get(w.order_id, "grey"), linewidth=1.2,
+                    linestyle=":", solid_capstyle="butt")
     for s in segments:
         if s.row not in y_of:
             continue
@@ -116,19 +133,120 @@ def draw_gantt(path: Path, segments: Sequence[GanttSegment], robot_rows: Sequenc
     ax.set_title("task assignment (robots: travel to pickup hatched, carrying solid; machines: processing)")
     ax.set_xlim(0.0, t_max * 1.02)
     ax.grid(axis="x", alpha=0.3)
-    handles = [Patch(facecolor=colour[o], edgecolor="black", label=f"order {o}") for o in order_ids]
+    handles: list[Any] = [Patch(facecolor=colour[o], edgecolor="black", label=f"order {o}") for o in order_ids]
     handles += [Patch(facecolor="white", edgecolor="black", hatch="//", label="travel to pickup"),
                 Patch(facecolor="lightgrey", edgecolor="black", label="carrying / processing"),
+                Line2D([], [], color="grey", linestyle=":", label="awarded, not moving yet"),
                 Patch(facecolor="white", edgecolor="red", linestyle="--", label="cut short")]
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     return _save(fig, path, dpi)
 
 
+#: A robot counts as driving off to its pickup from the first posture at least this fast (m/s).
+DEPART_V_MPS = 0.02
+
+
+def _segment_label(task: TaskRecord) -> str:
+    if task.kind == "transport":
+        return f"{task.source or '?'} → {task.target or '?'}"
+    return f"{task.order_id}.{task.part}" + (f" {task.step}" if task.step else "")
+
+
+def report_segments(tasks: Iterable[TaskRecord], tracks: Mapping[str, Track], end_s: float
+                    ) -> tuple[list[GanttSegment], list[GanttSegment]]:
+    """The Gantt bars as drawn, and the waits: ``deploy.metrics.gantt_segments`` of every task, labelled
+    with the transport (``IN2 → M3``) or the process step; a robot's travel bar starts when it leaves —
+    after its previous bar ended and at its first posture at least ``DEPART_V_MPS`` fast — and the time
+    from the award to then is a wait (not travel). A travel bar the robot never drove in is a wait only."""
+    segs = [replace(s, label=_segment_label(t)) for t in tasks for s in gantt_segments([t], end_s)]
+    by_row: dict[str, list[GanttSegment]] = {}
+    for s in segs:
+        by_row.setdefault(s.row, []).append(s)
+    bars: list[GanttSegment] = []
+    waits: list[GanttSegment] = []
+    for row, row_segs in by_row.items():
+        track = tracks.get(row)
+        busy_until = -math.inf
+        for s in sorted(row_segs, key=lambda x: (x.t0_s, x.phase != "travel")):
+            if s.phase != "travel" or track is None:
+                bars.append(s)
+                busy_until = max(busy_until, s.t1_s)
+                continue
+            start = max(s.t0_s, busy_until)
+            moving = np.nonzero((track.t_s >= start) & (track.t_s <= s.t1_s) & (np.abs(track.v_mps) >= DEPART_V_MPS))[0]
+            depart = float(track.t_s[moving[0]]) if moving.size else s.t1_s
+            if depart > s.t0_s:
+                waits.append(replace(s, t1_s=depart))
+            if s.t1_s > depart:
+                bars.append(replace(s, t0_s=depart))
+            busy_until = max(busy_until, s.t1_s)
+    return bars, waits
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlannedPath:
+    """One leg's planned grid path (``PathMsg``): waypoint i is where the robot should be at t0_s + i·dt_s."""
+
+    robot_id: str
+    task_id: str | None
+    t0_s: float
+    dt_s: float
+    xy_m: FloatArray
+
+    def at(self, t_s: float) -> tuple[float, float] | None:
+        """Where the plan puts the robot at ``t_s`` (None outside the plan's time)."""
+        n = self.xy_m.shape[0]
+        u = (t_s - self.t0_s) / self.dt_s
+        if n == 0 or u < 0 or u > n - 1:
+            return None
+        i = min(int(u), n - 2) if n > 1 else 0
+        f = u - i if n > 1 else 0.0
+        a, b = self.xy_m[i], self.xy_m[min(i + 1, n - 1)]
+        return float(a[0] + f * (b[0] - a[0])), float(a[1] + f * (b[1] - a[1]))
+
+
+def planned_paths(recording: Path) -> dict[str, list[PlannedPath]]:
+    """The legs planned in a recording (``deploy.record``'s MCAP): of every leg (robot, task, goal) the last plan,
+    by robot, in time order. Empty if there is no such file."""
+    if not recording.is_file():
+        return {}
+    from deploy.record import read_recording
+
+    last: dict[tuple[str, str | None, tuple[float, float]], PlannedPath] = {}
+    for sample in read_recording(recording):
+        if sample.kind != "put" or not sample.key.endswith("/path"):
+            continue
+        try:
+            m = PathMsg.model_validate_json(sample.payload)
+        except ValueError:
+            continue
+        if not m.waypoints_m:
+            continue
+        goal = (round(m.waypoints_m[-1][0], 3), round(m.waypoints_m[-1][1], 3))
+        last[(m.robot_id, m.task_id, goal)] = PlannedPath(robot_id=m.robot_id, task_id=m.task_id, t0_s=m.t0_s,
+                                                          dt_s=m.dt_s, xy_m=np.array(m.waypoints_m, dtype=float))
+    out: dict[str, list[PlannedPath]] = {}
+    for p in sorted(last.values(), key=lambda p: p.t0_s):
+        out.setdefault(p.robot_id, []).append(p)
+    return out
+
+
+def time_mark_step_s(end_s: float, marks: int = 8) -> float:
+    """A round step for about ``marks`` time marks over ``end_s`` seconds."""
+    for step in (1.0, 2.0, 5.0, 10.0, 15.0, 20.0, 30.0, 60.0, 120.0, 300.0, 600.0):
+        if end_s / step <= marks:
+            return step
+    return 10 ** math.ceil(math.log10(max(end_s / marks, 1.0)))
+
+
 def draw_trajectories(path: Path, scenario: Scenario | None, tracks: dict[str, Track], *,
-                      dpi: int = DEFAULT_DPI) -> Path:
-    """Driven paths (thick while carrying) over the floor, machines, stations and docks of the scenario."""
+                      planned: Mapping[str, Sequence[PlannedPath]] | None = None, dpi: int = DEFAULT_DPI) -> Path:
+    """Driven paths (thick while carrying) over the floor, machines, stations and docks of the scenario, with
+    time marks (filled, labelled in seconds); the planned grid paths (dashed) with marks at the same times
+    (hollow): where a robot was against where its plan had it."""
     from matplotlib.patches import Circle, Rectangle
 
+    plans = planned or {}
     if scenario is not None:
         w_m, h_m = scenario.floor.width_m, scenario.floor.height_m
     elif tracks:
@@ -154,18 +272,39 @@ def draw_trajectories(path: Path, scenario: Scenario | None, tracks: dict[str, T
             ax.annotate("", xy=(d.x_m + 0.2 * math.cos(d.yaw_rad), d.y_m + 0.2 * math.sin(d.yaw_rad)),
                         xytext=(d.x_m, d.y_m), arrowprops={"arrowstyle": "->", "color": box_colour})
     radius_m = scenario.robot_body.chassis_radius_m if scenario is not None else 0.15
+    end_s = max((float(t.t_s[-1]) for t in tracks.values() if t.t_s.size), default=0.0)
+    step_s = time_mark_step_s(end_s)
     for (rid, tr), c in zip(sorted(tracks.items()), _colours(len(tracks)), strict=False):
-        ax.plot(tr.x_m, tr.y_m, color=c, linewidth=1.0, label=rid)
+        for i, plan in enumerate(plans.get(rid, ())):
+            ax.plot(plan.xy_m[:, 0], plan.xy_m[:, 1], color=c, linewidth=1.0, linestyle="--", alpha=0.6,
+                    label=f"{rid} planned" if i == 0 else None)
+        ax.plot(tr.x_m, tr.y_m, color=c, linewidth=1.0, label=f"{rid} driven")
         ax.plot(tr.x_m, np.where(tr.carrying, tr.y_m, np.nan), color=c, linewidth=3.0, alpha=0.7)
         ax.plot(tr.x_m[0], tr.y_m[0], marker="o", color=c, markersize=7, markeredgecolor="black")
         ax.plot(tr.x_m[-1], tr.y_m[-1], marker="s", color=c, markersize=7, markeredgecolor="black")
         ax.add_patch(Circle((tr.x_m[-1], tr.y_m[-1]), radius_m, fill=False, edgecolor=c, linestyle=":"))
+        if not tr.t_s.size:
+            continue
+        marks = np.arange(step_s, float(tr.t_s[-1]) + 1e-9, step_s)
+        idx = np.clip(np.searchsorted(tr.t_s, marks), 0, tr.t_s.size - 1)
+        ax.plot(tr.x_m[idx], tr.y_m[idx], linestyle="none", marker="o", markersize=4, color=c,
+                markeredgecolor="black", markeredgewidth=0.5)
+        for t, k in zip(marks, idx, strict=True):
+            ax.annotate(f"{t:g}", (float(tr.x_m[k]), float(tr.y_m[k])), xytext=(3, 3), textcoords="offset points",
+                        fontsize=6, color=c)
+            for plan in plans.get(rid, ()):
+                at = plan.at(float(t))
+                if at is not None:
+                    ax.plot(*at, linestyle="none", marker="o", markersize=5, markerfacecolor="none",
+                            markeredgecolor=c, markeredgewidth=0.9)
     ax.set_xlim(-0.1, w_m + 0.1)
     ax.set_ylim(-0.1, h_m + 0.1)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title("driven paths (o start, ■ end, thick: carrying); boxes: machines, stations (x: dock)")
+    planned_note = "; dashed: planned, hollow: where the plan had it at that time" if plans else ""
+    ax.set_title(f"driven paths (o start, ■ end, thick: carrying; dots every {step_s:g} s, labelled t [s]"
+                 f"{planned_note})", fontsize=9)
     if tracks:
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     else:
@@ -251,7 +390,7 @@ def write_report_pictures(run_dir: RunDir, contents: RunContents, series: RunSer
             outcomes[path.name] = PlotOutcome(status="failed", reason=f"{type(err).__name__}: {err}")
 
     scenario = contents.scenario
-    segs = series.segments
+    segs, waits = report_segments(contents.tasks, series.tracks, series.end_s)
     robot_rows = [r.id for r in scenario.robots] if scenario is not None else []
     machine_rows = [m.id for m in scenario.machines] if scenario is not None else []
     for s in segs:
@@ -259,11 +398,12 @@ def write_report_pictures(run_dir: RunDir, contents: RunContents, series: RunSer
             (robot_rows if s.phase in ("travel", "carry") else machine_rows).append(s.row)
     order_ids = [o.id for o in scenario.orders] if scenario is not None else []
     order_ids += sorted({s.order_id for s in segs} - set(order_ids))
-    attempt(run_dir.gantt_png, None if segs else "no task history with an assignee",
-            lambda out: draw_gantt(out, segs, robot_rows, machine_rows, order_ids, dpi=dpi))
+    attempt(run_dir.gantt_png, None if (segs or waits) else "no task history with an assignee",
+            lambda out: draw_gantt(out, segs, robot_rows, machine_rows, order_ids, dpi=dpi, waits=waits))
     attempt(run_dir.trajectories_png,
             None if (series.tracks or scenario is not None) else "no postures and no scenario",
-            lambda out: draw_trajectories(out, scenario, series.tracks, dpi=dpi))
+            lambda out: draw_trajectories(out, scenario, series.tracks,
+                                          planned=planned_paths(run_dir.root / RECORDING_NAME), dpi=dpi))
     closest = [series.separations[k] for k in metrics.separation.closest_pairs]
     contact_m = 2 * (scenario.robot_body.chassis_radius_m if scenario is not None else 0.15)
     delta_m = metrics.delta_m if metrics.delta_m is not None else 0.4

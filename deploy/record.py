@@ -450,8 +450,10 @@ def recording_to_run_dir(path: Path | str, out: Path | str) -> Path:
     """Write the run directory (``deploy.rundir``) that the recording at ``path`` stands for into ``out``: the
     same rows ``microfab run``'s recorder writes from the same samples (postures; active commands at k·tick;
     NMPC steps that solved; events with their receive time), the last scenario, task record and order state
-    of every key (a delete removes it), and the process exit codes of the metadata (if recorded). Returns
-    ``out``. ``RecordingError`` for a file that is not a recording."""
+    of every key (a delete removes it), and the process exit codes of the metadata (if recorded); and the
+    recording itself as ``out/run.mcap`` (the planned paths of trajectories.png come from it). Returns ``out``.
+    ``RecordingError`` for a file that is not a recording."""
+    from deploy.plots import RECORDING_NAME
     from deploy.rundir import RunDir
 
     samples = list(read_recording(path))
@@ -504,9 +506,24 @@ def recording_to_run_dir(path: Path | str, out: Path | str) -> Path:
         files.write_orders(orders[k] for k in sorted(orders))
         if info.processes is not None:
             files.write_processes(info.processes)
+    _place(Path(path), run_dir.root / RECORDING_NAME)
     for n in notes:
         log.warning("%s", n)
     return run_dir.root
+
+
+def _place(src: Path, dst: Path) -> None:
+    """``src`` at ``dst`` too (a hard link where possible, else a copy); nothing if they are the same file."""
+    import os
+    import shutil
+
+    if dst.exists() and os.path.samefile(src, dst):
+        return
+    dst.unlink(missing_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copyfile(src, dst)
 
 
 def default_report_dir(recording: Path) -> Path:
