@@ -12,18 +12,24 @@ client sessions in this process (one writer, one reader, both through the router
   as it does in a cell; for comparison also through a second router no blackboard listens on;
 - get latency of one stored key, raw ``session.get`` vs ``Blackboard.get``;
 - acknowledged put latency (reply only after the SQLite commit);
-- a get of 1,000 stored keys through ``Blackboard.get_many``.
+- a get of 1,000 stored keys through ``Blackboard.get_many``;
+- secure against plain (issue 13): a second router + blackboard pair with TLS, user/password and the
+  ACL generated from the scenario (``microfab secure init``), and our layer's put -> subscriber and
+  acknowledged put through each pair, interleaved in blocks in the same run (the plant's credential
+  puts a posture, the viewer's subscribes; on the plain pair the same keys without credentials).
 
-Prints p50 / p99 and the ratio ours / raw. Targets (issue 2): put->sub p50 within 1.5x raw,
-acknowledged put p99 <= 10 ms, get of 1,000 keys <= 50 ms.
+Prints p50 / p99 and the ratio ours / raw (secure / plain for the last). Targets (issue 2): put->sub p50
+within 1.5x raw, acknowledged put p99 <= 10 ms, get of 1,000 keys <= 50 ms; (issue 13) TLS + ACL put->sub
+p50 <= 1.3x plain.
 
-    python bench/bus.py [--samples 2000] [--block 20] [--json]
+    python bench/bus.py [--samples 2000] [--block 20] [--json] [--only secure]
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
 import signal
@@ -45,8 +51,11 @@ from bus.bridge import Bus, Subscription  # noqa: E402
 from bus.keys import Keys  # noqa: E402
 from bus.messages import OrderState, Posture, encode  # noqa: E402
 from bus.runtime import run_loop  # noqa: E402
-from bus.session import BusSettings, zenoh_config  # noqa: E402
+from bus.session import BusSettings, load_secure, zenoh_config  # noqa: E402
 from deploy.run import free_port  # noqa: E402
+from deploy.secure import init_secure  # noqa: E402
+from fabcore.errors import BusTimeout  # noqa: E402
+from fabcore.scenario import load_scenario  # noqa: E402
 
 
 def pct(xs: list[float]) -> dict[str, float]:
@@ -192,11 +201,107 @@ async def ours_bb(settings: BusSettings, n: int) -> dict[str, list[float]]:
     return out
 
 
+ROLES = ("plant", "viewer", "launcher")  # who puts postures, who subscribes, who commits the scenario
+
+
+async def secure_variants(variants: dict[str, dict[str, BusSettings]], n: int, *,
+                          block: int) -> dict[str, list[float]]:
+    """Our layer's put -> subscriber latency through each variant's router (all open at once, measured in
+    alternating blocks of ``block`` samples; the first block of each is warm-up), then the acknowledged put
+    through each variant's blackboard, alternating likewise. A variant gives the settings of each of
+    ``ROLES`` (the plain one: the same settings, no credentials). Keys: ``<name>`` and ``<name>_acked``."""
+    out: dict[str, list[float]] = {}
+    async with contextlib.AsyncExitStack() as stack:
+        buses = {name: {role: await stack.enter_async_context(Bus.open(st[role])) for role in ROLES}
+                 for name, st in variants.items()}
+        key = Keys("bench").posture("R1")
+        subs = {name: b["viewer"].subscribe(key, Posture, mode="fifo") for name, b in buses.items()}
+        for name, b in buses.items():  # until each subscription is in place
+            for k in range(1, 1000):
+                b["plant"].put(key, posture(k))
+                try:
+                    async with asyncio.timeout(0.1):
+                        await anext(subs[name])
+                        break
+                except TimeoutError:
+                    continue
+            else:
+                raise RuntimeError(f"no sample through the {name} router")
+        names = list(buses)
+        k = 10_000
+        for b_i in range(n // block + 1):
+            for j in range(len(names)):
+                name = names[(b_i + j) % len(names)]
+                for _ in range(block):
+                    k += 1
+                    lat = await ours_once(buses[name]["plant"], key, subs[name], k)
+                    if b_i > 0:
+                        out.setdefault(name, []).append(lat)
+        scen = load_scenario(REPO / "scenarios" / "paper.toml").model_copy(update={"site": "bench"})
+        bbs = {name: Blackboard(b["launcher"]) for name, b in buses.items()}
+        for b_i in range(max(n // 10, 2 * block) // block + 1):
+            for j in range(len(names)):
+                name = names[(b_i + j) % len(names)]
+                for _ in range(block):
+                    t0 = time.perf_counter()
+                    try:
+                        await bbs[name].put_acked(buses[name]["launcher"].keys.scenario(), scen)
+                    except BusTimeout as err:
+                        raise RuntimeError(f"{name}: {err}") from None
+                    if b_i > 0:
+                        out.setdefault(f"{name}_acked", []).append(time.perf_counter() - t0)
+    return out
+
+
+def start_secure_pair(tmp: Path, sec: Path, cli: list[str], procs: list[subprocess.Popen[bytes]], *,
+                      acl_log: str) -> dict[str, BusSettings]:
+    """A secure router (``--acl-log``) and blackboard of the secure directory ``sec`` (site bench); the
+    settings of each of ``ROLES``."""
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    procs.append(subprocess.Popen([*cli, "router", "--secure", str(sec), "--listen", endpoint, "--site", "bench",
+                                   "--acl-log", acl_log], cwd=REPO, stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL, start_new_session=True))
+    procs.append(subprocess.Popen([*cli, "blackboard", "--secure", str(sec), "--connect", endpoint, "--site", "bench",
+                                   "--db", str(tmp / f"bb-secure-{acl_log}.sqlite3")], cwd=REPO,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
+    return {user: BusSettings(site="bench", mode="client", connect=(endpoint,), secure=load_secure(sec, username=user))
+            for user in ROLES}
+
+
+SECURE_ROWS = (("TLS + ACL, denials logged", "secure"), ("TLS + ACL, --acl-log off", "secure_nolog"))
+
+
+def secure_result(sec: dict[str, list[float]]) -> dict[str, object]:
+    out: dict[str, object] = {name: pct(xs) for name, xs in sec.items()}
+    base, base_acked = pct(sec["plain"])["p50_ms"], pct(sec["plain_acked"])["p50_ms"]
+    for _, name in SECURE_ROWS:
+        out[f"{name}_ratio_p50"] = pct(sec[name])["p50_ms"] / base
+        out[f"{name}_acked_ratio_p50"] = pct(sec[f"{name}_acked"])["p50_ms"] / base_acked
+    return out
+
+
+def secure_lines(res: dict[str, object], n: int) -> str:
+    rows = [f"secure against plain TCP, our layer, {n} samples each, interleaved blocks (ratio: to plain)",
+            f"{'put -> subscriber [ms]':<34}{'p50':>9}{'p99':>9}{'ratio p50':>11}"]
+    for acked in (False, True):
+        if acked:
+            rows.append(f"{'acknowledged put [ms]':<34}{'p50':>9}{'p99':>9}{'ratio p50':>11}")
+        sfx = "_acked" if acked else ""
+        for label, name in (("plain TCP", "plain"), *SECURE_ROWS):
+            r = res[name + sfx]
+            assert isinstance(r, dict)
+            ratio = f"{res[f'{name}{sfx}_ratio_p50']:>10.2f}x" if name != "plain" else ""
+            rows.append(f"  {label:<32}{r['p50_ms']:>9.3f}{r['p99_ms']:>9.3f}{ratio}")
+    return "\n".join(rows)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--samples", type=int, default=2000)
     ap.add_argument("--block", type=int, default=20, help="samples per variant before switching")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--only", choices=("all", "secure"), default="all",
+                    help="secure: only the secure-against-plain measurement")
     args = ap.parse_args()
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -217,6 +322,24 @@ def main() -> int:
 
         asyncio.run(ready())
         n = args.samples
+        scenario = load_scenario(REPO / "scenarios" / "paper.toml").model_copy(update={"site": "bench"})
+        sec_dir = Path(tmp) / "secure"
+        init_secure(scenario, sec_dir, hosts={"localhost": []})
+        variants = {"plain": dict.fromkeys(ROLES, settings),
+                    "secure": start_secure_pair(Path(tmp), sec_dir, cli, procs, acl_log="denials"),
+                    "secure_nolog": start_secure_pair(Path(tmp), sec_dir, cli, procs, acl_log="off")}
+
+        async def secure_ready() -> None:
+            for name in ("secure", "secure_nolog"):
+                async with Bus.open(variants[name]["viewer"]) as bus:
+                    await bus.wait_alive([bus.keys.alive("blackboard", "bb")], timeout_s=60)
+
+        asyncio.run(secure_ready())
+        sec = run_loop(secure_variants(variants, n, block=args.block))
+        secure_res = secure_result(sec)
+        if args.only == "secure":
+            print(json.dumps(secure_res, indent=2) if args.json else secure_lines(secure_res, n))
+            return 0
         # On the loop microfab processes run (uvloop): raw and ours interleaved in small blocks.
         pooled = run_loop(put_sub_interleaved(settings, n, block=args.block))
         raw_ps, raw_recv, ours_ps = pct(pooled["raw"]), pct(pooled["raw_recv"]), pct(pooled["ours"])
@@ -250,9 +373,11 @@ def main() -> int:
                                 "ratio_p50": ours_bare["p50_ms"] / raw_bare["p50_ms"]},
         "acked_put": acked,
         "get_1000_keys": g1000,
+        "secure_vs_plain": secure_res,
         "targets": {"put_sub_ratio_p50<=1.5": ours_ps["p50_ms"] / raw_ps["p50_ms"] <= 1.5,
                     "acked_put_p99<=10ms": acked["p99_ms"] <= 10.0,
-                    "get_1000_p50<=50ms": g1000["p50_ms"] <= 50.0},
+                    "get_1000_p50<=50ms": g1000["p50_ms"] <= 50.0,
+                    "secure_put_sub_ratio_p50<=1.3": secure_res["secure_ratio_p50"] <= 1.3},  # type: ignore[operator]
     }
     if args.json:
         print(json.dumps(result, indent=2))
@@ -271,6 +396,7 @@ def main() -> int:
           f"{ours_bare['p50_ms']:>10.3f}{ours_bare['p99_ms']:>10.3f}{ours_bare['p50_ms'] / raw_bare['p50_ms']:>10.2f}x")
     print(f"{'acknowledged put [ms]':<28}{'':>20}{acked['p50_ms']:>10.3f}{acked['p99_ms']:>10.3f}")
     print(f"{'get of 1,000 keys [ms]':<28}{'':>20}{g1000['p50_ms']:>10.3f}{g1000['p99_ms']:>10.3f}")
+    print(secure_lines(secure_res, n))
     for t, ok in result["targets"].items():  # type: ignore[union-attr]
         print(f"target {t}: {'met' if ok else 'MISSED'}")
     return 0

@@ -237,6 +237,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser, *, default_mode: Mode = "
                        help="secure mode: the host whose certificate the router presents (default: the only one)")
         g.add_argument("--insecure", action="store_true",
                        help="allow listening on a non-loopback address without --secure")
+        g.add_argument("--acl-log", choices=("denials", "off"), default="denials",
+                       help="secure mode: log each denied message, rate-limited (zenoh's ACL trace costs the "
+                            "router about a write per message; off: enforce without logging)")
 
 
 # The username a process authenticates as, by its subcommand (``proc``): agents by kind and id.

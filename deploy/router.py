@@ -10,7 +10,9 @@ host's certificate (``--host``, default: the only host of DIR), authenticates ev
 against DIR's dictionary and enforces DIR's ACL (default deny). Each denied message is logged as one line
 ``ACL denied <username>: <message> (<flow>) on <key>``, rate-limited per (user, message, key)
 (``bus.authz.RateLimitedLog``): zenoh reports ACL decisions only as trace events on stdout, so a secure
-router captures its own stdout and keeps the denials (``DenialLog``).
+router captures its own stdout and keeps the denials (``DenialLog``). That trace is one line per message
+and hop, written by zenoh's routing threads: ``--acl-log off`` enforces the same ACL without it
+(bench/bus.py measures both).
 """
 
 from __future__ import annotations
@@ -127,6 +129,8 @@ class DenialLog:
         self.denials: list[Denial] = []
 
     def feed(self, raw: str) -> Denial | None:
+        if " is authorized to " in raw or "caching permissions" in raw:
+            return None  # the bulk of the trace (one line per message and hop): cheap to drop first
         line = _ANSI.sub("", raw).rstrip("\n")
         m = _THREAD.search(line)
         thread = m.group(1) if m else ""
@@ -222,7 +226,8 @@ def router_settings_from_args(args: argparse.Namespace) -> RouterSettings:
         listen = (DEFAULT_ENDPOINT if secure is None else DEFAULT_ENDPOINT.replace("tcp/", "tls/", 1),)
     bus = BusSettings(site=args.site or "demo", mode="router", listen=listen, connect=tuple(args.connect),
                       config_file=args.zenoh_config, multicast_scouting=args.multicast_scouting, secure=secure)
-    return RouterSettings(bus=bus, router_id=args.id, insecure=bool(getattr(args, "insecure", False)))
+    return RouterSettings(bus=bus, router_id=args.id, insecure=bool(getattr(args, "insecure", False)),
+                          log_denials=getattr(args, "acl_log", "denials") != "off")
 
 
 def _router_command(args: argparse.Namespace) -> int:
