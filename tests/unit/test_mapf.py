@@ -1,4 +1,5 @@
-"""Multi-robot planning: space-time prioritized planning and the paper's method."""
+"""Multi-robot planning: space-time prioritized planning (SIPP and the time-expanded search), the
+batched distance fields and the paper's method."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 from agents.robot.navigation.astar import AStarParams, GridPlanner
+from agents.robot.navigation.distfield import BatchDistanceFields, bfs_distances
 from agents.robot.navigation.grid import Cell, GridMap, InflationParams, TimedPath, boxes_from_obstacles
 from agents.robot.navigation.mapf import (
     PaperParams,
@@ -22,8 +24,9 @@ from agents.robot.navigation.mapf import (
     plan_paper,
     priority_order,
 )
+from agents.robot.navigation.sipp import INF, SafeIntervalTable
 from agents.robot.navigation.validate import find_conflicts
-from fabcore.errors import GoalBlocked, NoPathFound, StartBlocked
+from fabcore.errors import GoalBlocked, NoPathFound, PlanningError, StartBlocked
 from fabcore.scenario import load_scenario
 
 REPO = Path(__file__).resolve().parents[2]
@@ -40,6 +43,37 @@ def random_instance(seed: int, size: int, agents: int,
     return g, r.sample(cells, agents), r.sample(cells, agents)
 
 
+def independent_conflicts(paths: list[TimedPath | None]) -> list[str]:
+    """Vertex, swap and crossing-diagonal conflicts, recomputed here without the validator: robots
+    stand at their first cell before and at their last cell after their path."""
+    cells = [list(p.cells) for p in paths if p is not None]
+    horizon = max((len(c) for c in cells), default=0)
+    out: list[str] = []
+
+    def at(c: list[Cell], k: int) -> Cell:
+        return c[min(k, len(c) - 1)]
+
+    for k in range(horizon):
+        seen: dict[Cell, int] = {}
+        for i, c in enumerate(cells):
+            here = at(c, k)
+            if here in seen:
+                out.append(f"vertex {seen[here]}/{i} at {here} step {k}")
+            seen[here] = i
+        for i, ci in enumerate(cells):
+            a0, a1 = at(ci, k), at(ci, k + 1)
+            if a0 == a1:
+                continue
+            for j in range(i + 1, len(cells)):
+                b0, b1 = at(cells[j], k), at(cells[j], k + 1)
+                if (a0, a1) == (b1, b0):
+                    out.append(f"swap {i}/{j} step {k}")
+                diag = a0[0] != a1[0] and a0[1] != a1[1]
+                if diag and {b0, b1} == {(a1[0], a0[1]), (a0[0], a1[1])}:
+                    out.append(f"cross {i}/{j} step {k}")
+    return out
+
+
 def check_path(g: GridMap, path: TimedPath, start: Cell, goal: Cell, connectivity: int) -> None:
     assert path.cells[0] == start and path.cells[-1] == goal
     for (x0, y0), (x1, y1) in itertools.pairwise(path.cells):
@@ -51,15 +85,19 @@ def check_path(g: GridMap, path: TimedPath, start: Cell, goal: Cell, connectivit
 
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("connectivity", [4, 8])
-def test_spacetime_has_zero_conflicts_on_random_instances(seed: int, connectivity: Literal[4, 8]) -> None:
+@pytest.mark.parametrize("search", ["sipp", "time_expanded"])
+def test_spacetime_has_zero_conflicts_on_random_instances(seed: int, connectivity: Literal[4, 8],
+                                                          search: Literal["sipp", "time_expanded"]) -> None:
     g, starts, goals = random_instance(seed, 16, 25, 0.15)
-    params = PrioritizedParams(spacetime=SpaceTimeParams(connectivity=connectivity), order="shortest_first",
-                               seed=seed)
+    params = PrioritizedParams(spacetime=SpaceTimeParams(connectivity=connectivity, search=search),
+                               order="shortest_first", seed=seed,
+                               strategy="repair" if search == "sipp" else "restart")
     res = plan_all(g, starts, goals, params=params)
     assert res.failed == ()
     for p, s, t in zip(res.paths, starts, goals, strict=True):
         assert p is not None
         check_path(g, p, s, t, connectivity)
+    assert independent_conflicts(list(res.paths)) == []
     assert find_conflicts(res.paths) == []
     lb = sum(len(GridPlanner(g, params=AStarParams(connectivity=4)).plan(s, t).cells) - 1
              for s, t in zip(starts, goals, strict=True)) if connectivity == 4 else 0
@@ -219,3 +257,218 @@ def test_paper_method_reports_conflicts_it_cannot_remove() -> None:
                      params=PaperParams(astar=AStarParams(connectivity=4)))
     assert res.failed == () and len(res.conflicts) > 0
     assert {c.kind for c in res.conflicts} <= {"vertex", "swap"}
+
+
+# SIPP, the batched distance fields, repairs --------------------------------------------------
+
+
+def test_the_navigator_default_is_sipp() -> None:
+    """``Navigator`` builds ``SpaceTimePlanner(grid, params=SpaceTimeParams(...))`` and calls
+    ``reservations(paths, start_steps=...)`` then ``plan_against``: by default that is SIPP."""
+    g = GridMap.from_rows(["....", "...."])
+    st = SpaceTimePlanner(g, params=SpaceTimeParams(connectivity=4, dt_s=0.5, horizon_steps=100, clearance_m=0.4))
+    res = st.reservations([TimedPath(((0, 0), (1, 0)))], start_steps=[-1])
+    assert isinstance(res, SafeIntervalTable)
+    path = st.plan_against(res, (0, 1), (3, 1))
+    assert path.cells[-1] == (3, 1) and path.dt_s == 0.5
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("connectivity", [4, 8])
+def test_single_agent_cost_is_the_bfs_distance(seed: int, connectivity: Literal[4, 8]) -> None:
+    g, starts, goals = random_instance(seed, 24, 12, 0.25)
+    st = SpaceTimePlanner(g, params=SpaceTimeParams(connectivity=connectivity))
+    for s, t in zip(starts, goals, strict=True):
+        path = st.plan_against(st.reservations(), s, t)
+        check_path(g, path, s, t, connectivity)
+        assert path.cost_steps == len(path.cells) - 1 == g.bfs_steps(t, connectivity)[g.cell_id(s)]
+
+
+@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize(("connectivity", "clearance_m"), [(4, 0.0), (8, 0.0), (4, 1.5), (8, 1.2)])
+def test_sipp_arrives_as_early_as_the_time_expanded_search(seed: int, connectivity: Literal[4, 8],
+                                                           clearance_m: float) -> None:
+    """Both searches are exact for the earliest arrival with parking: on the same higher-priority
+    paths (some started earlier, some later) they agree on the arrival step, or both fail."""
+    g, starts, goals = random_instance(100 + seed, 14, 9, 0.15)
+    te = SpaceTimePlanner(g, params=SpaceTimeParams(connectivity=connectivity, clearance_m=clearance_m,
+                                                    search="time_expanded", max_expansions=10**6))
+    si = SpaceTimePlanner(g, params=SpaceTimeParams(connectivity=connectivity, clearance_m=clearance_m))
+    rng = random.Random(seed)
+    higher: list[TimedPath] = []
+    offsets: list[int] = []
+    agreed = 0
+    for s, t in zip(starts, goals, strict=True):
+        off = rng.randint(-3, 3)
+        outcomes: list[int | str] = []
+        for planner in (te, si):
+            try:
+                p = planner.plan_against(planner.reservations(higher, offsets), s, t)
+            except PlanningError as e:
+                outcomes.append(type(e).__name__)
+                continue
+            check_path(g, p, s, t, connectivity)
+            outcomes.append(p.cost_steps)
+            sipp_path = p
+        assert outcomes[0] == outcomes[1], (s, t, outcomes)
+        if isinstance(outcomes[1], int):
+            agreed += 1
+            # the SIPP path is conflict-free against the higher-priority paths (shifted by their
+            # start steps), also by the centre distance its clearance promises
+            shifted = [TimedPath(tuple([h.cells[0]] * o + list(h.cells))) if o >= 0
+                       else TimedPath(h.cells[-o:] or h.cells[-1:]) for h, o in zip(higher, offsets, strict=True)]
+            me = len(shifted)
+            found = find_conflicts([*shifted, sipp_path], delta_m=clearance_m, resolution_m=g.resolution_m)
+            assert [c for c in found if me in c.agents] == []
+            for h in shifted:
+                assert independent_conflicts([h, sipp_path]) == []
+            higher.append(sipp_path)
+            offsets.append(off)
+    assert agreed >= 3
+
+
+def test_waits_while_a_higher_priority_robot_holds_the_corridor() -> None:
+    # a one-lane corridor with a bay: the higher-priority robot waits at the far end, then comes
+    # towards us and turns into the bay (its goal); we can pass only once it is in
+    g = GridMap.from_rows(["@@@@.@@", ".......", "@@@@@@@"])
+    st = SpaceTimePlanner(g, params=SpaceTimeParams(connectivity=4))
+    high = TimedPath(((6, 1), (6, 1), (6, 1), (6, 1), (5, 1), (4, 1), (4, 0)))
+    low = st.plan_against(st.reservations([high]), (0, 1), (6, 1))
+    assert low.cost_steps == 8  # 6 steps without the other robot: 2 steps of waiting
+    waits = sum(1 for a, b in itertools.pairwise(low.cells) if a == b)
+    assert waits == 2 and low.at(6) == (4, 1)  # it enters the junction right after the other left it
+    assert independent_conflicts([high, low]) == []
+    assert find_conflicts([high, low]) == []
+    # and it waits in the corridor for one that crosses in front of it
+    cross = GridMap.from_rows(["@@.@@", ".....", "@@.@@"])
+    st2 = SpaceTimePlanner(cross, params=SpaceTimeParams(connectivity=4))
+    passing = TimedPath(((2, 0), (2, 1), (2, 2)))
+    mine = st2.plan_against(st2.reservations([passing]), (1, 1), (4, 1))
+    assert mine.cost_steps == 4  # one step of waiting before the crossing
+    assert mine.at(1) == (1, 1) and independent_conflicts([passing, mine]) == []
+
+
+def test_a_swap_is_refused() -> None:
+    g = GridMap.from_rows(["...."])
+    st = SpaceTimePlanner(g, params=SpaceTimeParams(connectivity=4))
+    other = TimedPath(((2, 0), (1, 0), (0, 0)))  # comes towards us, parks at (0, 0)
+    with pytest.raises(NoPathFound):  # no way past it in a single lane, and our goal is taken
+        st.plan_against(st.reservations([other]), (1, 0), (0, 0))
+    # a single lane: it can only dodge to the right and wait, never swap
+    other2 = TimedPath(((0, 0), (1, 0), (2, 0)))
+    mine = st.plan_against(st.reservations([other2]), (1, 0), (3, 0))
+    assert independent_conflicts([other2, mine]) == []
+    assert mine.cells[1] != (0, 0)
+
+
+def test_failure_is_an_outcome_of_plan_all_not_an_exception() -> None:
+    # robot 1's goal is walled in: plan_all reports it and plans the others
+    g = GridMap.from_rows(["..@.....", "..@.....", "@@@.....", "........"])
+    starts = [(3, 0), (1, 1), (0, 3)]
+    goals = [(7, 3), (5, 1), (7, 0)]
+    res = plan_all(g, starts, goals, params=PrioritizedParams(order="given"))
+    assert res.failed == (1,) and res.paths[1] is None and not res.success
+    assert res.paths[0] is not None and res.paths[2] is not None
+    assert any("robot 1" in n and "not reachable" in n for n in res.notes)
+    # one robot's search reports a typed error
+    st = SpaceTimePlanner(g, params=SpaceTimeParams())
+    with pytest.raises(NoPathFound):
+        st.plan_against(st.reservations(), (1, 1), (5, 1))
+
+
+def test_repair_plans_a_robot_whose_goal_a_parked_robot_seals_off() -> None:
+    # a dead-end bay: robot 0 parks in its mouth first (given order), robot 1's goal is deeper in
+    g = GridMap.from_rows(["@@@@@@", "......", "@@@@.@", "@@@@.@"])
+    starts = [(5, 1), (0, 1)]
+    goals = [(4, 2), (4, 3)]
+    params = SpaceTimeParams(connectivity=4)
+    plain = plan_all(g, starts, goals, params=PrioritizedParams(spacetime=params, order="given",
+                                                                strategy="restart", restarts=0))
+    assert not plain.success and plain.failed == (1,)
+    fixed = plan_all(g, starts, goals, params=PrioritizedParams(spacetime=params, order="given", restarts=0))
+    assert fixed.success and fixed.attempts == 1
+    assert any(n.endswith("repairs") for n in fixed.notes)
+    assert independent_conflicts(list(fixed.paths)) == []
+    assert fixed.order == (1, 0)  # robot 1 planned ahead of the robot that sealed it off
+
+
+def test_safe_interval_table_add_and_remove() -> None:
+    g = GridMap.from_rows(["......", "......"])
+    for clearance in (0.0, 1.5):
+        tab = SafeIntervalTable(g, clearance_m=clearance)
+        a = tab.add(TimedPath(((0, 0), (1, 0), (2, 0), (2, 0), (3, 0))), owner=0)
+        before = [tab.safe_intervals(c) for c in g.free_cells()]
+        park = list(tab.park_from)
+        moves = dict(tab.moves)
+        b = tab.add(TimedPath(((5, 1), (4, 1), (3, 1), (3, 0))), start_step=2, owner=1)
+        assert tab.park_owner[g.cell_id((3, 0))] == 0  # robot 0 parks there first (step 4 < 5)
+        if clearance == 0.0:
+            # robot 1 waits at (5, 1) for steps 0..2, is in (4, 1) at step 3 and (3, 1) at step 4
+            assert tab.safe_intervals((5, 1)) == [(3, INF)]
+            assert tab.safe_intervals((4, 1)) == [(0, 2), (4, INF)]
+            assert tab.safe_intervals((3, 0)) == [(0, 3)]
+        tab.remove(b)
+        assert [tab.safe_intervals(c) for c in g.free_cells()] == before
+        assert tab.park_from == park and tab.moves == moves
+        with pytest.raises(ValueError):
+            tab.remove(b)
+        tab.remove(a)
+        assert all(tab.safe_intervals(c) == [(0, INF)] for c in g.free_cells()) and not tab.moves
+
+
+@pytest.mark.parametrize("connectivity", [4, 8])
+def test_batched_distance_fields_equal_the_plain_bfs(connectivity: Literal[4, 8]) -> None:
+    rng = np.random.default_rng(5)
+    g = GridMap(rng.random((23, 37)) < 0.3)
+    cells = g.free_cells()
+    goals = [cells[int(i)] for i in rng.choice(len(cells), 150, replace=False)]  # three 64-bit words
+    goals.append((0, 0) if not g.is_free((0, 0)) else next(c for c in [(x, y) for y in range(23) for x in range(37)]
+                                                            if not g.is_free(c)))  # a blocked goal
+    d = bfs_distances(g, goals, connectivity)
+    for i, goal in enumerate(goals):
+        assert d[i].tolist() == g.bfs_steps(goal, connectivity), goal
+    fields = BatchDistanceFields(g, connectivity)
+    fields.prefetch(goals[:5])
+    assert fields.to(goals[3]) == g.bfs_steps(goals[3], connectivity)
+    assert list(fields.field(goals[2])) == g.bfs_steps(goals[2], connectivity)
+    assert fields.steps(goals[0], goals[1]) == g.bfs_steps(goals[1], connectivity)[g.cell_id(goals[0])]
+    assert fields.to(goals[40]) == g.bfs_steps(goals[40], connectivity)  # not prefetched: plain BFS
+
+
+def test_batched_distance_fields_beyond_255_steps() -> None:
+    # a serpentine: distances up to several hundred steps (the 16-bit table)
+    rows = []
+    for y in range(21):
+        if y % 2 == 0:
+            rows.append("." * 31)
+        else:
+            rows.append(("@" * 30 + ".") if y % 4 == 1 else ("." + "@" * 30))
+    g = GridMap.from_rows(rows)
+    goals = [(0, 0), (30, 20), (15, 10)]
+    d = bfs_distances(g, goals, 4)
+    assert int(d.max()) > 255
+    for i, goal in enumerate(goals):
+        assert d[i].tolist() == g.bfs_steps(goal, 4)
+
+
+@pytest.mark.slow
+def test_warehouse_200_agents_conflict_free_and_near_the_lower_bound() -> None:
+    """The bench's instance family at full size (timing is the benchmark's job, not this test's)."""
+    path = Path("/work/shared/bench-data/mapf/warehouse-10-20-10-2-1.map")
+    if not path.exists():
+        pytest.skip("MovingAI bench data not available")
+    from agents.robot.navigation.movingai import load_map
+
+    g = load_map(path)
+    labels = g.components(4)
+    main = max(set(labels) - {-1}, key=labels.count)
+    cells = [g.cell_of(i) for i, lab in enumerate(labels) if lab == main]
+    r = random.Random(0)
+    starts, goals = r.sample(cells, 200), r.sample(cells, 200)
+    dist = BatchDistanceFields(g, 4)
+    res = plan_all(g, starts, goals, params=PrioritizedParams(
+        spacetime=SpaceTimeParams(connectivity=4, dt_s=1.0), order="shortest_first"), distances=dist)
+    assert res.success
+    assert find_conflicts(res.paths) == []
+    lb = sum(dist.steps(s, t) for s, t in zip(starts, goals, strict=True))
+    assert lb <= res.sum_of_costs <= 1.1 * lb

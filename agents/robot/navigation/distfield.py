@@ -217,6 +217,12 @@ class BatchDistanceFields(DistanceFields):
             return row.data  # a memoryview: indexing it gives Python ints, fast
         return self.to(goal)
 
+    def steps(self, start: Cell, goal: Cell) -> int:
+        """Shortest number of steps, -1 if unreachable."""
+        if not self.grid.is_free(start) or not self.grid.in_bounds(goal):
+            return -1
+        return self.field(goal)[self.grid.cell_id(start)]
+
     def to(self, goal: Cell) -> list[int]:
         gid = self.grid.cell_id(goal)
         if gid not in self._cache and self.grid.in_bounds(goal):

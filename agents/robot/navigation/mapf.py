@@ -31,6 +31,7 @@ from __future__ import annotations
 import heapq
 import math
 import random
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -38,7 +39,7 @@ from typing import Literal
 from agents.robot.navigation.astar import AStarParams, GridPlanner
 from agents.robot.navigation.distfield import BatchDistanceFields
 from agents.robot.navigation.grid import Cell, Connectivity, DistanceFields, GridMap, TimedPath
-from agents.robot.navigation.sipp import SafeIntervalTable, SippPlanner, sealed_off
+from agents.robot.navigation.sipp import Reservation, SafeIntervalTable, SippPlanner, sealed_off
 from agents.robot.navigation.validate import Conflict, find_conflicts
 from fabcore.errors import GoalBlocked, NoPathFound, PlanningError, StartBlocked
 
@@ -381,13 +382,21 @@ class PrioritizedParams:
     """Centralized prioritized planning.
 
     ``order``: ``given`` (index order = who started first), ``random`` (seeded), ``shortest_first``
-    or ``longest_first`` (by static distance, ties by index). ``restarts``: how many times to
-    retry after a failure, moving the failed robot to the front.
+    or ``longest_first`` (by static distance, ties by index).
+    ``strategy`` on a robot that cannot be planned:
+    ``"repair"`` (default; needs the ``sipp`` search): the robots whose parked goals block it
+    (sealing its goal or start off, taking its goal, or parked on its shortest routes) are taken
+    out, it is planned, and they are planned again against everybody, at most ``repairs`` times
+    per attempt; a robot that still fails starts a new attempt as under ``"restart"``.
+    ``"restart"`` (the former behaviour): plan everybody again with the failed robot moved to the
+    front (every 4th attempt the others are shuffled, seeded), at most ``restarts`` times.
     """
 
     spacetime: SpaceTimeParams = field(default_factory=SpaceTimeParams)
     order: Literal["given", "random", "shortest_first", "longest_first"] = "given"
     restarts: int = 10
+    strategy: Literal["repair", "restart"] = "repair"
+    repairs: int = 100
     seed: int = 0
 
 
@@ -399,10 +408,12 @@ def plan_all(
     params: PrioritizedParams,
     distances: DistanceFields | None = None,
 ) -> MapfResult:
-    """Space-time prioritized planning for all robots; each plans against all before it.
+    """Space-time prioritized planning for all robots; each plans against all before it (with
+    ``strategy="repair"``: against all others planned so far).
 
-    A robot that cannot be planned in the final attempt gets ``None`` and is treated as parked at
-    its start for the robots after it (that is where it physically stays).
+    Failure is an outcome, not an exception: a robot that cannot be planned in the final attempt
+    gets ``None``, is listed in ``failed`` (the reason in ``notes``) and is treated as parked at its
+    start (that is where it physically stays).
     """
     if len(starts) != len(goals):
         raise ValueError("starts and goals differ in length")
@@ -431,38 +442,155 @@ def plan_all(
         except PlanningError as e:
             hopeless.add(i)
             notes.append(f"robot {i}: {e}")
+    repair = params.strategy == "repair"
+    if repair and params.spacetime.search != "sipp":
+        raise ValueError("strategy 'repair' needs the sipp search")
     attempts = 0
+    repairs_done = 0
     while True:
         attempts += 1
         last = attempts > params.restarts
-        res = planner.reservations()
-        paths: list[TimedPath | None] = [None] * m
-        failed: list[int] = []
-        for i in order:
-            if i in hopeless:
-                failed.append(i)
-                res.add((starts[i],))
-                continue
-            try:
-                path = planner.plan_against(res, starts[i], goals[i])
-            except PlanningError as e:
-                failed.append(i)
-                if not last:
-                    break
-                notes.append(f"robot {i}: {e}")
-                if grid.is_free(starts[i]):
-                    res.add((starts[i],))
-                continue
-            paths[i] = path
-            res.add(path)
-        if last or not [i for i in failed if i not in hopeless]:
-            return MapfResult("spacetime", tuple(paths), tuple(order), tuple(sorted(failed)),
-                              attempts=attempts, notes=tuple(notes))
-        culprit = next(i for i in failed if i not in hopeless)
+        if repair:
+            paths, failed, planned, n_rep, why = _plan_repairing(
+                planner, starts, goals, order, hopeless, budget=params.repairs)
+            repairs_done += n_rep
+            if last:
+                notes.extend(f"robot {i}: {why[i]}" for i in failed if i not in hopeless)
+        else:
+            paths, failed = _plan_in_order(planner, starts, goals, order, hopeless, last, notes)
+            planned = [i for i in order if paths[i] is not None]
+        culprits = [i for i in failed if i not in hopeless]
+        if last or not culprits:
+            if repairs_done:
+                notes.append(f"{repairs_done} repairs")
+            return MapfResult("spacetime", tuple(paths), tuple(planned if repair else order),
+                              tuple(sorted(failed)), attempts=attempts, notes=tuple(notes))
+        culprit = culprits[0]
         rest = [i for i in order if i != culprit]
         if attempts % 4 == 0:
             rng.shuffle(rest)
         order = [culprit, *rest]
+
+
+def _plan_in_order(planner: SpaceTimePlanner, starts: Sequence[Cell], goals: Sequence[Cell],
+                   order: Sequence[int], hopeless: set[int], last: bool,
+                   notes: list[str]) -> tuple[list[TimedPath | None], list[int]]:
+    """One attempt of plain prioritized planning; stops at the first failure unless ``last``."""
+    grid = planner.grid
+    res = planner.reservations()
+    paths: list[TimedPath | None] = [None] * len(starts)
+    failed: list[int] = []
+    for i in order:
+        if i in hopeless:
+            failed.append(i)
+            res.add((starts[i],))
+            continue
+        try:
+            path = planner.plan_against(res, starts[i], goals[i])
+        except PlanningError as e:
+            failed.append(i)
+            if not last:
+                break
+            notes.append(f"robot {i}: {e}")
+            if grid.is_free(starts[i]):
+                res.add((starts[i],))
+            continue
+        paths[i] = path
+        res.add(path)
+    return paths, failed
+
+
+def _plan_repairing(
+    planner: SpaceTimePlanner, starts: Sequence[Cell], goals: Sequence[Cell], order: Sequence[int],
+    hopeless: set[int], *, budget: int,
+) -> tuple[list[TimedPath | None], list[int], list[int], int, dict[int, str]]:
+    """One attempt of prioritized planning with repairs: a robot that fails is planned again after
+    the robots that block it are taken out; they are planned again next, against everybody.
+
+    Returns the paths, the robots that failed, the robots in the order their paths were made, the
+    number of repairs and each failure's reason.
+    """
+    grid = planner.grid
+    tab = planner.reservations()
+    assert isinstance(tab, SafeIntervalTable)
+    m = len(starts)
+    paths: list[TimedPath | None] = [None] * m
+    recs: dict[int, Reservation] = {}
+    why: dict[int, str] = {}
+    failed: list[int] = []
+    # robots that cannot move stay where they are: everybody avoids them
+    for i in sorted(hopeless):
+        failed.append(i)
+        why[i] = "hopeless"
+        if grid.is_free(starts[i]):
+            tab.add((starts[i],), owner=i)
+    queue = deque(i for i in order if i not in hopeless)
+    planned: list[int] = []
+    repairs = 0
+    tries: dict[int, int] = {}
+    while queue:
+        i = queue.popleft()
+        try:
+            path = planner.plan_against(tab, starts[i], goals[i])
+        except PlanningError as e:
+            why[i] = str(e)
+            blockers = [b for b in _blockers(planner, tab, starts[i], goals[i]) if b in recs]
+            tries[i] = tries.get(i, 0) + 1
+            if blockers and repairs < budget and tries[i] <= 3:
+                repairs += 1
+                for b in blockers:
+                    tab.remove(recs.pop(b))
+                    paths[b] = None
+                    if b in planned:
+                        planned.remove(b)
+                    if b in failed:
+                        failed.remove(b)
+                queue.extendleft(reversed([i, *sorted(blockers, key=order.index)]))
+                continue
+            failed.append(i)
+            if grid.is_free(starts[i]):
+                recs[i] = tab.add((starts[i],), owner=i)
+            continue
+        paths[i] = path
+        recs[i] = tab.add(path, owner=i)
+        planned.append(i)
+    return paths, failed, planned, repairs, why
+
+
+def _blockers(planner: SpaceTimePlanner, tab: SafeIntervalTable, start: Cell, goal: Cell) -> set[int]:
+    """The robots to blame when one cannot get from ``start`` to ``goal``: those parked on the
+    route that crosses the fewest parked cells (then the shortest), the goal included; if that
+    route crosses none, those that pass through ``start`` (the robot cannot get out of their way).
+    """
+    grid = planner.grid
+    park, owner = tab.park_from, tab.park_owner
+    s, g = grid.cell_id(start), grid.cell_id(goal)
+    adj = grid.adjacency(planner.params.connectivity)
+    penalty = grid.n_cells + 1  # one parked cell costs more than any detour
+    cost = {s: 0}
+    prev = {s: -1}
+    heap = [(0, s)]
+    while heap:
+        c, u = heapq.heappop(heap)
+        if u == g:
+            break
+        if c != cost[u]:
+            continue
+        for v in adj[u]:
+            cv = c + 1 + (penalty if park[v] < _NEVER else 0)
+            if cv < cost.get(v, _NEVER):
+                cost[v] = cv
+                prev[v] = u
+                heapq.heappush(heap, (cv, v))
+    out: set[int] = set()
+    u = g if g in prev else -1
+    while u >= 0:
+        if park[u] < _NEVER and owner[u] >= 0:
+            out.add(owner[u])
+        u = prev[u]
+    if not out:
+        out = {o for _, _, o in tab.runs_at(s) if o >= 0}
+    return out
 
 
 # the paper's method -------------------------------------------------------------------------

@@ -30,6 +30,7 @@ import heapq
 import math
 from bisect import bisect_left
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from agents.robot.navigation.distfield import BatchDistanceFields
@@ -59,6 +60,15 @@ def disk_offsets(radius_cells: float) -> list[tuple[int, int]]:
 # the reservation table ---------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class Reservation:
+    """What one ``SafeIntervalTable.add`` reserved: (cell, first, last) step ranges and move keys."""
+
+    owner: int
+    blocked: tuple[tuple[int, int, int], ...]
+    moves: tuple[int, ...]
+
+
 class SafeIntervalTable:
     """Safe intervals per cell and forbidden moves of the higher-priority paths on one grid.
 
@@ -75,11 +85,13 @@ class SafeIntervalTable:
         self.offsets = disk_offsets(clearance_m / grid.resolution_m)
         self.lo: list[list[int] | None] = [None] * self.n
         self.hi: list[list[int] | None] = [None] * self.n
-        self.moves: set[int] = set()
+        self.moves: dict[int, int] = {}  # forbidden move -> how many paths forbid it
         self.park_from: list[int] = [INF] * self.n
         self.park_owner: list[int] = [-1] * self.n
         self.t_static = 0
         self.n_paths = 0
+        self._runs: dict[int, list[tuple[int, int, int]]] = {}  # cell -> (first, last, owner) reserved
+        self._log: list[tuple[int, int, int]] | None = None  # what the ``add`` in progress blocks
 
     def _footprint(self, x: int, y: int) -> list[int]:
         w, h = self.grid.width, self.grid.height
@@ -88,6 +100,8 @@ class SafeIntervalTable:
 
     def block(self, c: int, a: int, b: int) -> None:
         """Remove the steps ``a..b`` (inclusive; ``b`` may be ``INF``) from cell ``c``'s safe intervals."""
+        if self._log is not None:
+            self._log.append((c, a, b))
         los = self.lo[c]
         his = self.hi[c]
         if los is None or his is None:
@@ -114,12 +128,64 @@ class SafeIntervalTable:
         los[i:j] = new_lo
         his[i:j] = new_hi
 
-    def add(self, path: TimedPath | Sequence[Cell], *, start_step: int = 0, owner: int = -1) -> None:
+    def add(self, path: TimedPath | Sequence[Cell], *, start_step: int = 0, owner: int = -1) -> Reservation:
         """Reserve a path whose first cell is occupied at planner step ``start_step``.
 
         A negative ``start_step`` means the path started earlier (its past is dropped); before a
-        positive one the robot waits at its first cell. ``owner`` labels the parked cells.
+        positive one the robot waits at its first cell. ``owner`` labels the parked cells. The
+        returned record takes the path out again (``remove``).
         """
+        log: list[tuple[int, int, int]] = []
+        self._log = log
+        try:
+            keys = self._add(path, start_step, owner)
+        finally:
+            self._log = None
+        runs = self._runs
+        for c, a, b in log:
+            runs.setdefault(c, []).append((a, b, owner))
+        self.n_paths += 1
+        return Reservation(owner=owner, blocked=tuple(log), moves=tuple(keys))
+
+    def remove(self, rec: Reservation) -> None:
+        """Take a path added with ``add`` out of the table (its cells' safe intervals are rebuilt
+        from what the other paths reserve)."""
+        moves = self.moves
+        for key in rec.moves:
+            k = moves.get(key, 0)
+            if k <= 1:
+                moves.pop(key, None)
+            else:
+                moves[key] = k - 1
+        touched: set[int] = set()
+        for c, a, b in rec.blocked:
+            lst = self._runs.get(c)
+            if lst is None or (a, b, rec.owner) not in lst:
+                raise ValueError("this reservation is not in the table")
+            lst.remove((a, b, rec.owner))
+            touched.add(c)
+        for c in touched:
+            self._rebuild(c)
+        self.n_paths -= 1
+
+    def runs_at(self, c: int) -> list[tuple[int, int, int]]:
+        """The (first, last, owner) step ranges reserved on cell id ``c``."""
+        return list(self._runs.get(c, ()))
+
+    def _rebuild(self, c: int) -> None:
+        runs = sorted(self._runs.get(c, ()))
+        self.lo[c] = self.hi[c] = None
+        self.park_from[c], self.park_owner[c] = INF, -1
+        log, self._log = self._log, None
+        try:
+            for a, b, owner in runs:
+                self.block(c, a, b)
+                if b >= INF and a < self.park_from[c]:
+                    self.park_from[c], self.park_owner[c] = a, owner
+        finally:
+            self._log = log
+
+    def _add(self, path: TimedPath | Sequence[Cell], start_step: int, owner: int) -> list[int]:
         cells = list(path.cells if isinstance(path, TimedPath) else path)
         if not cells:
             raise ValueError("empty path")
@@ -141,7 +207,9 @@ class SafeIntervalTable:
                 if ids[t] != ids[t0]:
                     block(ids[t0], t0, t - 1)
                     t0 = t
-            block(goal_id, t0, INF)  # the last run is at the goal: parked from there on
+            if t0 < arrive:  # the last run is at the goal: waiting there, then parked for good
+                block(goal_id, t0, arrive - 1)
+            block(goal_id, arrive, INF)
             goal_fp = [goal_id]
         else:
             runs: dict[int, list[int]] = {}  # footprint cell -> [first, last] of its current run
@@ -158,35 +226,35 @@ class SafeIntervalTable:
             goal_fp = self._footprint(*cells[-1])
             for c in goal_fp:
                 r = runs.pop(c, None)
-                if r is not None and r[1] >= arrive - 1:
-                    block(c, r[0], INF)
-                else:
-                    if r is not None:
-                        block(c, r[0], r[1])
-                    block(c, arrive, INF)
+                if r is not None:
+                    block(c, r[0], r[1])
+                block(c, arrive, INF)  # (a separate range: ``park_from`` is rebuilt from it on remove)
             for c, r in runs.items():
                 block(c, r[0], r[1])
         moves = self.moves
         nn = n * n
+        keys: list[int] = []
         for t in range(arrive):
             a, b = ids[t], ids[t + 1]
             if a == b:
                 continue
-            moves.add(t * nn + b * n + a)  # the swap
+            keys.append(t * nn + b * n + a)  # the swap
             d = b - a
             if d != 1 and d != -1 and d != w and d != -w:  # a diagonal move: the crossing diagonal
                 (x0, y0), (x1, y1) = cells[t], cells[t + 1]
                 c1, c2 = y0 * w + x1, y1 * w + x0
-                moves.add(t * nn + c1 * n + c2)
-                moves.add(t * nn + c2 * n + c1)
+                keys.append(t * nn + c1 * n + c2)
+                keys.append(t * nn + c2 * n + c1)
+        for key in keys:
+            moves[key] = moves.get(key, 0) + 1
         park, owners = self.park_from, self.park_owner
         for c in goal_fp:
             if arrive < park[c]:
                 park[c] = arrive
                 owners[c] = owner
         if arrive > self.t_static:
-            self.t_static = arrive
-        self.n_paths += 1
+            self.t_static = arrive  # (kept on remove: an upper bound is all the search needs)
+        return keys
 
     def safe_intervals(self, cell: Cell) -> list[tuple[int, int]]:
         """The safe intervals ``(lo, hi)`` of a cell (``hi`` may be ``INF``)."""
@@ -275,23 +343,17 @@ class SippPlanner:
         max_exp, proof_at = p.max_expansions, p.proof_after_expansions
         goal_j = len(los_g) - 1 if los_g else 0
         # A state is (cell u, index j of its safe interval): key (j << shift) | u. best[key] is its
-        # earliest arrival t, stored as -1 - t once the state is expanded. The queue holds single
-        # integers (F, f, h, key) packed in bit fields, compared as one number: h the static
-        # distance, f = t + h, F = max(f, earliest) (the goal can be kept from ``earliest`` on).
+        # earliest arrival t, stored as -1 - t once the state is expanded. A queue entry is
+        # (F, f, h, key): h the static distance, f = t + h, F = max(f, earliest) (the goal can be
+        # kept from ``earliest`` on).
         # F orders the search; f, strict in t where F ties, makes the first pop of a state its
         # earliest arrival; a small h (deeper states) breaks the remaining ties.
         shift = n.bit_length()
         mask = (1 << shift) - 1
-        kb = shift + 24  # key bits (up to 2^24 safe intervals in a cell)
-        kmask = (1 << kb) - 1
-        fb = 24  # bits of each of F, f, h
-        fmask = (1 << fb) - 1
-        hb = kb + fb
-        ffb = hb + fb
-        big_fb = ffb + fb
+        eight = p.connectivity == 8
         nn = n * n
         h_s = dist[s]
-        heap: list[int] = [(max(h_s, earliest) << big_fb) | (h_s << ffb) | (h_s << hb) | s]
+        heap: list[tuple[int, int, int, int]] = [(max(h_s, earliest), h_s, h_s, s)]
         best: dict[int, int] = {s: 0}
         parent: dict[int, int] = {s: -1}
         pop, push = heapq.heappop, heapq.heappush
@@ -299,9 +361,8 @@ class SippPlanner:
         goal_key = -1
         goal_ku = (goal_j << shift) | g
         while heap:
-            e = pop(heap)
-            ku = e & kmask
-            t = ((e >> ffb) & fmask) - ((e >> hb) & fmask)
+            _, f, hd, ku = pop(heap)
+            t = f - hd
             if best[ku] != t:  # expanded already, or a stale entry (a better one is queued)
                 continue
             if ku == goal_ku:
@@ -335,7 +396,7 @@ class SippPlanner:
                     parent[v] = ku
                     hv = dist[v]
                     fv = t1 + hv
-                    push(heap, ((fv if fv > earliest else earliest) << big_fb) | (fv << ffb) | (hv << hb) | v)
+                    push(heap, (fv if fv > earliest else earliest, fv, hv, v))
                     continue
                 his_v = hi_tab[v]
                 assert his_v is not None
@@ -358,8 +419,10 @@ class SippPlanner:
                         parent[kv] = ku
                         hv = dist[v]
                         fv = a + hv
-                        push(heap, ((fv if fv > earliest else earliest) << big_fb) | (fv << ffb) | (hv << hb) | kv)
+                        push(heap, (fv if fv > earliest else earliest, fv, hv, kv))
                     k += 1
+            if not eight:
+                continue
             for v in diag[u]:  # diagonal moves: also check the crossing diagonal at every step
                 los_v = lo_tab[v]
                 his_v = hi_tab[v]
@@ -380,8 +443,7 @@ class SippPlanner:
                             parent[kv] = ku
                             hv = dist[v]
                             fv = a + hv
-                            push(heap, ((fv if fv > earliest else earliest) << big_fb) | (fv << ffb)
-                                 | (hv << hb) | kv)
+                            push(heap, (fv if fv > earliest else earliest, fv, hv, kv))
                     k += 1
         self.expansions = expansions
         if goal_key < 0:
