@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import itertools
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +45,8 @@ log = logging.getLogger("microfab.blackboard")
 
 MAX_VALUE_BYTES = 512 * 1024
 MAX_FUTURE_S = 2.0  # a plain put stamped further ahead of the blackboard's clock is refused
+PUT_BATCH = 64  # plain puts applied between two turns of the event loop (queries are served in between)
+MAX_BACKLOG = 20_000  # pending plain puts beyond which the backlog is coalesced (newest per key)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -198,7 +201,7 @@ class BlackboardServer:
         return BlackboardStats(
             keys=len(self.store), puts=c["puts"], acked_puts=c["acked_puts"], deletes=c["deletes"],
             invalid=c["invalid"], invalid_by_reason=dict(self.invalid_by_reason), stale=c["stale"],
-            refused=c["refused"], gets=c["gets"], conflicts=c["conflicts"],
+            refused=c["refused"], gets=c["gets"], conflicts=c["conflicts"], coalesced=c["coalesced"],
         )
 
     # --- lifecycle ------------------------------------------------------------------
@@ -222,7 +225,11 @@ class BlackboardServer:
                         raw = await sub.next_raw()
                     except StopAsyncIteration:
                         break
-                    self.on_sample(raw)
+                    for sample in self._batch(sub, raw):
+                        self.on_sample(sample)
+                    # Fair scheduling: acknowledged puts, gets and stats (query handlers) run between batches of
+                    # plain puts, so a flood of plain puts delays them by one batch at most.
+                    await asyncio.sleep(0)
                 raise _Stopped  # ends the committer
         except* _Stopped:
             pass
@@ -230,6 +237,27 @@ class BlackboardServer:
             sub.close()
             if token is not None:
                 token.undeclare()
+
+    def _batch(self, sub: RawSubscription, first: RawSample) -> list[RawSample]:
+        """``first`` and up to ``PUT_BATCH - 1`` more pending samples. A backlog beyond ``MAX_BACKLOG`` (a flood)
+        is coalesced: of its samples on one key only the newest by timestamp is kept (the store keeps the newest
+        anyway), so memory and work stay bounded by the number of keys."""
+        batch = [first]
+        while len(batch) < PUT_BATCH and (nxt := sub.pop_raw()) is not None:
+            batch.append(nxt)
+        if sub.pending() <= MAX_BACKLOG:
+            return batch
+        newest: dict[str, RawSample] = {}
+        n = 0
+        for r in itertools.chain(batch, iter(sub.pop_raw, None)):
+            n += 1
+            cur = newest.get(r.key)
+            if cur is None or (r.timestamp is not None and (cur.timestamp is None or
+                                                            ts_order(r.timestamp) >= ts_order(cur.timestamp))):
+                newest[r.key] = r
+        self.counts["coalesced"] += n - len(newest)
+        log.warning("plain-put backlog of %d samples coalesced to the newest of each of %d keys", n, len(newest))
+        return list(newest.values())
 
     async def _committer(self) -> None:
         while True:

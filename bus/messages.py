@@ -378,6 +378,7 @@ class BlackboardStats(Message):
     refused: int
     gets: int
     conflicts: int = 0
+    coalesced: int = 0  # plain puts dropped from a flood's backlog for a newer one on the same key
 
 
 # --- encoding ----------------------------------------------------------------------------
