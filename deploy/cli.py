@@ -394,7 +394,8 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
     "scenario put": ("microfab scenario put --scenario scenarios/paper.toml --connect tcp/127.0.0.1:7447",),
     "plant": ("microfab plant --connect tcp/127.0.0.1:7447 --scenario scenarios/paper.toml",
               "microfab plant --connect tcp/127.0.0.1:7447 --realtime --record run.mp4"),
-    "render": ("microfab render --scenario scenarios/paper.toml --out out/render",),
+    "render": ("microfab render --scenario scenarios/paper.toml --out out/render",
+               "microfab render out/paper/run.mcap --out out/paper/render   # a recorded run"),
     "machine": ("microfab machine --connect tcp/127.0.0.1:7447 --id M2 --scenario scenarios/paper.toml",
                 "microfab machine --connect tcp/ROUTER:7447 --id M2   # the scenario from the blackboard"),
     "robot": ("microfab robot --connect tcp/127.0.0.1:7447 --id R1 --scenario scenarios/paper.toml",
@@ -486,8 +487,12 @@ def render_argv(argv: Sequence[str]) -> list[str]:
 
 
 def _main(argv: list[str]) -> int:
-    if argv[:1] == ["render"]:  # has its own complete parser (plant/render.py)
+    if argv[:1] == ["render"]:  # has its own complete parser (plant/render.py; a recording: deploy/record.py)
         os.environ.setdefault("MUJOCO_GL", "egl")
+        if any(a.endswith(".mcap") and not a.startswith("-") for a in argv[1:]):
+            from deploy.record import render_main as render_recording_main
+
+            return render_recording_main(argv[1:])
         from plant.render import render_main
 
         return render_main(render_argv(argv[1:]))

@@ -12,6 +12,8 @@ and ``deploy.report``. Provides:
 - ``replay(bus, path, speed=...)``: publish a recording back onto a bus, paced on the recorded times.
 - ``recording_to_run_dir(path, out)``: the run directory (``deploy.rundir``) a recording stands for, so
   ``microfab report run.mcap`` is the same report as ``microfab report RUN_DIR``.
+- ``render_recording(path, out)`` / ``render_main``: ``microfab render FILE.mcap --out DIR``, the recorded run
+  rendered in MuJoCo (robots at their recorded postures, clock and tasks written on every frame);
 - ``build_subcommands``: ``microfab record``, ``microfab replay`` and ``microfab report FILE.mcap``.
 
 The file (``FORMAT``, version ``FORMAT_VERSION``)::
@@ -37,11 +39,12 @@ import asyncio
 import contextlib
 import json
 import logging
+import struct
 import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Literal, TypeVar
+from typing import IO, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
@@ -320,8 +323,8 @@ def _open_reader(fh: IO[bytes], path: Path) -> object:
 
     try:
         return make_reader(fh)
-    except (McapError, ValueError, OSError) as err:
-        raise RecordingError(f"{path} is not an MCAP file: {err}") from None
+    except (McapError, ValueError, OSError, struct.error) as err:
+        raise RecordingError(f"{path} is not an MCAP file: {err or type(err).__name__}") from None
 
 
 def recording_info(path: Path | str) -> RecordingInfo:
@@ -340,7 +343,7 @@ def recording_info(path: Path | str) -> RecordingInfo:
         try:
             meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
             summary = reader.get_summary()
-        except (McapError, ValueError, OSError) as err:
+        except (McapError, ValueError, OSError, struct.error) as err:
             raise RecordingError(f"{p}: unreadable MCAP ({err})") from None
     rec = meta.get(RECORDING_META, {})
     procs_raw = meta.get(PROCESSES_META)
@@ -374,7 +377,7 @@ def read_recording(path: Path | str) -> Iterator[RecordedSample]:
                 yield RecordedSample(key=channel.topic, kind=kind, payload=bytes(message.data),  # type: ignore[arg-type]
                                      log_ns=message.log_time, publish_ns=message.publish_time,
                                      schema=schema.name if schema is not None else None)
-        except (McapError, ValueError, OSError) as err:
+        except (McapError, ValueError, OSError, struct.error) as err:
             raise RecordingError(f"{p}: unreadable MCAP ({err})") from None
 
 
@@ -529,6 +532,204 @@ def _place(src: Path, dst: Path) -> None:
 def default_report_dir(recording: Path) -> Path:
     """Where ``microfab report FILE.mcap`` writes without ``--out``: ``<stem>-report/`` beside the file."""
     return recording.parent / f"{recording.stem}-report"
+
+
+# --- renders of a recorded run ------------------------------------------------------------------------------------
+@dataclass(frozen=True, kw_only=True)
+class RecordedRun:
+    """What a render needs of a recording: the scenario, every robot's postures (time order) and the task records
+    as they changed (log order)."""
+
+    scenario: Scenario
+    postures: dict[str, list[Posture]]
+    tasks: list[TaskRecord]
+
+    @property
+    def span_s(self) -> tuple[float, float]:
+        ts = [p.t_s for ps in self.postures.values() for p in ps]
+        return (min(ts), max(ts)) if ts else (0.0, 0.0)
+
+    def postures_at(self, t_s: float) -> dict[str, Posture]:
+        """Every robot's latest posture at or before ``t_s`` (robots without one yet are left out)."""
+        import bisect
+
+        out: dict[str, Posture] = {}
+        for rid, ps in self.postures.items():
+            i = bisect.bisect_right([p.t_s for p in ps], t_s + 1e-9) - 1
+            if i >= 0:
+                out[rid] = ps[i]
+        return out
+
+    def task_lines(self, t_s: float, *, limit: int = 8) -> list[str]:
+        """The tasks as they stood at ``t_s``: the latest status of each (by its history) not yet final, and
+        those finished in the last 5 s; ``limit`` lines at most."""
+        latest: dict[str, TaskRecord] = {}
+        for t in self.tasks:
+            latest[t.task_id] = t
+        lines: list[tuple[float, str]] = []
+        for t in latest.values():
+            past = [h for h in t.history if h[0] <= t_s + 1e-9]
+            if not past:
+                continue
+            when, status, who = past[-1]
+            if status in ("delivered", "done", "failed") and t_s - when > 5.0:
+                continue
+            what = f"{t.source} -> {t.target}" if t.kind == "transport" else (t.step or t.kind)
+            lines.append((when, f"{t.task_id}: {status} {who or ''} ({what})"))
+        return [text for _, text in sorted(lines)[-limit:]]
+
+
+def load_recorded_run(path: Path | str, *, scenario: Scenario | None = None) -> RecordedRun:
+    """The scenario (``scenario`` or the recording's), postures and task records of a recording;
+    ``RecordingError`` without a scenario or postures."""
+    sc = scenario
+    postures: dict[str, list[Posture]] = {}
+    tasks: list[TaskRecord] = []
+    notes: list[str] = []
+    for s in read_recording(path):
+        if s.kind != "put":
+            continue
+        if s.key.endswith("/posture") and (p := _decode(Posture, s, notes)) is not None:
+            postures.setdefault(p.robot_id, []).append(p)
+        elif "/task/" in s.key and (t := _decode(TaskRecord, s, notes)) is not None:
+            tasks.append(t)
+        elif sc is None and s.key.endswith("/scenario"):
+            sc = _decode(Scenario, s, notes)
+    if sc is None:
+        raise RecordingError(f"{path} holds no scenario: give it with --scenario FILE")
+    if not postures:
+        raise RecordingError(f"{path} holds no robot postures: nothing to render")
+    for ps in postures.values():
+        ps.sort(key=lambda p: p.t_s)
+    return RecordedRun(scenario=sc, postures=postures, tasks=tasks)
+
+
+def _overlay(frame: Any, lines: list[str]) -> Any:
+    """``lines`` written on the frame's top-left corner on a dark band (Pillow: matplotlib's dependency)."""
+    import numpy as np
+    from PIL import Image, ImageDraw
+
+    img = Image.fromarray(np.asarray(frame))
+    draw = ImageDraw.Draw(img)
+    line_h = 13
+    width = max((int(draw.textlength(ln)) for ln in lines), default=0) + 10
+    draw.rectangle((0, 0, width, 6 + line_h * len(lines)), fill=(20, 20, 24))
+    for i, ln in enumerate(lines):
+        draw.text((5, 3 + line_h * i), ln, fill=(255, 255, 255))
+    return np.asarray(img)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RenderRecordingParams:
+    fps: float = 10.0
+    view: Literal["top", "perspective"] = "top"
+    width: int = 640
+    height: int = 480
+    video: Literal["mp4", "gif", "none"] = "mp4"
+    speed: float = 1.0  # simulated seconds per video second
+
+
+def render_recording(path: Path | str, out_dir: Path | str, *, params: RenderRecordingParams | None = None,
+                     scenario: Scenario | None = None) -> list[Path]:
+    """Render a recorded run in MuJoCo: the plant's scene with every robot placed at its recorded posture (and
+    pallet), frame by frame, with the clock and the tasks written on it. Writes ``<stem>_end.png`` (the last
+    frame) and, unless ``video="none"``, ``<stem>.mp4``/``.gif`` (needs the ``[video]`` extra). Requires an
+    off-screen GL (``MUJOCO_GL=egl``). Returns the written files."""
+    import numpy as np
+    from PIL import Image
+
+    from plant.render import Renderer
+    from plant.sim import PlantSim
+
+    prm = params or RenderRecordingParams()
+    if not (prm.fps > 0 and prm.speed > 0):
+        raise RecordingError(f"fps ({prm.fps}) and speed ({prm.speed}) must be positive")
+    src = Path(path)
+    run = load_recorded_run(src, scenario=scenario)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    sim = PlantSim(run.scenario)
+    t0, t1 = run.span_s
+    n_frames = max(1, int((t1 - t0) * prm.fps / prm.speed) + 1)
+    writer = None
+    frames: list[Any] = []
+    video = None if prm.video == "none" else out / f"{src.stem}.{prm.video}"
+    if video is not None and prm.video == "mp4":
+        try:
+            import imageio.v2 as iio2
+        except ImportError:
+            raise RecordingError("a video needs imageio: pip install 'microfab[video]' (or --video none)") from None
+        writer = iio2.get_writer(video, format="FFMPEG", mode="I", fps=prm.fps, codec="libx264", quality=7,
+                                 macro_block_size=1, pixelformat="yuv420p", ffmpeg_log_level="error")
+    last: Any = None
+    try:
+        with Renderer(sim, width=prm.width, height=prm.height) as r:
+            for i in range(n_frames):
+                t = min(t1, t0 + i * prm.speed / prm.fps)
+                sim.restore(run.postures_at(t), t)
+                frame = _overlay(r.render(prm.view), [f"{run.scenario.name}  t = {t:6.1f} s", *run.task_lines(t)])
+                last = frame
+                if writer is not None:
+                    writer.append_data(frame)
+                elif video is not None:
+                    frames.append(frame)
+    finally:
+        if writer is not None:
+            writer.close()
+    written: list[Path] = []
+    end_png = out / f"{src.stem}_end.png"
+    Image.fromarray(np.asarray(last)).save(end_png)
+    written.append(end_png)
+    if video is not None:
+        if prm.video == "gif":
+            try:
+                import imageio.v3 as iio
+            except ImportError:
+                raise RecordingError("a video needs imageio: pip install 'microfab[video]' (or --video none)") \
+                    from None
+            iio.imwrite(video, np.stack([np.asarray(f) for f in frames]), duration=1000.0 / prm.fps, loop=0)
+        written.append(video)
+    return written
+
+
+def render_main(argv: list[str]) -> int:
+    """``microfab render FILE.mcap --out DIR [...]``: exit 0, 2 for a bad recording or arguments, 1 when rendering
+    fails."""
+    from fabcore.errors import PlantError
+    from fabcore.scenario import load_scenario
+
+    ap = argparse.ArgumentParser(
+        prog="microfab render", allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Render a recorded run (microfab record / microfab run's run.mcap) in MuJoCo: every robot at "
+        "its recorded posture, the clock and the tasks on each frame.",
+        epilog="examples:\n  microfab render out/paper/run.mcap --out out/paper/render\n"
+        "  microfab render run.mcap --out render --video gif --fps 5 --speed 4 --view perspective")
+    ap.add_argument("recording", type=Path, metavar="FILE.mcap")
+    ap.add_argument("--out", type=Path, required=True, help="output directory (created if missing)")
+    ap.add_argument("--scenario", type=Path, default=None, help="scenario TOML (default: the recording's)")
+    ap.add_argument("--fps", type=float, default=10.0, help="video frames per second (default 10)")
+    ap.add_argument("--speed", type=float, default=1.0, help="simulated seconds per video second (default 1)")
+    ap.add_argument("--view", choices=("top", "perspective"), default="top")
+    ap.add_argument("--video", choices=("mp4", "gif", "none"), default="mp4")
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--height", type=int, default=480)
+    try:
+        args = ap.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    try:
+        scenario = None if args.scenario is None else load_scenario(args.scenario)
+        params = RenderRecordingParams(fps=args.fps, speed=args.speed, view=args.view, video=args.video,
+                                       width=args.width, height=args.height)
+        written = render_recording(args.recording, args.out, params=params, scenario=scenario)
+    except (RecordingError, MicrofabError) as err:
+        import sys
+
+        print(f"microfab render: {err}", file=sys.stderr)
+        return 1 if isinstance(err, PlantError) else 2
+    for p in written:
+        print(p)
+    return 0
 
 
 # --- CLI ----------------------------------------------------------------------------------------------------------

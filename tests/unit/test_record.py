@@ -294,3 +294,42 @@ def test_stop_after_the_bus_closed_keeps_the_recording(tmp_path: Path) -> None:
     asyncio.run(main())
     assert recording_info(out).processes == {"plant": 0, "robot-R1": None}
     assert [Clock.model_validate_json(s.payload).k for s in read_recording(out)] == [0, 1, 2]
+
+
+def test_render_a_recorded_run(tmp_path: Path) -> None:
+    """``microfab render FILE.mcap``: MuJoCo frames with every robot at its recorded posture, the clock written on."""
+    import numpy as np
+    from PIL import Image
+
+    from deploy.cli import main
+    from deploy.record import RenderRecordingParams, load_recorded_run, render_recording
+
+    scenario = load_scenario(PAPER)
+    src = tmp_path / "run.mcap"
+    asyncio.run(_record_traffic(src, None, scenario))
+    run = load_recorded_run(src)
+    assert run.span_s == (0.0, pytest.approx(3.9))
+    assert run.postures_at(1.05)["R1"].k == 10
+    assert any("picked_up R1 (IN1 -> M2)" in ln for ln in run.task_lines(1.5))
+    assert not any("picked_up" in ln for ln in run.task_lines(0.5))
+
+    out = tmp_path / "render"
+    written = render_recording(src, out, params=RenderRecordingParams(fps=5.0, speed=2.0, video="gif", width=320,
+                                                                      height=240))
+    assert [p.name for p in written] == ["run_end.png", "run.gif"]
+    with Image.open(out / "run.gif") as gif:
+        assert gif.n_frames == int(3.9 * 5.0 / 2.0) + 1
+        first = np.asarray(gif.convert("RGB"))
+        gif.seek(gif.n_frames - 1)
+        last = np.asarray(gif.convert("RGB"))
+    assert np.abs(first.astype(int) - last.astype(int)).sum() > 0  # the robots moved
+    end = np.asarray(Image.open(out / "run_end.png").convert("RGB")).astype(int)
+    band = end[:12, :100]
+    assert (band.max(axis=-1) < 40).mean() > 0.5 and (band.min(axis=-1) > 200).any()  # the clock's text band
+    # the command line takes a recording where it takes a scenario
+    assert main(["render", str(src), "--out", str(tmp_path / "cli"), "--video", "none", "--width", "160",
+                 "--height", "120"]) == 0
+    assert (tmp_path / "cli" / "run_end.png").is_file()
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"nope")
+    assert main(["render", str(bad), "--out", str(tmp_path / "x"), "--video", "none"]) == 2
