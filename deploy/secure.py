@@ -209,7 +209,8 @@ def acl_config(principals: Sequence[Principal], keys: Keys) -> dict[str, Any]:
                     _rule("read/query", ["query"], "ingress", r.read_queries),
                     _rule("read/receive", ["put", "delete", "reply", "declare_subscriber", "declare_queryable"],
                           "egress", r.read_keys),
-                    _rule("read/tokens", ["liveliness_token"], "egress", [alive]),
+                    _rule("read/tokens", ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
+                          "egress", [alive]),
                 ]
                 shared_done = True
             mine += ["read/subscribe", "read/liveliness", "read/query", "read/receive", "read/tokens"]
@@ -347,8 +348,16 @@ def _init(args: argparse.Namespace) -> int:
     from fabcore.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
-    hosts = dict(parse_host(h) for h in (args.host or ["localhost"]))
-    d = init_secure(scenario, args.out, hosts=hosts, blackboards=tuple(args.blackboard or ["bb"]))
+    hosts = dict(parse_host(h) for h in (args.host or ([] if args.site_plan else ["localhost"])))
+    blackboards = list(args.blackboard)
+    if args.site_plan is not None:
+        from deploy.site import host_addresses, load_plan
+
+        plan, _ = load_plan(args.site_plan)
+        for name, addresses in host_addresses(plan).items():
+            hosts[name] = [*hosts.get(name, []), *addresses]
+        blackboards += [h.blackboard for h in plan.hosts if h.blackboard and h.blackboard not in blackboards]
+    d = init_secure(scenario, args.out, hosts=hosts, blackboards=tuple(blackboards or ["bb"]))
     site = SiteFile.load(d.site_file)
     print(f"wrote {args.out}: CA, {len(hosts)} host certificate(s) ({', '.join(hosts)}), "
           f"{len(site.all_principals())} credentials, router/acl.json (site {scenario.site})")
@@ -383,6 +392,8 @@ def build_subcommands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
                    help="a host whose router gets a certificate (repeatable; default: localhost)")
     i.add_argument("--blackboard", action="append", default=[], metavar="ID",
                    help="a blackboard id to make a credential for (repeatable; default: bb)")
+    i.add_argument("--site-plan", type=Path, default=None, metavar="SITE.toml",
+                   help="a certificate for every host of the plan (its router's address) and its blackboards")
     i.set_defaults(func=_init, proc="secure")
 
     a = ssub.add_parser("add-host", help="a certificate for one more host (needs the CA key in DIR)")
@@ -398,6 +409,10 @@ def build_subcommands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     c.add_argument("--blackboard", action="append", default=[], metavar="ID")
     c.set_defaults(func=_acl, proc="secure")
 
+    # `microfab router` runs deploy/router.py's checked entry (the config file's endpoints kept, the listen
+    # check, --secure); `microfab host` lives in deploy/site.py (deploy/cli.py's builders do not list it).
     from deploy.router import install_router_command
+    from deploy.site import build_subcommands as build_site
 
     install_router_command(sub)
+    build_site(sub)

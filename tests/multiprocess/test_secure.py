@@ -259,5 +259,9 @@ def test_allowed_operations_work_through_the_blackboard(secure_cell: SecureCell)
                 await asyncio.sleep(0.05)
             assert stored is not None and stored.v == state
             assert encode(stored.v) == encode(state)
+        # Processes doing their job are never denied anything (the denials above are the attacks').
+        for who in ("blackboard-bb", "launcher", "viewer: Declare", "viewer: Query", "robot-R1: Put (ingress) on "
+                    "fab/demo/robot/R1/state"):
+            assert f"ACL denied {who}" not in secure_cell.router_log(), secure_cell.router_log()[-3000:]
 
     run(main(), timeout_s=60)
