@@ -37,7 +37,7 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
     src = root / "src"
     shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(*NOT_SOURCE))
     _sh([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "-w", str(root / "dist"), str(src)],
-        cwd=root, timeout_s=600)
+        cwd=root, timeout_s=300)
     (wheel,) = (root / "dist").glob("microfab-*.whl")
     venv = root / "venv"
     _sh([sys.executable, "-m", "venv", str(venv)], cwd=root, timeout_s=120)
@@ -54,7 +54,7 @@ def _env() -> dict[str, str]:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1500)  # the fixture's install (<= 600 + 900 s bounds) comes first
+@pytest.mark.timeout(1560)  # the fixture comes first: wheel <= 300 s, venv <= 120 s, install <= 900 s
 def test_the_installed_wheel_checks_its_shipped_scenario(installed: Path, tmp_path: Path) -> None:
     out = _sh([str(installed / "microfab"), "scenario", "check"], cwd=tmp_path, timeout_s=120, env=_env())
     assert "site-packages/scenarios/paper.toml: ok" in out, out
