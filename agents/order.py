@@ -29,6 +29,10 @@ log = logging.getLogger("microfab.order")
 
 RECHECK_S = 0.5  # a task wait looks again this often even without a change (wall time)
 BUSY_RETRY_S = 5.0  # simulated seconds between auctions of a task every able bidder was too busy for
+# A machine holding one of my parts that has been out of sight (no liveliness) this long, in simulated seconds, is
+# given up: its job is re-opened and the part carried from its dock to another capable machine. Long enough for a
+# restarted machine process to come back (it resumes its jobs from the blackboard) and for a short link loss.
+MACHINE_LOST_GRACE_S = 30.0
 
 
 class OrderFailed(MicrofabError):
@@ -45,6 +49,7 @@ class OrderAgent:
     reason: str = ""
     _changed: Changed = field(default_factory=Changed)
     _alive_robots: set[str] = field(default_factory=set)
+    _alive_machines: set[str] = field(default_factory=set)
     _auction_lock: asyncio.Lock = field(default_factory=asyncio.Lock)
     view: TaskView = field(init=False)
 
@@ -111,10 +116,33 @@ class OrderAgent:
                 self._alive_robots.discard(rid)
             self._changed.notify()
 
+    async def watch_machines(self) -> None:
+        async for key, alive in self.ctx.bus.watch_alive(self.ctx.bus.keys.all_alive("machine")):
+            mid = key.rsplit("/", 1)[-1]
+            if alive:
+                self._alive_machines.add(mid)
+            else:
+                self._alive_machines.discard(mid)
+            self._changed.notify()
+
     async def wait_record(self, task_id: str, statuses: set[TaskStatus], *,
-                          lost_robot_check: bool = False) -> TaskRecord:
+                          lost_robot_check: bool = False, lost_machine_check: bool = False) -> TaskRecord:
         """Until the task reaches one of ``statuses``; OrderFailed if it failed, _RobotLost if its robot
-        vanished. Woken by every task record and liveliness change, and every ``RECHECK_S``."""
+        vanished, _MachineLost if its machine stayed out of sight ``MACHINE_LOST_GRACE_S`` (simulated). Woken by
+        every task record and liveliness change, and every ``RECHECK_S``."""
+        machine_gone_since: list[float | None] = [None]
+
+        def machine_gone(rec: TaskRecord) -> bool:
+            if not lost_machine_check or rec.assignee is None or rec.assignee in self._alive_machines:
+                machine_gone_since[0] = None
+                return False
+            now = self.ctx.clock.now_s
+            since = machine_gone_since[0]
+            if since is None:
+                machine_gone_since[0] = since = now
+                log.warning("%s: machine %s holding %s is out of sight; giving it %g s", self.order_id,
+                            rec.assignee, task_id, MACHINE_LOST_GRACE_S)
+            return now - since >= MACHINE_LOST_GRACE_S
 
         def settled(rec: TaskRecord) -> TaskRecord | None:
             if rec.status in statuses:
@@ -135,6 +163,8 @@ class OrderAgent:
                 rec = self.newest(task_id)
                 if settled(rec) is None and robot_gone(rec):
                     raise _RobotLost(rec)
+            if settled(rec) is None and machine_gone(rec):
+                raise _MachineLost(rec)
             return settled(rec)
 
         return await poll_until(reached, interval_s=RECHECK_S, timeout_s=None, what=f"task {task_id}",
@@ -216,6 +246,25 @@ class OrderAgent:
             raise OrderFailed(f"task {pid} failed: {proc.reason}")
         return proc
 
+    def _moves_of_step(self, part: int, i: int) -> list[TaskRecord]:
+        """The transports of step ``i`` of ``part`` (the first one, then re-routes), oldest first."""
+        base = f"{self.order_id}-p{part}-s{i}-move"
+        found = [r for tid, r in self.records.items() if tid == base or tid.startswith(base + "-")]
+        return sorted(found, key=lambda r: r.history[0][0] if r.history else 0.0)
+
+    async def deliver_step(self, part: int, i: int, step: str, location: str, machine: str) -> None:
+        """Get the part of step ``i`` to ``machine``'s dock: the step's first transport from ``location``, or —
+        the part already went to another machine of this step (re-routed) — one from where it was delivered."""
+        moves = self._moves_of_step(part, i)
+        if any(m.target == machine and m.status == "delivered" for m in moves):
+            return
+        base = f"{self.order_id}-p{part}-s{i}-move"
+        first = self.records.get(base)
+        tid = base if first is None or first.target == machine else f"{base}-{machine}"
+        there = [m for m in moves if m.status == "delivered"]
+        source = (there[-1].target or location) if there else location
+        await self.transport(tid, part, step, source, machine)
+
     async def run_part(self, part: int) -> None:
         routing = self.ctx.scenario.product(self.spec.product).routing
         location = self.spec.input_of(part)
@@ -224,12 +273,27 @@ class OrderAgent:
         if out is None or out.v.status != "delivered":
             for i, step in enumerate(routing):
                 pid = f"{self.order_id}-p{part}-s{i}-{step}"
-                proc = await self.process_step(pid, part, step)
-                machine = proc.assignee
-                assert machine is not None
-                if proc.status != "done":
-                    await self.transport(f"{self.order_id}-p{part}-s{i}-move", part, step, location, machine)
-                    await self.wait_record(pid, {"done"})
+                while True:
+                    proc = await self.process_step(pid, part, step)
+                    machine = proc.assignee
+                    assert machine is not None
+                    if proc.status == "done":
+                        break
+                    await self.deliver_step(part, i, step, location, machine)
+                    try:
+                        await self.wait_record(pid, {"done"}, lost_machine_check=True)
+                        break
+                    except _MachineLost as lost:
+                        # The part stays at the dead machine's dock: the step is auctioned again, and the part
+                        # carried from there to the new winner (deliver_step). A machine that comes back finds
+                        # the job no longer its own (fencing).
+                        log.warning("%s: machine %s lost holding %s; re-routing part %d", self.order_id,
+                                    lost.rec.assignee, pid, part)
+                        self.ctx.emit("process_rerouted", task_id=pid, lost=lost.rec.assignee or "", part=part)
+                        self.spent -= lost.rec.price or 0.0  # the lost machine is not paid
+                        await self.write(self.newest(pid).transition(
+                            "open", t_s=self.ctx.clock.now_s, assignee=None, price=None,
+                            reason=f"machine {lost.rec.assignee} lost"))
                 location = machine
             await self.transport(out_id, part, None, location, self.spec.output)
         self.parts_done += 1
@@ -242,7 +306,8 @@ class OrderAgent:
 
     async def run(self) -> int:
         async with asyncio.TaskGroup() as tg:
-            watchers = [tg.create_task(self.view.run()), tg.create_task(self.watch_robots())]
+            watchers = [tg.create_task(self.view.run()), tg.create_task(self.watch_robots()),
+                        tg.create_task(self.watch_machines())]
             await self.view.synced.wait()  # a restarted order resumes from what is stored
             self.spent = self._spent_so_far()
             await self.ctx.clock.wait_started()
@@ -271,6 +336,12 @@ class OrderAgent:
             for w in watchers:
                 w.cancel()
         return 0 if self.status == "done" else 1
+
+
+class _MachineLost(Exception):
+    def __init__(self, rec: TaskRecord) -> None:
+        super().__init__(rec.task_id)
+        self.rec = rec
 
 
 class _RobotLost(Exception):

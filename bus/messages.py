@@ -206,12 +206,13 @@ class _Keep(enum.Enum):
 KEEP: Final = _Keep.KEEP
 
 # The lifecycle of a task: which status may follow which. "open" may follow "open" (an order re-writes
-# its pre-award copy after a declined award), "awarded" and "picked_up" (a lost robot's task is re-opened).
+# its pre-award copy after a declined award), "awarded" and "picked_up" (a lost robot's task is re-opened) and
+# "processing" (a lost machine's job is re-opened: the part goes to another machine).
 TASK_TRANSITIONS: Mapping[TaskStatus, frozenset[TaskStatus]] = {
     "open": frozenset({"open", "awarded", "failed"}),
     "awarded": frozenset({"open", "picked_up", "processing", "failed"}),
     "picked_up": frozenset({"open", "delivered", "failed"}),
-    "processing": frozenset({"done", "failed"}),
+    "processing": frozenset({"open", "done", "failed"}),
     "delivered": frozenset(),
     "done": frozenset(),
     "failed": frozenset(),

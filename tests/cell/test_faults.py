@@ -84,3 +84,28 @@ def test_faults_at_random_moments(paper: Scenario, tmp_path: Path) -> None:
         res = run_cell(paper, faults=[Fault(at_sim_s=at, target=target, action=action, duration_s=duration_s)],
                        db_path=tmp_path / f"bb{i}.sqlite3")
         assert_cell_ok(res)
+
+
+@pytest.mark.timeout(660)
+def test_a_part_at_a_dead_machine_goes_to_another_capable_machine(paper: Scenario) -> None:
+    """M2 killed for good before it finishes its part: after the order's grace (MACHINE_LOST_GRACE_S) the step is
+    auctioned again, M3 wins it and the part is carried from M2's dock to M3's; the order completes."""
+    import dataclasses
+
+    res = run_cell(paper, faults=[Fault(at_sim_s=12.0, target="machine-M2", action="kill")])
+    rerouted = res.agent_events("process_rerouted")
+    summary = (f"orders { {k: (v.status, v.reason) for k, v in res.orders.items()} }, "
+               f"rerouted {[e.detail for e in rerouted]}, faults {[dataclasses.asdict(f) for f in res.faults]}")
+    assert res.all_orders_done, summary
+    if not rerouted:
+        # M2 won no part before it died (the auction's outcome depends on the robots' positions): nothing to
+        # re-route, and nothing was ever left at M2.
+        assert all(t.assignee != "M2" for t in res.tasks.values() if t.kind == "process"), summary
+        pytest.skip("M2 held no part when it died in this run")
+    pid = str(rerouted[0].detail["task_id"])
+    proc = res.tasks[pid]
+    assert proc.status == "done" and proc.assignee == "M3", proc
+    moves = [t for t in res.tasks.values() if t.kind == "transport" and t.part == proc.part and t.step == proc.step
+             and t.order_id == proc.order_id]
+    assert {(t.source, t.target) for t in moves} >= {("M2", "M3")}, moves
+    assert_cell_ok(res)
