@@ -380,7 +380,7 @@ class Parser(argparse.ArgumentParser):
 EXAMPLES: dict[str, tuple[str, ...]] = {
     "": ("microfab run", "microfab run --scenario scenarios/cell.toml --out out/cell",
          "microfab router --listen tcp/127.0.0.1:7447", "microfab view --connect tcp/127.0.0.1:7447",
-         "microfab ROBOT --help"),
+         "microfab robot --help"),
     "router": ("microfab router --listen tcp/127.0.0.1:7447", "microfab router --listen tcp/0.0.0.0:7447"),
     "blackboard": ("microfab blackboard --connect tcp/127.0.0.1:7447 --site demo --db bb.sqlite3",),
     "up": ("microfab up", "microfab up --listen tcp/0.0.0.0:7447 --site demo --db bb.sqlite3"),
@@ -403,6 +403,12 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
     "order": ("microfab order --connect tcp/127.0.0.1:7447 --id O1 --scenario scenarios/paper.toml",),
     "run": ("microfab run", "microfab run --scenario scenarios/cell.toml --out out/cell",
             "microfab run scenarios/paper.toml --realtime", "microfab run --max-sim-s 60 --record out/paper.mp4"),
+    "secure": ("microfab secure init scenarios/paper.toml --out secure/ --host cell=127.0.0.1",
+               "microfab secure acl scenarios/paper.toml"),
+    "secure init": ("microfab secure init scenarios/paper.toml --out secure/ --host cell=127.0.0.1",),
+    "secure add-host": ("microfab secure add-host secure/ --name line2 --address 10.0.0.12",),
+    "secure acl": ("microfab secure acl scenarios/paper.toml",),
+    "host": ("microfab host site.toml --name cell", "microfab host site.toml --name cell --secure secure/"),
     "report": ("microfab report out/paper", "microfab report out/paper/run.mcap --out out/paper-replayed"),
 }
 
@@ -447,7 +453,8 @@ def _version() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = Parser(prog="microfab", description=__doc__.split("\n")[0])
+    parser = Parser(prog="microfab", description="microfab: a flexible microproduction cell run by a multi-agent "
+                    "system over Eclipse Zenoh. `microfab COMMAND --help` shows each command's flags and examples.")
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for build in _builders():

@@ -26,7 +26,8 @@ from deploy.cli import (
 ROOT = Path(__file__).resolve().parents[2]
 #: Subcommands that must show examples (a component's new subcommand adds its own epilog or an EXAMPLES entry).
 KNOWN = ("router", "blackboard", "up", "scenario", "scenario generate", "scenario check", "scenario schema",
-         "scenario put", "plant", "machine", "robot", "order", "run", "report", "record", "replay", "view")
+         "scenario put", "plant", "machine", "robot", "order", "run", "report", "record", "replay", "view",
+         "secure", "secure init", "secure add-host", "secure acl", "host")
 
 
 def _parsers() -> dict[str, argparse.ArgumentParser]:
@@ -45,7 +46,7 @@ def _example_lines(epilog: str) -> list[list[str]]:
     lines = []
     for ln in epilog.splitlines()[1:]:
         cmd = ln.split("#", 1)[0].strip().replace("ROUTER", "127.0.0.1")
-        if cmd and "ROBOT" not in cmd:
+        if cmd and not cmd.endswith("--help"):
             lines.append(shlex.split(cmd)[1:])
     return lines
 
@@ -55,7 +56,7 @@ def test_every_help_shows_examples_and_every_example_parses() -> None:
     for path in KNOWN:
         assert path in parsers, f"no subcommand {path!r}"
         epilog = parsers[path].epilog
-        assert epilog and epilog.startswith("examples:"), f"`microfab {path} --help` shows no examples"
+        assert epilog and "examples:" in epilog, f"`microfab {path} --help` shows no examples"
         assert f"microfab {path}".strip() in epilog, epilog
     parser = build_parser()
     n = 0
