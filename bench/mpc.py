@@ -96,6 +96,7 @@ class LoopStats:
     p50_ms: float
     p95_ms: float
     max_ms: float
+    cpu_p50_ms: float  # the same step's CPU time (this process): less sensitive to other load
     min_distance_m: float
     failures: int
     reached: bool
@@ -108,6 +109,7 @@ class Tick:
     v_mps: float
     omega_radps: float
     cost_s: float
+    cpu_s: float
     ok: bool
     rti: bool = False
 
@@ -140,10 +142,10 @@ class Ours:
         self.ctrl, self.mode = ctrl, mode
 
     def tick(self, x_m: float, y_m: float, yaw_rad: float, neighbours: list[NeighbourPrediction]) -> Tick:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = self.ctrl.step(x_m, y_m, yaw_rad, neighbours=neighbours, mode=self.mode)
-        dt = time.perf_counter() - t0
-        return Tick(v_mps=r.v_mps, omega_radps=r.omega_radps, cost_s=dt, ok=r.ok, rti=r.mode == "rti")
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        return Tick(v_mps=r.v_mps, omega_radps=r.omega_radps, cost_s=dt, cpu_s=dc, ok=r.ok, rti=r.mode == "rti")
 
 
 def _shift(prev: np.ndarray | None, nvar: int, stage_w: int, x_init: np.ndarray, nx: int) -> np.ndarray:
@@ -240,16 +242,16 @@ class BareFatrop:
         x_init = np.array([*pr.x_init[:3], pr.s_m, pr.d_m, *pr.x_init[3:5]])
         par = np.concatenate([pr.par[: pr.par.size - pr.x_init.size], x_init])
         w0 = _shift(self._w, self.nvar, self.stage_w, x_init, self.nx)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         sol = self.solver(x0=w0, p=par, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
         ok = bool(self.solver.stats().get("success", False))
         w = np.asarray(sol["x"], dtype=float).ravel()
         self._w = w if ok else None
         v, om = float(w[self.nx]), float(w[self.nx + 1])
         v, om = _clip_like_ours(self.twin.params, pr.x_init[3:5], v, om)
         self.twin.note_applied(v, om)
-        return Tick(v_mps=v, omega_radps=om, cost_s=dt, ok=ok)
+        return Tick(v_mps=v, omega_radps=om, cost_s=dt, cpu_s=dc, ok=ok)
 
 
 class SameNlp:
@@ -277,16 +279,16 @@ class SameNlp:
         pr = self.twin.prepare(x_m, y_m, yaw_rad, neighbours=neighbours, estimate_xy_m=est)
         w0 = _shift(self._w, lay.nvar, self.stage_w, pr.x_init, pr.x_init.size)
         solver = self.warm_solver if self._w is not None else self.cold_solver
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         sol = solver(x0=w0, p=pr.par, lbx=ocp.lbx, ubx=ocp.ubx, lbg=ocp.lbg, ubg=ocp.ubg)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
         ok = bool(solver.stats().get("success", False))
         w = np.asarray(sol["x"], dtype=float).ravel()
         self._w = w if ok else None
         u = w[lay.u_idx[0]]
         v, om = _clip_like_ours(self.twin.params, pr.x_init[3:5], float(u[0]), float(u[1]))
         self.twin.note_applied(v, om)
-        return Tick(v_mps=v, omega_radps=om, cost_s=dt, ok=ok)
+        return Tick(v_mps=v, omega_radps=om, cost_s=dt, cpu_s=dc, ok=ok)
 
 
 def _clip_like_ours(p: NmpcParams, u_prev: np.ndarray, v: float, om: float) -> tuple[float, float]:
@@ -386,13 +388,13 @@ class DoMpc:
             self.mpc.x0 = x0
             self.mpc.set_initial_guess()
             self._started = True
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         u0 = np.asarray(self.mpc.make_step(x0), dtype=float).ravel()
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
         ok = bool(self.mpc.solver_stats.get("success", False))
         v, om = _clip_like_ours(self.twin.params, pr.x_init[3:5], float(u0[0]), float(u0[1]))
         self.twin.note_applied(v, om)
-        return Tick(v_mps=v, omega_radps=om, cost_s=dt, ok=ok)
+        return Tick(v_mps=v, omega_radps=om, cost_s=dt, cpu_s=dc, ok=ok)
 
 
 @dataclass
@@ -400,6 +402,7 @@ class _Run:
     ctrl: Controller
     q: np.ndarray
     costs: list[float] = field(default_factory=list)
+    cpu: list[float] = field(default_factory=list)
     dmin: float = math.inf
     failures: int = 0
     rti: int = 0
@@ -417,6 +420,7 @@ def closed_loops(ctrls: dict[str, Controller], p: NmpcParams, m: int, ticks: int
         for r in runs.values():
             tk = r.ctrl.tick(float(r.q[0]), float(r.q[1]), float(r.q[2]), nbs)
             r.costs.append(tk.cost_s)
+            r.cpu.append(tk.cpu_s)
             r.failures += 0 if tk.ok else 1
             r.rti += 1 if tk.rti else 0
             r.q = model.step_np(r.q, np.array([tk.v_mps, tk.omega_radps]), 0.0, p.dtau_s)
@@ -427,7 +431,7 @@ def closed_loops(ctrls: dict[str, Controller], p: NmpcParams, m: int, ticks: int
         ms = np.array(r.costs) * 1e3
         out[name] = LoopStats(
             p50_ms=float(np.percentile(ms, 50)), p95_ms=float(np.percentile(ms, 95)), max_ms=float(np.max(ms)),
-            min_distance_m=r.dmin, failures=r.failures,
+            cpu_p50_ms=float(np.percentile(np.array(r.cpu) * 1e3, 50)), min_distance_m=r.dmin, failures=r.failures,
             reached=bool(np.linalg.norm(r.q[:2] - PATH_R1[-1]) < 0.1),
             rti_share=r.rti / ticks if name == "rti" else math.nan,
         )
@@ -435,7 +439,8 @@ def closed_loops(ctrls: dict[str, Controller], p: NmpcParams, m: int, ticks: int
 
 
 def _missing(reason: str) -> LoopStats:
-    return LoopStats(p50_ms=math.nan, p95_ms=math.nan, max_ms=math.nan, min_distance_m=math.nan, failures=0,
+    return LoopStats(p50_ms=math.nan, p95_ms=math.nan, max_ms=math.nan, cpu_p50_ms=math.nan,
+                     min_distance_m=math.nan, failures=0,
                      reached=False, note=reason)
 
 
@@ -496,8 +501,9 @@ def run_plots(scenario: Scenario, out_dir: str, plant_kind: str, mode: Literal["
     return write_motion_plots(motion_trace(log, scenario), Path(out_dir), prefix="fig5", title=title)
 
 
-def _ratio(a: LoopStats, b: LoopStats) -> float:
-    return a.p50_ms / b.p50_ms if b.p50_ms > 0 and math.isfinite(b.p50_ms) else math.nan
+def _ratio(a: LoopStats, b: LoopStats, *, cpu: bool = False) -> float:
+    x, y = (a.cpu_p50_ms, b.cpu_p50_ms) if cpu else (a.p50_ms, b.p50_ms)
+    return x / y if y > 0 and math.isfinite(y) else math.nan
 
 
 def main(settings: BenchSettings) -> int:
@@ -533,6 +539,10 @@ def main(settings: BenchSettings) -> int:
                 "rti_over_bare": _ratio(stats["rti"], stats["bare"]),
                 "full_over_same": _ratio(stats["full"], stats["same"]),
                 "dompc_over_full": _ratio(stats["do-mpc"], stats["full"]),
+                "cpu": {"full_over_bare": _ratio(stats["full"], stats["bare"], cpu=True),
+                        "rti_over_bare": _ratio(stats["rti"], stats["bare"], cpu=True),
+                        "full_over_same": _ratio(stats["full"], stats["same"], cpu=True),
+                        "dompc_over_full": _ratio(stats["do-mpc"], stats["full"], cpu=True)},
             })
     traj = bench_trajopt(scenario, settings.trajopt_repeats)
     plots = ([str(p) for p in run_plots(scenario, settings.plots, settings.plant, settings.mode)]
@@ -553,6 +563,12 @@ def main(settings: BenchSettings) -> int:
         print(f"{r['K']:>3} {r['neighbours']:>3} | {' '.join(cells)} | {100 * rti['rti_share']:4.0f}"
               f" {r['full_over_bare']:8.2f}x {r['rti_over_bare']:7.2f}x {r['full_over_same']:8.2f}x"
               f" {r['dompc_over_full']:9.2f}x")
+    print("the same steps' CPU time [ms] p50 (this process only: less sensitive to the machine's other load)")
+    for r in rows:
+        cpu: dict[str, float] = r["cpu"]  # type: ignore[assignment]
+        cpu_cells = " ".join(f"{r[c]['cpu_p50_ms']:13.2f}" for c in CONTROLLERS)  # type: ignore[index]
+        print(f"{r['K']:>3} {r['neighbours']:>3} | {cpu_cells} |      {cpu['full_over_bare']:8.2f}x"
+              f" {cpu['rti_over_bare']:7.2f}x {cpu['full_over_same']:8.2f}x {cpu['dompc_over_full']:9.2f}x")
     print("closed loop: min distance to a neighbour [m] (delta = "
           f"{scenario.delta_m}), failed ticks, goal reached")
     for r in rows:

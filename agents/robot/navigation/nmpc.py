@@ -40,7 +40,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.robot.navigation.nmpc_ocp import NSTAGE_P, NU, NX, Layout, Ocp, build_ocp
+from agents.robot.navigation.nmpc_ocp import NSTAGE_P, NU, NX, Buffered, Layout, Ocp, RtiOut, build_ocp
 from agents.robot.navigation.unicycle import UnicycleModel
 from fabcore.errors import ControlError
 
@@ -316,28 +316,26 @@ class Nmpc:
         self._m = params.max_neighbours
         self._ocp: Ocp = build_ocp(model, params)
         self._lay: Layout = self._ocp.layout
-        self._solvers: dict[str, ca.Function] = {}
-        self._solvers[params.solver] = self._make_solver(params.solver)
+        # Every solver and function is evaluated on preallocated numpy buffers (``Buffered``).
+        self._solvers: dict[str, Buffered] = {}
+        self._solver(params.solver)
         if params.solver == "fatrop":
-            self._solvers["fatrop_warm"] = self._make_solver("fatrop_warm")
+            self._solver("fatrop_warm")
         if params.fallback_ipopt and params.solver != "ipopt":
-            self._solvers["ipopt"] = self._make_solver("ipopt")
-        self._rti: ca.Function | None = self._make_rti() if params.mode == "rti" else None
+            self._solver("ipopt")
+        self._guess = Buffered(self._ocp.warm_guess)
+        self._rti: Buffered | None = Buffered(self._make_rti()) if params.mode == "rti" else None
         self._path: _Path | None = None
         self._seg = 0
         self._u_prev = np.zeros(2)
         self._w_warm: FloatArray | None = None
-        self._lam_g_warm: ca.DM | None = None
-        self._lam_x_warm: ca.DM | None = None
-        self._bounds = {k: ca.DM(v) for k, v in (("lbx", self._ocp.lbx), ("ubx", self._ocp.ubx),
-                                                  ("lbg", self._ocp.lbg), ("ubg", self._ocp.ubg))}
+        self._lam_g_warm: FloatArray | None = None
+        self._lam_x_warm: FloatArray | None = None
         lay = self._lay
         # Positions of the shifted previous prediction used as stage estimates 1..N (X_2..X_N, X_N again).
         self._est_idx = lay.x_idx[np.r_[2 : self._n + 1, self._n], 0:2]
         self._theta1_idx = int(lay.x_idx[1, 2])
         self._k1 = np.arange(1, self._n + 1)
-        self._pos_idx = lay.x_idx[1:, 0:2]  # X_1..X_N positions
-        self._sig_idx = lay.u_idx[:, 2]
 
     # ------------------------------------------------------------------ build
     def _make_solver(self, name: str) -> ca.Function:
@@ -491,9 +489,9 @@ class Nmpc:
             dt = time.perf_counter() - t0
             rem0 = path.remaining(self._seg, pr.xy_m)
             return self._brake(x_init, dt, name, stats, msg, rem0, pr.s_m, pr.d_m, used, rti_fallback)
-        wopt = np.asarray(sol["x"], dtype=float).ravel()
+        wopt = sol["x"]
         self._w_warm = wopt
-        self._lam_g_warm = sol["lam_g"]  # kept as DM: only an ipopt fallback reads them
+        self._lam_g_warm = sol["lam_g"]  # only an ipopt fallback reads them
         self._lam_x_warm = sol["lam_x"]
         inputs = self._lay.inputs(wopt)
         slack = float(np.max(inputs[:, 2]))
@@ -509,15 +507,16 @@ class Nmpc:
         """One real-time iteration; ``(None, reason)`` when its result is not accepted."""
         p = self.params
         if self._rti is None:
-            self._rti = self._make_rti()
-        w_lin = self._initial_guess(pr)
-        try:
-            out = self._rti(w_lin, pr.par)
-        except RuntimeError as err:  # an evaluation error inside the iteration
-            return None, f"qp failed ({str(err).strip().splitlines()[-1][:120]})"
-        w_new = np.asarray(out[0], dtype=float).ravel()
-        roll = np.asarray(out[1], dtype=float)
-        ay_excess, clearance, slack, violation = float(out[2]), float(out[3]), float(out[4]), float(out[5])
+            self._rti = Buffered(self._make_rti())
+        assert self._w_warm is not None
+        rti = self._rti
+        rti.args[0][:] = self._w_warm
+        rti.args[1][:] = pr.par
+        if not rti.eval():
+            return None, "qp failed (evaluation error)"
+        it = RtiOut.unpack(self._lay, rti.res[0])
+        w_new, roll, slack = it.w.copy(), it.rollout.copy(), it.slack
+        ay_excess, clearance, violation = it.ay_excess, it.clearance, it.qp_violation
         if not (math.isfinite(violation) and np.all(np.isfinite(w_new)) and np.all(np.isfinite(roll))):
             return None, "qp failed (non-finite result)"
         if violation > RTI_QP_FEAS_TOL:
@@ -630,39 +629,43 @@ class Nmpc:
         self._u_prev = np.array([v_mps, omega_radps], dtype=float)
 
     # ------------------------------------------------------------------ internals
-    def _solve(self, name: str, x0: FloatArray, par: FloatArray) -> tuple[dict[str, Any] | None, dict[str, Any], str]:
-        solver = self._solvers.get(name)
-        if solver is None:
-            solver = self._solvers[name] = self._make_solver(name)
-        kw: dict[str, Any] = dict(x0=x0, p=par, **self._bounds)
-        if self._lam_g_warm is not None and name == "ipopt":
-            kw["lam_g0"] = self._lam_g_warm
-            kw["lam_x0"] = self._lam_x_warm
-        try:
-            sol = solver(**kw)
-        except RuntimeError as err:  # CasADi raises RuntimeError on evaluation errors
-            return None, {}, f"{name}: {err}"
-        stats = solver.stats()
-        if not stats.get("success", False) or not np.all(np.isfinite(np.asarray(sol["x"]))):
+    def _solve(
+        self, name: str, x0: FloatArray, par: FloatArray
+    ) -> tuple[dict[str, FloatArray] | None, dict[str, Any], str]:
+        b = self._solver(name)
+        b.arg("x0")[:] = x0
+        b.arg("p")[:] = par
+        warm_duals = name == "ipopt" and self._lam_g_warm is not None and self._lam_x_warm is not None
+        b.arg("lam_g0")[:] = self._lam_g_warm if warm_duals else 0.0
+        b.arg("lam_x0")[:] = self._lam_x_warm if warm_duals else 0.0
+        if not b.eval():
+            return None, {}, f"{name}: evaluation error"
+        stats = b.stats()
+        x = b.out("x")
+        if not stats.get("success", False) or not np.all(np.isfinite(x)):
             return None, stats, f"{name}: {_status_of(stats)}"
-        return sol, stats, ""
+        return {"x": x.copy(), "lam_g": b.out("lam_g").copy(), "lam_x": b.out("lam_x").copy()}, stats, ""
+
+    def _solver(self, name: str) -> Buffered:
+        """The named solver on its buffers (built on first use; the constant bounds are set once)."""
+        b = self._solvers.get(name)
+        if b is None:
+            b = self._solvers[name] = Buffered(self._make_solver(name))
+            ocp = self._ocp
+            for key, val in (("lbx", ocp.lbx), ("ubx", ocp.ubx), ("lbg", ocp.lbg), ("ubg", ocp.ubg)):
+                b.arg(key)[:] = val
+        return b
 
     def _initial_guess(self, pr: Prepared, *, cold: bool = False) -> FloatArray:
         n, p, lay = self._n, self.params, self._lay
         r2 = (p.delta_m + p.safety_margin_m) ** 2
         if self._w_warm is not None and not cold:
-            # Shift the interleaved [X_0, U_0, ..., X_N] by one stage (the last input and state repeated).
-            w, sw, xn = self._w_warm, NX + NU, n * (NX + NU)
-            w0 = np.empty_like(w)
-            w0[: xn - sw] = w[sw:xn]
-            w0[xn - sw : xn - NU] = w[xn:]
-            w0[xn - NU : xn] = w[xn - NU : xn]
-            w0[xn:] = w[xn:]
-            w0[:NX] = pr.x_init
-            if self._m > 0:
-                d2 = np.min(np.sum((w0[self._pos_idx][None, :, :] - pr.nb_xy) ** 2, axis=2), axis=0)
-                w0[self._sig_idx] = np.maximum(r2 - d2, 0.0) * 1.01
-            return w0
+            # The previous solution shifted by one stage, X_0 measured, slacks that fit (one CasADi call).
+            g = self._guess
+            g.args[0][:] = self._w_warm
+            g.args[1][:] = pr.par
+            g.eval()
+            return g.res[0]
         else:
             # Cold: roll the model out straight ahead, speeding up within a_x towards each stage's v_D.
             stage = pr.stage

@@ -61,16 +61,35 @@ NX = 5  # x, y, θ, v_prev, ω_prev
 NU = 3  # v, ω, σ
 NSTAGE_P = 4  # anchor x, anchor y, φ, v_D
 QP_BOUND = 1.0e4  # stands for an infinite bound in the real-time iteration's QP
-#: Outputs of the real-time-iteration function, in order.
+#: What the real-time-iteration function returns, packed in one vector in this order (``RtiOut.unpack``).
 RTI_OUT = (
-    "w",  # the new iterate (linearisation point + QP step)
-    "rollout",  # (N+1, 3): x, y, θ of the nonlinear model driven by the new iterate's inputs
+    "w",  # the new iterate (linearisation point + QP step), nvar
+    "rollout",  # (N+1) x 3 row by row: x, y, θ of the nonlinear model driven by the new iterate's inputs
     "ay_excess",  # max_k |v_k ω_k| − a_y,max of the new iterate (<= 0: the limit holds)
     "clearance",  # min over k >= 1 and slots of ‖rollout_k − p_j*(k)‖ − δ (m)
     "slack",  # max_k σ_k of the new iterate
     "qp_violation",  # max violation of the QP's own (linearised) constraints and bounds by its solution
-    "lam_a",  # the QP's constraint multipliers
+    "lam_a_max",  # max |multiplier| of the QP's constraints
 )
+
+
+@dataclass(frozen=True)
+class RtiOut:
+    """One real-time iteration's result, unpacked."""
+
+    w: FloatArray
+    rollout: FloatArray  # (N+1, 3)
+    ay_excess: float
+    clearance: float
+    slack: float
+    qp_violation: float
+
+    @classmethod
+    def unpack(cls, layout: Layout, vec: FloatArray) -> RtiOut:
+        nv, nr = layout.nvar, 3 * (layout.n + 1)
+        tail = vec[nv + nr :].tolist()
+        return cls(w=vec[:nv], rollout=vec[nv : nv + nr].reshape(layout.n + 1, 3), ay_excess=tail[0],
+                   clearance=tail[1], slack=tail[2], qp_violation=tail[3])
 
 
 @dataclass(frozen=True)
@@ -111,6 +130,44 @@ class Layout:
         return w
 
 
+class Buffered:
+    """A CasADi Function evaluated on preallocated numpy arrays (``Function.buffer``).
+
+    Calling a Function with numpy arguments converts every array to a CasADi matrix and every result back,
+    which costs more than a small function's evaluation (~0.1 ms per few hundred numbers on the 2-core CI
+    machine); here inputs are written in place (``arg(name)[:] = ...``), ``eval()`` runs it, and outputs are
+    read from ``out(name)`` (overwritten by the next ``eval``: copy what must be kept).
+    """
+
+    def __init__(self, function: ca.Function) -> None:
+        self.function = function
+        self.args = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
+        self.res = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
+        self._in = {function.name_in(i): i for i in range(function.n_in())}
+        self._out = {function.name_out(i): i for i in range(function.n_out())}
+        self._buf, self._eval = function.buffer()
+        # NOTE: the binding takes (i, memoryview); its type stub also lists a byte size it does not accept.
+        for i, a in enumerate(self.args):
+            self._buf.set_arg(i, a.data)  # type: ignore[call-arg]
+        for i, r in enumerate(self.res):
+            self._buf.set_res(i, r.data)  # type: ignore[call-arg]
+
+    def arg(self, name: str) -> FloatArray:
+        return self.args[self._in[name]]
+
+    def out(self, name: str) -> FloatArray:
+        return self.res[self._out[name]]
+
+    def eval(self) -> bool:
+        """Evaluate; False if CasADi reported an evaluation error."""
+        self._eval()
+        return int(self._buf.ret()) == 0
+
+    def stats(self) -> dict[str, Any]:
+        out: dict[str, Any] = self._buf.stats()
+        return out
+
+
 @dataclass(frozen=True)
 class Ocp:
     """The NLP, its bounds and stage structure, and the builder of the real-time iteration."""
@@ -127,10 +184,12 @@ class Ocp:
     linear_cost: ca.SX  # the cost's linear part c(w, p); cost = ‖r‖² + c
     rollout: ca.Function  # (w, p) -> (N+1, 3) nonlinear rollout of w's inputs from X_0 = x_init
     diagnostics: ca.Function  # (w, p, rollout) -> (ay_excess, clearance, slack)
+    warm_guess: ca.Function  # (w_prev, p) -> w0: shifted by one stage, X_0 = x_init, slacks that fit
 
     def make_rti(self, qp_solver: str, *, qp_options: dict[str, Any] | None = None,
                  regularisation: float = 1e-8) -> ca.Function:
-        """One real-time iteration ``rti(w_lin, p) -> RTI_OUT`` as one CasADi Function (one call per tick).
+        """One real-time iteration ``rti(w_prev, p) -> RTI_OUT`` (packed) as one CasADi Function: one call per
+        tick. The linearisation point is ``warm_guess(w_prev, p)`` (the previous solution shifted by a stage).
 
         The QP is solved in the step Δw: ``min ½ Δwᵀ H Δw + ∇ᵀ Δw`` with the Gauss-Newton Hessian
         ``H = 2 Jᵣᵀ Jᵣ + reg·I``, s.t. the linearised constraints and the bounds shifted by ``w_lin``. A QP
@@ -157,8 +216,9 @@ class Ocp:
         if qp_options:
             opts.update(qp_options)
         qp = ca.conic("nmpc_rti_qp", qp_solver, {"h": hess.sparsity(), "a": jg.sparsity()}, opts)
-        wm = ca.MX.sym("w", lay.nvar)
+        w_prev = ca.MX.sym("w_prev", lay.nvar)
         pm = ca.MX.sym("p", lay.npar)
+        wm = self.warm_guess(w_prev, pm)
         h_m, g_m, a_m, gv_m = lin(wm, pm)
         # NOTE: infinite bounds are replaced by a large finite one (an interior-point QP keeps every bound).
         big = QP_BOUND
@@ -174,10 +234,10 @@ class Ocp:
         w_new = wm + dw
         roll = self.rollout(w_new, pm)
         ay, clear, slack = self.diagnostics(w_new, pm, roll)
-        # NOTE: lam_a is an output so that the QP's multiplier buffer exists (casadi's hpipm interface
+        # NOTE: lam_a enters the output so that the QP's multiplier buffer exists (casadi's hpipm interface
         # writes it unconditionally; a null buffer crashes).
-        return ca.Function("nmpc_rti", [wm, pm], [w_new, roll, ay, clear, slack, viol, sol["lam_a"]],
-                           ["w_lin", "p"], list(RTI_OUT))
+        out = ca.vertcat(w_new, ca.vec(roll.T), ay, clear, slack, viol, ca.mmax(ca.fabs(sol["lam_a"])))
+        return ca.Function("nmpc_rti", [w_prev, pm], [out], ["w_prev", "p"], ["out"])
 
 
 def build_ocp(model: UnicycleModel, p: NmpcParams) -> Ocp:
@@ -280,6 +340,22 @@ def build_ocp(model: UnicycleModel, p: NmpcParams) -> Ocp:
     else:
         clear = ca.SX(math.inf)
     diagnostics = ca.Function("nmpc_rti_diag", [w, par, rs], [ay, clear, slack])
+
+    # The warm start: [X_0, U_0, ..., X_N] shifted by one stage (the last input and state repeated), the
+    # measured X_0, and each slack just large enough for the collision constraints at the guessed positions.
+    sw = NX + NU
+    src = np.concatenate([np.arange(sw, n * sw), np.arange(n * sw, n * sw + NX),
+                          np.arange((n - 1) * sw + NX, n * sw), np.arange(n * sw, n * sw + NX)])
+    w_prev = ca.SX.sym("w_prev", lay.nvar)
+    el = [w_prev[int(i)] for i in src]
+    for j in range(NX):
+        el[j] = x_init[j]
+    for k in range(n):
+        if m > 0:
+            o = (k + 1) * sw
+            d2 = [(el[o] - nb_xy(k + 1, j)[0]) ** 2 + (el[o + 1] - nb_xy(k + 1, j)[1]) ** 2 for j in range(m)]
+            el[k * sw + NX + 2] = 1.01 * ca.fmax(r2 - ca.mmin(ca.vertcat(*d2)), 0.0)
+    warm_guess = ca.Function("nmpc_warm_guess", [w_prev, par], [ca.vertcat(*el)])
     return Ocp(layout=lay, nlp=nlp, lbx=lbx, ubx=ubx, lbg=np.array(lbg), ubg=np.array(ubg), equality=eq,
                structure=structure, residuals=r, linear_cost=lin_cost, rollout=rollout,
-               diagnostics=diagnostics)
+               diagnostics=diagnostics, warm_guess=warm_guess)
