@@ -235,8 +235,9 @@ class LiveView:
             self._thread = None
 
     async def run(self) -> None:
-        """``start``, then follow the bus until cancelled."""
-        await self.start()
+        """``start`` (unless started), then follow the bus until cancelled; stops on the way out."""
+        if self._task is None:
+            await self.start()
         try:
             assert self._task is not None
             await self._task
@@ -372,10 +373,7 @@ def _view(args: argparse.Namespace) -> int:
             view = LiveView(bus, settings=settings, scenario=scenario)
             await view.start()
             print(f"live view of site {bus.keys.site}: {view.url}  (Ctrl-C stops it)", flush=True)
-            try:
-                await view.run()
-            finally:
-                await view.stop()
+            await view.run()
         return 0
 
     return run_process(main, name="view")

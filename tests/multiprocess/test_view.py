@@ -20,7 +20,7 @@ from bus.memory import MemoryNetwork
 from deploy.inprocess import InProcessSettings, run_in_process
 from deploy.view import LiveView, ViewSettings
 from fabcore.scenario import load_scenario
-from tests.conftest import REPO
+from tests.conftest import REPO, Cell
 from tests.unit.test_record import publish_cell
 
 pytestmark = pytest.mark.multiprocess
@@ -157,3 +157,46 @@ def test_the_live_view_in_headless_chromium_while_the_paper_cell_runs(tmp_path: 
     x_m = {rid: state["robots"][rid]["posture"]["x_m"] for rid in ROBOT_RGB}
     if abs(x_m["R1"] - x_m["R2"]) > 1.0:  # clearly apart (they move between the shot and this read)
         assert (xs_px["R1"] < xs_px["R2"]) == (x_m["R1"] < x_m["R2"]), (xs_px, x_m)
+
+
+@pytest.mark.timeout(120)
+def test_microfab_view_serves_what_the_bus_carries(cell: Cell) -> None:
+    """`microfab view --connect` as its own process on a zenoh router: the page's state follows the puts."""
+    import signal
+    import time
+    import urllib.error
+
+    from bus.bridge import Bus
+    from bus.messages import Clock
+    from tests.conftest import free_port, run
+
+    port = free_port()
+    proc = cell.spawn("view", "view", "--connect", cell.endpoint, "--site", cell.site, "--port", str(port))
+    url = f"http://127.0.0.1:{port}/"
+    scenario = load_scenario(REPO / "scenarios" / "paper.toml").model_copy(update={"site": cell.site})
+
+    def state() -> dict[str, Any] | None:
+        try:
+            return fetch_state(url)
+        except (urllib.error.URLError, ConnectionError):
+            return None
+
+    async def publish() -> None:
+        async with Bus.open(cell.settings()) as bus:
+            t_end = time.monotonic() + 60
+            while True:  # until the view's subscriptions are routed and it saw both
+                bus.put(bus.keys.scenario(), scenario)
+                bus.put(bus.keys.clock(), Clock(k=7, t_s=0.7, mode="lockstep"))
+                st = await asyncio.to_thread(state)
+                if st is not None and st["scenario"] is not None and st["clock"] is not None:
+                    return
+                assert time.monotonic() < t_end, f"the view never showed the bus's state: {cell.logs()}"
+                await asyncio.sleep(0.3)
+
+    run(publish(), 90)
+    st = state()
+    assert st is not None and st["scenario"]["name"] == "paper" and st["clock"]["k"] == 7
+    assert proc.popen is not None
+    proc.popen.send_signal(signal.SIGINT)
+    assert proc.popen.wait(20) == 0, proc.log()
+    assert "Traceback" not in proc.log()
