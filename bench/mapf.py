@@ -2,12 +2,14 @@
 (time-expanded A*, the baseline) and the paper's method, on MovingAI maps.
 
     python bench/mapf.py --suite [--map FILE] [--scen FILE ...] [--agents 200] [--agents-high 400]
-                         [--instances 10] [--instances-high 20] [--baseline-high 3] [--repeat 3] [--json]
+                         [--instances 10] [--instances-high 20] [--baseline-high 2] [--repeat 3]
+                         [--baseline-repeat 1] [--weight 1.0] [--json]
     python bench/mapf.py --map FILE [--scen FILE] --agents N [--method spacetime|baseline|paper]
                          [--json] [--paths-out FILE] [--seed S] [--repeat R] [--instances K]
 
 ``--suite`` (the scale issue's figures): on each instance, at ``--agents`` both the new planner and
-the baseline run (``--repeat`` times each, interleaved; the median wall and CPU time per instance),
+the baseline run (``--repeat`` and ``--baseline-repeat`` times, interleaved; the median wall and CPU
+time per instance),
 at ``--agents-high`` the new planner on ``--instances-high`` instances and the baseline on the first
 ``--baseline-high`` of them (it takes about a minute each). Printed: per method the medians over the
 instances of the wall time, CPU time and sum-of-costs ratio, and the success rates; then the ratios
@@ -75,7 +77,9 @@ class BenchSettings:
     suite: bool = False
     agents_high: int = 400
     instances_high: int = 20
-    baseline_high: int = 3
+    baseline_high: int = 2
+    baseline_repeat: int = 1
+    weight: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -134,7 +138,8 @@ def plan(method: str, grid: GridMap, starts: list[Cell], goals: list[Cell], sett
          seed: int) -> MapfResult:
     """Plan once with fresh distance fields."""
     if method == "spacetime":  # SIPP, batched distance fields, repairs
-        params = PrioritizedParams(spacetime=SpaceTimeParams(connectivity=4, dt_s=1.0, search="sipp"),
+        params = PrioritizedParams(spacetime=SpaceTimeParams(connectivity=4, dt_s=1.0, search="sipp",
+                                                             weight=settings.weight),
                                    restarts=settings.restarts, seed=seed, order=settings.order,  # type: ignore[arg-type]
                                    strategy="repair")
         return plan_all(grid, starts, goals, params=params, distances=BatchDistanceFields(grid, 4))
@@ -166,15 +171,18 @@ def to_run(result: MapfResult, method: str, k: int, wall_s: float, cpu_s: float,
 
 
 def measure(methods: Sequence[str], grid: GridMap, agents: int, k: int, settings: BenchSettings,
-            repeat: int) -> list[Run]:
-    """Each method on instance k, ``repeat`` times interleaved; medians of wall and CPU time."""
+            repeat: int, baseline_repeat: int | None = None) -> list[Run]:
+    """Each method on instance k, ``repeat`` times interleaved (the baseline ``baseline_repeat``
+    times if given); medians of wall and CPU time."""
     starts, goals, _ = instance(grid, agents, k, settings)
     lb = lower_bound(grid, starts, goals)
     walls: dict[str, list[float]] = {m: [] for m in methods}
     cpus: dict[str, list[float]] = {m: [] for m in methods}
     last: dict[str, MapfResult] = {}
-    for _ in range(repeat):
+    for rep in range(repeat):
         for m in methods:
+            if m == "baseline" and baseline_repeat is not None and rep >= baseline_repeat:
+                continue
             result, wall, cpu = timed(m, grid, starts, goals, settings, settings.seed + k)
             walls[m].append(wall)
             cpus[m].append(cpu)
@@ -203,7 +211,7 @@ def suite(settings: BenchSettings) -> int:
     pair = ("spacetime", "baseline")
     low: list[Run] = []
     for k in range(settings.instances):
-        low += measure(pair, grid, settings.agents, k, settings, settings.repeat)
+        low += measure(pair, grid, settings.agents, k, settings, settings.repeat, settings.baseline_repeat)
     high: list[Run] = []
     for k in range(settings.instances_high):
         methods = pair if k < settings.baseline_high else ("spacetime",)
@@ -317,8 +325,12 @@ def _parse(argv: list[str]) -> BenchSettings:
     ap.add_argument("--instances", type=int, default=None,
                     help="instances (with --suite, default 10); else random instances for a success-rate sweep")
     ap.add_argument("--instances-high", type=int, default=20)
-    ap.add_argument("--baseline-high", type=int, default=3,
+    ap.add_argument("--baseline-high", type=int, default=2,
                     help="instances at --agents-high on which the baseline runs too")
+    ap.add_argument("--baseline-repeat", type=int, default=1,
+                    help="with --suite: runs of the baseline per instance at --agents (it is slow)")
+    ap.add_argument("--weight", type=float, default=1.0,
+                    help="the new planner's SIPP weight (1: each robot's earliest arrival)")
     ap.add_argument("--method", choices=METHODS, action="append", default=None,
                     help="repeatable; default: all (with --suite: spacetime and baseline)")
     ap.add_argument("--json", action="store_true")
@@ -339,7 +351,8 @@ def _parse(argv: list[str]) -> BenchSettings:
                          repeat=max(1, a.repeat or (3 if a.suite else 1)), restarts=a.restarts, order=a.order,
                          instances=max(1, a.instances or (10 if a.suite else 1)), as_json=a.json,
                          paths_out=a.paths_out, suite=a.suite, agents_high=a.agents_high,
-                         instances_high=max(1, a.instances_high), baseline_high=max(0, a.baseline_high))
+                         instances_high=max(1, a.instances_high), baseline_high=max(0, a.baseline_high),
+                         baseline_repeat=max(1, a.baseline_repeat), weight=a.weight)
 
 
 if __name__ == "__main__":

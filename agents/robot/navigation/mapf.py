@@ -56,6 +56,8 @@ class SpaceTimeParams:
     the goal off for good.
     ``clearance_m``: cells whose centre is closer than this to a higher-priority robot's cell are
     reserved with it (0: the cell only; use the safe distance δ for real robots).
+    ``weight`` w >= 1 (sipp only): the search orders by arrival + w x distance, with re-expansion,
+    so a robot's arrival is at most w times the earliest (1: the earliest).
     """
 
     connectivity: Connectivity = 4
@@ -65,8 +67,13 @@ class SpaceTimeParams:
     proof_after_expansions: int = 2_000
     clearance_m: float = 0.0
     search: Literal["sipp", "time_expanded"] = "sipp"
+    weight: float = 1.0
 
     def __post_init__(self) -> None:
+        if not self.weight >= 1.0:
+            raise ValueError("weight must be at least 1")
+        if self.weight != 1.0 and self.search != "sipp":
+            raise ValueError("a weight other than 1 needs the sipp search")
         if self.search not in ("sipp", "time_expanded"):
             raise ValueError("search must be 'sipp' or 'time_expanded'")
         if self.connectivity not in (4, 8):

@@ -91,7 +91,6 @@ class SafeIntervalTable:
         self.t_static = 0
         self.n_paths = 0
         self._runs: dict[int, list[tuple[int, int, int]]] = {}  # cell -> (first, last, owner) reserved
-        self._log: list[tuple[int, int, int]] | None = None  # what the ``add`` in progress blocks
 
     def _footprint(self, x: int, y: int) -> list[int]:
         w, h = self.grid.width, self.grid.height
@@ -100,8 +99,6 @@ class SafeIntervalTable:
 
     def block(self, c: int, a: int, b: int) -> None:
         """Remove the steps ``a..b`` (inclusive; ``b`` may be ``INF``) from cell ``c``'s safe intervals."""
-        if self._log is not None:
-            self._log.append((c, a, b))
         los = self.lo[c]
         his = self.hi[c]
         if los is None or his is None:
@@ -111,16 +108,26 @@ class SafeIntervalTable:
                 self.lo[c], self.hi[c] = ([b + 1], [INF]) if b < INF else ([], [])
             return
         i = bisect_left(his, a)  # first interval that ends at or after a
-        j = i
         nl = len(los)
+        if i == nl:
+            return
+        lo_i, hi_i = los[i], his[i]
+        if b < hi_i:  # the common cases: [a, b] within interval i, or cutting its start
+            if lo_i < a:
+                los.insert(i + 1, b + 1)
+                his.insert(i, a - 1)
+            elif lo_i <= b:
+                los[i] = b + 1
+            return
+        j = i
         while j < nl and los[j] <= b:
             j += 1
         if i == j:
             return
         new_lo: list[int] = []
         new_hi: list[int] = []
-        if los[i] < a:
-            new_lo.append(los[i])
+        if lo_i < a:
+            new_lo.append(lo_i)
             new_hi.append(a - 1)
         if his[j - 1] > b:
             new_lo.append(b + 1)
@@ -135,15 +142,16 @@ class SafeIntervalTable:
         positive one the robot waits at its first cell. ``owner`` labels the parked cells. The
         returned record takes the path out again (``remove``).
         """
-        log: list[tuple[int, int, int]] = []
-        self._log = log
-        try:
-            keys = self._add(path, start_step, owner)
-        finally:
-            self._log = None
+        log, keys = self._ranges(path, start_step, owner)
+        block = self.block
         runs = self._runs
         for c, a, b in log:
-            runs.setdefault(c, []).append((a, b, owner))
+            block(c, a, b)
+            lst = runs.get(c)
+            if lst is None:
+                runs[c] = [(a, b, owner)]
+            else:
+                lst.append((a, b, owner))
         self.n_paths += 1
         return Reservation(owner=owner, blocked=tuple(log), moves=tuple(keys))
 
@@ -173,20 +181,21 @@ class SafeIntervalTable:
         return list(self._runs.get(c, ()))
 
     def _rebuild(self, c: int) -> None:
-        runs = sorted(self._runs.get(c, ()))
         self.lo[c] = self.hi[c] = None
         self.park_from[c], self.park_owner[c] = INF, -1
-        log, self._log = self._log, None
-        try:
-            for a, b, owner in runs:
-                self.block(c, a, b)
-                if b >= INF and a < self.park_from[c]:
-                    self.park_from[c], self.park_owner[c] = a, owner
-        finally:
-            self._log = log
+        for a, b, owner in sorted(self._runs.get(c, ())):
+            self.block(c, a, b)
+            if b >= INF and a < self.park_from[c]:
+                self.park_from[c], self.park_owner[c] = a, owner
 
-    def _add(self, path: TimedPath | Sequence[Cell], start_step: int, owner: int) -> list[int]:
-        cells = list(path.cells if isinstance(path, TimedPath) else path)
+    def _ranges(self, path: TimedPath | Sequence[Cell], start_step: int,
+                owner: int) -> tuple[list[tuple[int, int, int]], list[int]]:
+        """The (cell, first, last) step ranges a path reserves and its forbidden-move keys; sets
+        ``park_from``/``park_owner`` and ``t_static``."""
+        if isinstance(path, TimedPath):
+            cells = list(path.cells)
+        else:
+            cells = [(int(x), int(y)) for x, y in path]
         if not cells:
             raise ValueError("empty path")
         if start_step > 0:
@@ -197,19 +206,19 @@ class SafeIntervalTable:
         while arrive > 0 and cells[arrive - 1] == cells[-1]:
             arrive -= 1
         n, w = self.n, self.grid.width
-        ids = [int(y) * w + int(x) for x, y in cells]
-        block = self.block
+        ids = [y * w + x for x, y in cells]
         goal_id = ids[-1]
+        log: list[tuple[int, int, int]] = []
         if len(self.offsets) == 1:
-            # runs of steps in one cell: block each run (the last one, at the goal, for good)
+            # runs of steps in one cell (the last one, at the goal, then for good)
             t0 = 0
             for t in range(1, arrive + 1):
                 if ids[t] != ids[t0]:
-                    block(ids[t0], t0, t - 1)
+                    log.append((ids[t0], t0, t - 1))
                     t0 = t
-            if t0 < arrive:  # the last run is at the goal: waiting there, then parked for good
-                block(goal_id, t0, arrive - 1)
-            block(goal_id, arrive, INF)
+            if t0 < arrive:
+                log.append((goal_id, t0, arrive - 1))
+            log.append((goal_id, arrive, INF))  # (a range of its own: ``park_from`` is rebuilt from it)
             goal_fp = [goal_id]
         else:
             runs: dict[int, list[int]] = {}  # footprint cell -> [first, last] of its current run
@@ -221,16 +230,15 @@ class SafeIntervalTable:
                     elif r[1] >= t - 1:
                         r[1] = t
                     else:
-                        block(c, r[0], r[1])
+                        log.append((c, r[0], r[1]))
                         r[0] = r[1] = t
             goal_fp = self._footprint(*cells[-1])
             for c in goal_fp:
                 r = runs.pop(c, None)
                 if r is not None:
-                    block(c, r[0], r[1])
-                block(c, arrive, INF)  # (a separate range: ``park_from`` is rebuilt from it on remove)
-            for c, r in runs.items():
-                block(c, r[0], r[1])
+                    log.append((c, r[0], r[1]))
+                log.append((c, arrive, INF))
+            log.extend((c, r[0], r[1]) for c, r in runs.items())
         moves = self.moves
         nn = n * n
         keys: list[int] = []
@@ -254,7 +262,7 @@ class SafeIntervalTable:
                 owners[c] = owner
         if arrive > self.t_static:
             self.t_static = arrive  # (kept on remove: an upper bound is all the search needs)
-        return keys
+        return log, keys
 
     def safe_intervals(self, cell: Cell) -> list[tuple[int, int]]:
         """The safe intervals ``(lo, hi)`` of a cell (``hi`` may be ``INF``)."""
@@ -297,12 +305,13 @@ class SippPlanner:
         self.params = params
         self.distances = distances
         self._adj = grid.adjacency(params.connectivity)
-        w = grid.width
         # neighbours by kind: orthogonal moves, and diagonal ones (8-connected only)
-        self._ortho: list[list[int]] = [[v for v in nb if abs(v - u) == 1 or abs(v - u) == w]
-                                        for u, nb in enumerate(self._adj)]
-        self._diag: list[list[int]] = [[v for v in nb if abs(v - u) != 1 and abs(v - u) != w]
-                                       for u, nb in enumerate(self._adj)]
+        self._ortho: list[list[int]] = self._adj
+        self._diag: list[list[int]] = []
+        if params.connectivity == 8:
+            w = grid.width
+            self._ortho = [[v for v in nb if abs(v - u) == 1 or abs(v - u) == w] for u, nb in enumerate(self._adj)]
+            self._diag = [[v for v in nb if abs(v - u) != 1 and abs(v - u) != w] for u, nb in enumerate(self._adj)]
         self.expansions = 0  # of the last call, for diagnostics
 
     def table(self, paths: Sequence[TimedPath | Sequence[Cell]] = (),
@@ -353,15 +362,18 @@ class SippPlanner:
         eight = p.connectivity == 8
         nn = n * n
         h_s = dist[s]
-        heap: list[tuple[int, int, int, int]] = [(max(h_s, earliest), h_s, h_s, s)]
+        wf = p.weight
+        weighted = wf != 1.0
+        heap: list[tuple[float, int, int, int]] = [(max(wf * h_s, earliest), h_s, h_s, s)]
         best: dict[int, int] = {s: 0}
         parent: dict[int, int] = {s: -1}
         pop, push = heapq.heappop, heapq.heappush
         expansions = 0
         goal_key = -1
         goal_ku = (goal_j << shift) | g
-        while heap:
-            _, f, hd, ku = pop(heap)
+        stack: list[tuple[float, int, int, int]] = []  # entries as good as the queue's best: no queueing
+        while stack or heap:
+            big_f, f, hd, ku = stack.pop() if stack else pop(heap)
             t = f - hd
             if best[ku] != t:  # expanded already, or a stale entry (a better one is queued)
                 continue
@@ -390,17 +402,20 @@ class SippPlanner:
                 los_v = lo_tab[v]
                 if los_v is None:  # v is always safe (so nobody can swap with us there)
                     old = best.get(v)
-                    if old is not None and (old < 0 or old <= t1):
+                    if old is not None and (old <= t1 if old >= 0 else -1 - old <= t1):
                         continue
                     best[v] = t1
                     parent[v] = ku
                     hv = dist[v]
                     fv = t1 + hv
-                    push(heap, (fv if fv > earliest else earliest, fv, hv, v))
+                    if fv == f:  # a step straight on (f is the queue's minimum): expand it next
+                        stack.append((big_f, fv, hv, v))
+                    else:
+                        ff = t1 + wf * hv if weighted else fv
+                        push(heap, (ff if ff > earliest else earliest, fv, hv, v))
                     continue
                 his_v = hi_tab[v]
-                assert his_v is not None
-                k = bisect_left(his_v, t1)  # the first interval of v that ends at or after t1
+                k = bisect_left(his_v, t1)  # type: ignore[arg-type]  # (lo and hi are None together)
                 nv = len(los_v)
                 while k < nv:
                     lo_k = los_v[k]
@@ -414,12 +429,16 @@ class SippPlanner:
                         continue
                     kv = (k << shift) | v
                     old = best.get(kv)
-                    if old is None or (old >= 0 and old > a):
+                    if old is None or (a < old if old >= 0 else a < -1 - old):
                         best[kv] = a
                         parent[kv] = ku
                         hv = dist[v]
                         fv = a + hv
-                        push(heap, (fv if fv > earliest else earliest, fv, hv, kv))
+                        if fv == f:
+                            stack.append((big_f, fv, hv, kv))
+                        else:
+                            ff = a + wf * hv if weighted else fv
+                            push(heap, (ff if ff > earliest else earliest, fv, hv, kv))
                     k += 1
             if not eight:
                 continue
@@ -438,12 +457,13 @@ class SippPlanner:
                     if a <= end:
                         kv = (k << shift) | v
                         old = best.get(kv)
-                        if old is None or (old >= 0 and old > a):
+                        if old is None or (a < old if old >= 0 else a < -1 - old):
                             best[kv] = a
                             parent[kv] = ku
                             hv = dist[v]
                             fv = a + hv
-                            push(heap, (fv if fv > earliest else earliest, fv, hv, kv))
+                            ff = a + wf * hv if weighted else fv
+                            push(heap, (ff if ff > earliest else earliest, fv, hv, kv))
                     k += 1
         self.expansions = expansions
         if goal_key < 0:
@@ -461,10 +481,10 @@ class SippPlanner:
         w = grid.width
         for i, key in enumerate(chain):
             c = key & mask
-            t_in = best[key] if key == goal_key else -1 - best[key]
+            t_in = best[key] if best[key] >= 0 else -1 - best[key]
             if i + 1 < len(chain):
                 nxt = chain[i + 1]
-                t_out = (best[nxt] if nxt == goal_key else -1 - best[nxt]) - 1  # wait, then move on
+                t_out = (best[nxt] if best[nxt] >= 0 else -1 - best[nxt]) - 1  # wait, then move on
             else:
                 t_out = t_in
             cells.extend([(c % w, c // w)] * (t_out - t_in + 1))
