@@ -108,7 +108,12 @@ class StartBlocked(PlanningError):
 
 
 class GoalBlocked(PlanningError):
-    """The goal cell is an obstacle or outside the grid."""
+    """The goal cell is an obstacle or outside the grid, or taken: ``blocker`` names the robot standing there or
+    holding it (its path ends there), when one does."""
+
+    def __init__(self, message: str, *, blocker: str | None = None) -> None:
+        super().__init__(message)
+        self.blocker = blocker
 
 
 class NoPathFound(PlanningError):

@@ -162,6 +162,7 @@ class PlantNode:
         self._wake = Changed()
         self._robot_ids = set(sim.robot_ids)
         self._pallet_pending: dict[str, str] = {}
+        self._braking: set[str] = set()  # dropped robots the plant brings to a stop within their limits
         self.contacts = 0
 
     # --- inputs ---------------------------------------------------------------------
@@ -186,7 +187,7 @@ class PlantNode:
 
     def _drop(self, rid: str, reason: str) -> None:
         self.gate.drop(rid)
-        self.sim.set_command(rid, 0.0, 0.0)
+        self._braking.add(rid)  # a controlled stop at the robot's a_x / ω̇ limits (``_brake``), not a jolt
         self.gate.latest.pop(rid, None)
         log.warning("robot %s dropped from the lock-step wait at k=%d: %s", rid, self.k, reason)
         self.bus.put(self.keys.events("plant"),
@@ -206,12 +207,29 @@ class PlantNode:
         self.bus.put(self.keys.clock(), Clock(k=self.k, t_s=t, mode=self.settings.mode,
                                               waiting_for=sorted(self.gate.participants)), block=block)
 
+    def _brake(self, rid: str, dt_s: float) -> None:
+        """One tick of a controlled stop: the command moves towards standstill by a_x·dt and ω̇·dt."""
+        lim = self.scenario.robot(rid).limits
+        p = self.sim.postures()[rid]
+
+        def toward_zero(x: float, step: float) -> float:
+            return 0.0 if abs(x) <= step else x - step * (1.0 if x > 0 else -1.0)
+
+        v = toward_zero(p.v_mps, lim.a_x_max_mps2 * dt_s)
+        w = toward_zero(p.omega_radps, lim.omega_dot_max_radps2 * dt_s)
+        self.sim.set_command(rid, v, w)
+        if v == 0.0 and w == 0.0:
+            self._braking.discard(rid)
+
     def _apply_commands(self) -> None:
         for rid, cmd in self.gate.latest.items():
+            self._braking.discard(rid)  # commanded again: the robot is in charge
             if cmd.active:
                 self.sim.set_command(rid, cmd.v_mps, cmd.omega_radps)
             else:
                 self.sim.set_command(rid, 0.0, 0.0)
+        for rid in sorted(self._braking):
+            self._brake(rid, self.scenario.plant.control_period_s)
         for rid, action in self._pallet_pending.items():
             if action == "attach" and not self.sim.carrying(rid):
                 self.sim.attach_pallet(rid)

@@ -251,7 +251,8 @@ class RobotAgent:
     async def _plan(self, goal_xy: XY, prio: Priority) -> LegPlan:
         busy = self.world.busy_goal(goal_xy)
         if busy is not None:
-            raise GoalBlocked(f"goal {goal_xy} is busy: robot {busy} is within {self.params.dock_clear_m} m of it")
+            raise GoalBlocked(f"goal {goal_xy} is busy: robot {busy} is within {self.params.dock_clear_m} m of it",
+                              blocker=busy)
         inputs = self.world.plan_inputs(prio)
         return await asyncio.to_thread(self.nav.plan_leg, start_xy_m=self._here(), goal_xy_m=goal_xy,
                                        t0_s=self.ctx.clock.now_s, higher=inputs.higher,
@@ -271,7 +272,7 @@ class RobotAgent:
                 return plan
             except PlanningError as err:
                 if isinstance(err, GoalBlocked):
-                    verdict = await self._on_blocked(goal_xy, purpose, task_id)
+                    verdict = await self._on_blocked(goal_xy, purpose, task_id, err.blocker)
                     if verdict == "given_up":
                         break
                     if verdict == "vacated":
@@ -317,10 +318,12 @@ class RobotAgent:
             graph[self.rid] = self.waiting
         return graph
 
-    async def _on_blocked(self, goal_xy: XY, purpose: LegPurpose, task_id: str | None) -> str:
-        """My goal is taken by another robot: note whom I wait for, and act on a stall. Returns "wait" (try
-        again later), "vacated" (I gave way: try again now) or "given_up" (``self.failure`` says why)."""
-        blocker = self.world.busy_goal(goal_xy)
+    async def _on_blocked(self, goal_xy: XY, purpose: LegPurpose, task_id: str | None,
+                          blocker: str | None) -> str:
+        """My goal is taken by another robot (``blocker``: standing there, or holding it with its path): note whom
+        I wait for, and act on a stall. Returns "wait" (try again later), "vacated" (I gave way: try again now)
+        or "given_up" (``self.failure`` says why)."""
+        blocker = blocker or self.world.busy_goal(goal_xy)
         now = self.ctx.clock.now_s
         if blocker is None:
             return "wait"

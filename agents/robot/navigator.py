@@ -167,7 +167,8 @@ class Navigator:
             ex, ey = grid.cell_to_world(o.cells[-1])
             gx, gy = grid.cell_to_world(goal_cell)
             if math.hypot(ex - gx, ey - gy) < self.scenario.delta_m:
-                raise GoalBlocked(f"goal {goal_xy_m} is reserved by higher-priority robot {o.robot_id}")
+                raise GoalBlocked(f"goal {goal_xy_m} is reserved by higher-priority robot {o.robot_id}",
+                                  blocker=o.robot_id)
         paths = [TimedPath(cells=o.cells, dt_s=o.dt_s) for o in higher]
         offsets = [round((o.t0_s - t0_s) / self.dt_s) for o in higher]
         path, how = self._grid_path(grid, paths, offsets, start_cell, goal_cell)

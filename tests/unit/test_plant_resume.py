@@ -71,3 +71,27 @@ def test_a_fresh_blackboard_or_none_is_a_fresh_start() -> None:
             assert (p.x_m, p.y_m) == (start.x_m, start.y_m) and n.k == 0
 
     asyncio.run(go())
+
+
+def test_a_dropped_robot_is_braked_within_its_limits() -> None:
+    """A robot that stops answering (a paused process) is stopped by the plant at its a_x limit, not at once."""
+    scen = scenario()
+
+    async def go() -> list[float]:
+        net = MemoryNetwork()
+        async with net.bus(scen.site) as plant_bus:
+            n = node(plant_bus, scen)
+            n.sim.set_command("R1", 0.5, 0.0)
+            n.sim.step_for(0.5)
+            speeds = [n.sim.postures()["R1"].v_mps]
+            n._drop("R1", "paused")
+            for _ in range(15):
+                n._step()
+                speeds.append(n.sim.postures()["R1"].v_mps)
+            return speeds
+
+    speeds = asyncio.run(go())
+    lim = scen.robot("R1").limits
+    step = lim.a_x_max_mps2 * scen.plant.control_period_s
+    assert speeds[0] == 0.5 and speeds[-1] == 0.0, speeds
+    assert all(a - b <= step + 1e-9 and b >= 0.0 for a, b in zip(speeds, speeds[1:])), speeds
