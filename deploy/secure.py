@@ -196,10 +196,14 @@ def acl_config(principals: Sequence[Principal], keys: Keys) -> dict[str, Any]:
         subjects.append({"id": name, "usernames": [name]})
         mine: list[str] = []
         if r.everything:
+            # A linked router is known by its username where it connected to us, and by the common name of
+            # the certificate it presented (checked against the site CA) where we connected to it: usrpwd only
+            # authenticates the connecting side.
+            subjects.append({"id": f"{name}/cert", "cert_common_names": [p.id]})
             rid = f"{name}/all"
             rules.append({"id": rid, "permission": "allow", "flows": ["ingress", "egress"],
                           "messages": list(ALL_MESSAGES), "key_exprs": list(r.read_keys)})
-            policies.append({"id": name, "rules": [rid], "subjects": [name]})
+            policies.append({"id": name, "rules": [rid], "subjects": [name, f"{name}/cert"]})
             continue
         if r.reads:
             if not shared_done:
@@ -207,10 +211,13 @@ def acl_config(principals: Sequence[Principal], keys: Keys) -> dict[str, Any]:
                     _rule("read/subscribe", ["declare_subscriber"], "ingress", r.read_keys),
                     _rule("read/liveliness", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", [alive]),
                     _rule("read/query", ["query"], "ingress", r.read_queries),
-                    _rule("read/receive", ["put", "delete", "reply", "declare_subscriber", "declare_queryable"],
+                    # What the router sends a reader: samples, replies, declarations and interests (zenoh's
+                    # routers tell a client what the others subscribe to, serve and hold tokens on).
+                    _rule("read/receive", ["put", "delete", "reply", "declare_subscriber", "declare_queryable",
+                                           "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
                           "egress", r.read_keys),
-                    _rule("read/tokens", ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
-                          "egress", [alive]),
+                    # Queries routed to a client: only liveliness ones here (its queryables: its own rule).
+                    _rule("read/tokens", ["query"], "egress", [alive]),
                 ]
                 shared_done = True
             mine += ["read/subscribe", "read/liveliness", "read/query", "read/receive", "read/tokens"]

@@ -256,19 +256,23 @@ async def _probe(args: argparse.Namespace) -> dict[str, object]:
             stored = await Blackboard(bus).get(k.scenario())
             return {"missing": sorted(want - seen), "scenario": stored.v.name if stored else None}
         if args.what == "attack":
-            # R1 may read R2's cmd key: it listens there while it forges a marked cmd under it (the real R2's
-            # own cmds do not carry the mark). A marked cmd that comes back went through the router.
-            sub = bus.subscribe(k.cmd("R2"), mode="fifo")
-            forged = RobotCmd(robot_id="R2", k=0, v_mps=1.2345, omega_radps=0.0, active=True)
-            while time.monotonic() < deadline:
-                bus.put(k.cmd("R2"), forged, block=True)
-                try:
-                    async with asyncio.timeout(0.5):
-                        while True:
-                            if (await sub.__anext__()).v.v_mps == forged.v_mps:
-                                return {"forged_seen": True}
-                except TimeoutError:
-                    pass
+            # R1's session forges a marked cmd under R2's key while a viewer's session listens there (a put
+            # reaches its own session's subscribers without the router: hence two sessions). The real R2's own
+            # cmds do not carry the mark; a marked one at the viewer went through the router.
+            viewer = BusSettings(site=scenario.site, mode="client", connect=connect,
+                                 secure=load_secure(args.secure, username="viewer"))
+            async with Bus.open(viewer) as watcher:
+                sub = watcher.subscribe(k.cmd("R2"), mode="fifo")
+                forged = RobotCmd(robot_id="R2", k=0, v_mps=1.2345, omega_radps=0.0, active=True)
+                while time.monotonic() < deadline:
+                    bus.put(k.cmd("R2"), forged, block=True)
+                    try:
+                        async with asyncio.timeout(0.5):
+                            while True:
+                                if (await sub.__anext__()).v.v_mps == forged.v_mps:
+                                    return {"forged_seen": True}
+                    except TimeoutError:
+                        pass
             return {"forged_seen": False}
         bb = Blackboard(bus)
         states: dict[str, str] = {}
