@@ -49,6 +49,7 @@ Mode = Literal["lockstep", "realtime"]
 
 SCENARIO_TIMEOUT_S = 30.0
 GATE_POLL_S = 0.05  # lock-step: how often a tick still waiting looks for overdue robots
+PAUSE_S = 0.5  # the lock-step wait not polled for this long: the plant itself was paused, not the robots
 RESUME_WAIT_S = 5.0  # how long a starting plant waits for a blackboard to resume from
 
 
@@ -123,7 +124,12 @@ class TickGate:
         prev = self.latest.get(rid)
         if prev is not None and prev.active and prev.k == cmd.k and cmd.k == k_now and rid in self.answered:
             return  # a duplicate for this tick: the first command of a tick is the one applied
-        self.latest[rid] = cmd
+        stale = cmd.k < k_now
+        if not stale or (rid in self.participants and (prev is None or not prev.active or prev.k < cmd.k)):
+            # A command for a tick already past answers an old posture: a robot joining (or rejoining after a
+            # drop) with it is counted in from the next tick but not driven by it (a dropped robot keeps
+            # braking), and it never replaces a newer command.
+            self.latest[rid] = cmd
         if rid not in self.participants:
             self.participants.add(rid)
             self.answered.add(rid)  # a (re)joining robot does not hold up the tick it joined in
@@ -344,8 +350,16 @@ class PlantNode:
         """Lock-step: until every participant commanded this tick, dropping those overdue; woken by each
         command and drop, and every ``GATE_POLL_S`` to look for overdue robots."""
 
+        last_poll = [time.monotonic()]
+        start = [tick_start]
+
         async def ready() -> bool | None:
-            for rid in self.gate.overdue(tick_start):
+            now = time.monotonic()
+            if now - last_poll[0] > PAUSE_S:
+                # This process itself was paused (SIGSTOP) or starved: the robots were not late, the plant was.
+                start[0] += now - last_poll[0]
+            last_poll[0] = now
+            for rid in self.gate.overdue(start[0]):
                 last = self.gate.latest.get(rid)
                 self._drop(rid, f"no command for tick {self.k} within {self.gate.timeout_s} s "
                                 f"(last command was for tick {last.k if last else 'none'})")

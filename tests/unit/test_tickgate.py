@@ -54,3 +54,17 @@ def test_first_command_of_a_tick_is_kept() -> None:
     g.offer(first, 1)
     g.offer(RobotCmd(robot_id="R1", k=1, v_mps=-0.2, omega_radps=0.0, active=True), 1)
     assert g.latest["R1"] == first
+
+
+def test_a_stale_command_of_a_rejoining_robot_counts_it_in_but_does_not_drive_it() -> None:
+    g = TickGate(timeout_s=1.0, clock=FakeClock())
+    g.offer(cmd("R1", 4), 4)
+    g.drop("R1")
+    g.latest.pop("R1", None)  # as PlantNode._drop does: the plant brakes it
+    g.offer(cmd("R1", 2), 5)  # its answer to a posture from before the drop
+    assert "R1" in g.participants and g.ready()  # counted in, not holding up this tick
+    assert "R1" not in g.latest  # and not driven by an old command
+    g.next_tick()
+    assert not g.ready()  # from the next tick on it is waited for
+    g.offer(cmd("R1", 6), 6)
+    assert g.ready() and g.latest["R1"].k == 6
