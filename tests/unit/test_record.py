@@ -33,7 +33,7 @@ from bus.messages import (
     TaskRecord,
 )
 from bus.protocol import MessageBus
-from deploy.metrics import Metrics
+from deploy.metrics import Metrics, RunSeries, compute_metrics
 from deploy.record import (
     McapRecorder,
     RecorderParams,
@@ -135,6 +135,12 @@ async def publish_cell(bus: MessageBus, scenario: Scenario, expected: RunWriter 
     return n
 
 
+def metrics_of(run_dir: Path) -> Metrics:
+    """The report's metrics of a run directory without drawing its pictures (deploy/report.py's steps)."""
+    contents = RunDir(run_dir).read()
+    return compute_metrics(contents, RunSeries.from_contents(contents))
+
+
 def comparable(m: Metrics) -> dict[str, object]:
     """The metrics without where they were written."""
     d = m.model_dump(mode="json", exclude={"run_dir", "plots"})
@@ -189,8 +195,8 @@ def test_record_replay_report_round_trip_on_the_memory_bus(tmp_path: Path) -> No
     assert {s.schema for s in samples if "/events/" in s.key} == {"microfab.Event"}
 
     # The report from the recording is the report microfab run's own recorder would have written.
-    expected = write_report(tmp_path / "expected")
-    original = write_report(recording_to_run_dir(first, tmp_path / "from-recording"))
+    expected = metrics_of(tmp_path / "expected")
+    original = metrics_of(recording_to_run_dir(first, tmp_path / "from-recording"))
     assert comparable(original) == comparable(expected)
     assert original.tasks.total == 1 and original.all_orders_done and not original.ok  # a contact
     assert original.nmpc_solve_time.overall.n == 2 * 39  # standing-still ticks are not solves
@@ -200,8 +206,8 @@ def test_record_replay_report_round_trip_on_the_memory_bus(tmp_path: Path) -> No
 
     # Replayed onto another bus and recorded again: the same report.
     asyncio.run(_replay_and_record(first, second, scenario.site, speed=None))
-    replayed = write_report(recording_to_run_dir(second, tmp_path / "from-replay"))
-    assert comparable(replayed) == comparable(original)
+    replayed = write_report(recording_to_run_dir(second, tmp_path / "from-replay"))  # pictures too, this once
+    assert comparable(replayed) == {**comparable(original), "plot_status": comparable(replayed)["plot_status"]}
     schemas = json.loads((tmp_path / "from-replay" / "metrics.json").read_text())["plots"]
     assert schemas["gantt.png"]["status"] == "written"
 
