@@ -42,8 +42,9 @@ class RobotParams:
       ``obstacle_radius_m`` — boxes (machines, stations, walls) within this are NMPC obstacles;
       ``obstacle_clearance_m`` — the chassis keeps this off a box's edge;
       ``max_neighbours`` — NMPC neighbour slots (nearest first);
-      ``nmpc_mode`` — ``"full"`` (the NLP solved to convergence every tick) or ``"rti"`` (one QP per tick, solved in
-      full when that QP fails or its result breaks a limit or δ; ``nmpc.NmpcParams.mode``);
+      ``nmpc_mode`` — ``"rti"`` (one QP per tick, solved in full when that QP fails or its result breaks a limit or
+      δ; it holds both in the Figure-5 tests, tests/integration/test_fig5.py) or ``"full"`` (the NLP solved to
+      convergence every tick); ``nmpc.NmpcParams.mode``;
       ``prediction_wait_s`` — wall-clock bound on waiting for this tick's higher-priority Q*.
     Where the solve runs:
       ``solve_off_loop`` — in a worker thread (the loop keeps serving bids and the bus meanwhile). CasADi 3.8
@@ -71,7 +72,7 @@ class RobotParams:
     obstacle_radius_m: float = 0.6
     obstacle_clearance_m: float = 0.04
     max_neighbours: int = 3
-    nmpc_mode: Literal["full", "rti"] = "full"
+    nmpc_mode: Literal["full", "rti"] = "rti"
     prediction_wait_s: float = 1.0
     slow_tick_warn_s: float = 1.0
     solve_off_loop: bool = True
