@@ -118,8 +118,7 @@ def namespaces(hosts: tuple[str, ...]) -> Iterator[Netns]:
         net.destroy()
 
 
-def write_site_plan(path: Path, net: Netns) -> None:
-    scenario = REPO / "scenarios" / "paper.toml"
+def write_site_plan(path: Path, net: Netns, scenario: Path) -> None:
     roles = {"infra": 'blackboard = "bb"', "plant": "plant = true", "robots": 'robots = "all"',
              "orders": 'machines = "all"\norders = "all"'}
     text = f'scenario = "{scenario}"\n'
@@ -179,8 +178,17 @@ def probe(net: Netns, host: str, plan: Path, secure: Path, *args: str, timeout_s
     return out
 
 
-@pytest.mark.timeout(int(RUN_BOUND_S) + 240)
-def test_secure_paper_cell_across_four_namespaces(tmp_path: Path) -> None:
+SCENARIOS = [
+    pytest.param("paper.toml", RUN_BOUND_S, id="paper"),
+    # 6 robots, 6 machines, 8 orders: many minutes on 2 loaded cores, a soak test.
+    pytest.param("cell.toml", 1500.0, id="cell", marks=pytest.mark.skipif(
+        os.environ.get("MICROFAB_NETNS_CELL") != "1", reason="soak test: set MICROFAB_NETNS_CELL=1")),
+]
+
+
+@pytest.mark.timeout(int(1500.0 + 300))  # the largest run bound below, the start-up and the probes
+@pytest.mark.parametrize(("scenario_file", "run_bound_s"), SCENARIOS)
+def test_secure_cell_across_four_namespaces(tmp_path: Path, scenario_file: str, run_bound_s: float) -> None:
     why = netns_available()
     if why is not None:
         if os.environ.get("MICROFAB_ALLOW_NO_NETNS") == "1":
@@ -192,7 +200,7 @@ def test_secure_paper_cell_across_four_namespaces(tmp_path: Path) -> None:
 
     with namespaces(HOSTS) as net:
         plan_path = tmp_path / "site.toml"
-        write_site_plan(plan_path, net)
+        write_site_plan(plan_path, net, REPO / "scenarios" / scenario_file)
         plan, scenario = load_plan(plan_path)
         secure = tmp_path / "secure"
         init_secure(scenario, secure, hosts=host_addresses(plan), blackboards=("bb",))
@@ -208,17 +216,21 @@ def test_secure_paper_cell_across_four_namespaces(tmp_path: Path) -> None:
             # router (the supervisor forwards its children's lines, prefixed).
             attack = probe(net, "robots", plan_path, secure, "attack", "--timeout-s", "5", timeout_s=30)
             assert attack["forged_seen"] is False, attack
+            # The probe's liveliness view is the proof the routers are linked; the scenario the infra host
+            # published is readable from the orders' host.
+            assert alive["scenario"] == scenario.name, alive
             deadline = time.monotonic() + 30
             robots_log = next(p.log for p in procs if p.name == "robots")
-            while "ACL denied robot-R1: Put (ingress) on fab/demo/robot/R2/cmd" not in robots_log.read_text():
+            denial = f"ACL denied robot-R1: Put (ingress) on fab/{scenario.site}/robot/R2/cmd"
+            while denial not in robots_log.read_text():
                 assert time.monotonic() < deadline, robots_log.read_text()[-3000:]
                 time.sleep(0.2)
             # The robots' link down for 3 s mid-run.
             net.link("robots", up=False)
             time.sleep(3.0)
             net.link("robots", up=True)
-            done = probe(net, "orders", plan_path, secure, "done", "--timeout-s", str(RUN_BOUND_S),
-                         timeout_s=RUN_BOUND_S)
+            done = probe(net, "orders", plan_path, secure, "done", "--timeout-s", str(run_bound_s),
+                         timeout_s=run_bound_s)
             assert done["not_done"] == [], done
             for p in procs:
                 assert p.popen.poll() is None, f"host {p.name} exited:\n{p.log.read_text()[-3000:]}"
