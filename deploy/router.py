@@ -230,18 +230,18 @@ def router_settings_from_args(args: argparse.Namespace) -> RouterSettings:
                           log_denials=getattr(args, "acl_log", "denials") != "off")
 
 
-def _router_command(args: argparse.Namespace) -> int:
+def router_command(args: argparse.Namespace) -> int:
     rs = router_settings_from_args(args)
     check_listen(rs, zenoh_config(rs.bus))  # InsecureListen: exit 2 before anything starts
     return run_process(lambda: serve_router_checked(rs), name=f"router {rs.router_id}")
 
 
-def install_router_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def installrouter_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Make ``microfab router`` (declared in deploy/cli.py) run ``router_settings_from_args`` +
     ``serve_router_checked``: the config file's endpoints are kept, the listen check and ``--secure`` apply."""
     parser = sub.choices.get("router")
     if parser is not None:
-        parser.set_defaults(func=_router_command)
+        parser.set_defaults(func=router_command)
 
 
 if __name__ == "__main__":
