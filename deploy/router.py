@@ -236,7 +236,7 @@ def router_command(args: argparse.Namespace) -> int:
     return run_process(lambda: serve_router_checked(rs), name=f"router {rs.router_id}")
 
 
-def installrouter_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def install_router_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Make ``microfab router`` (declared in deploy/cli.py) run ``router_settings_from_args`` +
     ``serve_router_checked``: the config file's endpoints are kept, the listen check and ``--secure`` apply."""
     parser = sub.choices.get("router")
