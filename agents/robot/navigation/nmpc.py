@@ -178,7 +178,8 @@ class NmpcResult:
     """One tick of the NMPC: the command u*(0), the predicted states Q*, and diagnostics.
 
     ``mode``: what produced the command — ``"rti"`` (an accepted real-time iteration) or ``"full"``;
-    ``rti_fallback``: why a tick asked for in RTI mode was solved in full ("" if it was not).
+    ``rti_fallback``: why a tick asked for in RTI mode was solved in full ("" if it was not);
+    ``solve_time_s``: wall time of the whole step (step B's preparation, the solve or solves, the result).
     """
 
     status: NmpcStatus
