@@ -53,6 +53,7 @@ class RunSettings:
     record_video: Path | None = None
     agent_log_level: str = "INFO"
     resume: bool = False  # keep the run directory's blackboard (else every run starts from a fresh one)
+    view_port: int | None = None  # serve the live view (deploy/view.py) on this local port while the cell runs
     start_concurrency: int = 4  # agent processes started at once (each waited for by its liveliness token)
     restart_delay_s: float = 1.0  # a crashed process is started again after this long (wall time)
 
@@ -142,6 +143,9 @@ async def run_cell(settings: RunSettings) -> int:
     ok = True
     t_wall0 = time.monotonic()
     failure = ""
+    recording = None
+    view = None
+    codes: dict[str, int | None] = {}
     try:
         await launcher.start(ProcSpec(name="router", infrastructure=True, max_restarts=RESTARTS,
                                       restart_delay_s=settings.restart_delay_s,
@@ -150,12 +154,23 @@ async def run_cell(settings: RunSettings) -> int:
             launcher.bus = bus
             k = bus.keys
             await bus.wait_alive([k.alive("router", "router")], timeout_s=30)
+            from deploy.record import McapRecorder
+
+            # Every key with its timestamps, for `microfab replay` / `report run.mcap` / `render run.mcap`.
+            recording = McapRecorder(bus, run_dir.root / "run.mcap")
+            await recording.start()
             await launcher.start(ProcSpec(
                 name="blackboard", ready_key=k.alive("blackboard", "bb"), infrastructure=True, max_restarts=RESTARTS,
                 restart_delay_s=settings.restart_delay_s,
                 argv=python_module_argv("blackboard", *common, "--db", str(run_dir.blackboard_db))))
             bb = Blackboard(bus)
             await bb.put_acked(k.scenario(), scenario)
+            if settings.view_port is not None:
+                from deploy.view import LiveView, ViewSettings
+
+                view = LiveView(bus, settings=ViewSettings(port=settings.view_port), scenario=scenario)
+                await view.start()
+                log.info("live view: %s", view.url)
             recorder = Recorder(bus, files, tick_s=scenario.plant.control_period_s)
             rec_task = asyncio.create_task(recorder.run())
             plant_args = ["plant", *common, "--scenario", scen, "--max-rtf", str(settings.max_rtf),
@@ -192,7 +207,11 @@ async def run_cell(settings: RunSettings) -> int:
                 argv=python_module_argv("order", "--id", oid, *common, "--scenario", scen))) for oid in orders))
             log.info("cell up: %d machines, %d robots, %d orders", len(scenario.machines), len(scenario.robots),
                      len(orders))
-            failure = await _supervise(launcher, bus, bb, recorder, orders, settings, t_wall0)
+            failure = await _supervise(launcher, bus, bb, recorder, orders, settings, t_wall0,
+                                       tasks_total=_tasks_total(scenario))
+            if view is not None:
+                await view.stop()
+                view = None
             tasks = await bb.get_many(k.all_tasks(), TaskRecord)
             order_states = await bb.get_many(k.all_states("order"), OrderState)
             files.write_tasks([r.v for r in tasks.values()])
@@ -214,9 +233,13 @@ async def run_cell(settings: RunSettings) -> int:
         ok = False
     finally:
         await launcher.stop()
+        if view is not None:
+            await view.stop()
         codes = {r.spec.name: r.proc.returncode for r in launcher.running}
         files.write_processes(codes)
         files.close()
+        if recording is not None:
+            await recording.stop(processes=codes)
     if failure:
         log.error("run failed: %s", failure)
     metrics = write_report(out)
@@ -227,8 +250,14 @@ async def run_cell(settings: RunSettings) -> int:
     return 0 if ok and metrics.ok else EXIT_FAILED
 
 
+def _tasks_total(scenario: Scenario) -> int:
+    """Every task the orders will create (without re-routes): per part a process and a transport per step, and the
+    transport to the output — the progress line's fixed denominator."""
+    return sum(o.quantity * (2 * len(scenario.product(o.product).routing) + 1) for o in scenario.orders)
+
+
 async def _supervise(launcher: Launcher, bus: Bus, bb: Blackboard, recorder: Recorder, orders: list[str],
-                     settings: RunSettings, t_wall0: float) -> str:
+                     settings: RunSettings, t_wall0: float, *, tasks_total: int) -> str:
     """Until every order process exited; returns a failure description or ''."""
     order_procs = [r for r in launcher.running if r.spec.name.startswith("order-")]
     essential = [r for r in launcher.running if r.spec.essential]
@@ -260,7 +289,7 @@ async def _supervise(launcher: Launcher, bus: Bus, bb: Blackboard, recorder: Rec
             orders_done = sum(1 for r in order_procs if r.proc.returncode == 0)
             log.info("t=%.1f s sim, %.1f s wall (rtf %.1f): orders %d/%d done, tasks %d/%d done",
                      recorder.t_s, wall, recorder.t_s / max(wall, 1e-9), orders_done, len(orders), done,
-                     len(tasks))
+                     max(tasks_total, len(tasks)))
         await asyncio.sleep(0.2)
 
 
@@ -271,6 +300,7 @@ def _run(args: argparse.Namespace) -> int:
         realtime=args.realtime, port=args.port, max_rtf=args.max_rtf, max_sim_s=args.max_sim_s,
         max_wall_s=args.max_wall_s, seed=args.seed, record_video=args.record,
         agent_log_level=args.agent_log_level, resume=args.resume, restart_delay_s=args.restart_delay_s,
+        view_port=args.view,
     )
     # A stopped run still stops its processes (one shared grace period each for users and infrastructure) and
     # writes its report before the watchdog would exit hard; it exits non-zero.
@@ -296,6 +326,8 @@ def build_subcommands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--record", type=Path, default=None, help="also write a video of the run (.mp4/.gif)")
     p.add_argument("--restart-delay-s", type=float, default=1.0,
                    help=f"a crashed process is restarted (same id, at most {RESTARTS} times) after this many seconds")
+    p.add_argument("--view", type=int, nargs="?", const=8765, default=None, metavar="PORT",
+                   help="serve the live view on http://127.0.0.1:PORT/ while the cell runs (default port 8765)")
     p.add_argument("--resume", action="store_true",
                    help="keep the blackboard of an earlier run in --out (default: every run starts from a fresh one)")
     p.add_argument("--log-level", default="INFO")
@@ -303,6 +335,6 @@ def build_subcommands(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run, proc="run")
 
     p = sub.add_parser("report", help="rewrite the report of a run directory")
-    p.add_argument("run_dir", type=Path)
+    p.add_argument("run_dir", type=Path, help="run directory or FILE.mcap")
     p.set_defaults(func=_report, proc="report")
 

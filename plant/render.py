@@ -176,12 +176,13 @@ class Renderer:
 
 
 def write_png(path: str | Path, frame: np.ndarray) -> Path:
-    """Write an RGB frame as PNG; return the path. Raises PlantError if it cannot be written."""
-    import imageio.v3 as iio
+    """Write an RGB frame as PNG; return the path. Raises PlantError if it cannot be written. (Pillow: part of the
+    core install through matplotlib; videos need the ``[video]`` extra.)"""
+    from PIL import Image
 
     p = Path(path)
     try:
-        iio.imwrite(p, frame, extension=".png")
+        Image.fromarray(np.ascontiguousarray(frame, dtype=np.uint8)).save(p, format="PNG")
     except OSError as err:
         raise PlantError(f"cannot write {p}: {err}") from err
     return p
@@ -225,7 +226,10 @@ class Recorder:
         height: int = 480,
         params: RenderParams | None = None,
     ) -> None:
-        import imageio.v2 as iio2
+        try:
+            import imageio.v2 as iio2
+        except ImportError:
+            raise PlantError("a video needs imageio: pip install 'microfab[video]'") from None
 
         self.sim = sim
         self.path = Path(path)
