@@ -4,6 +4,7 @@ stored postures give the tick, the simulated time, where each robot stands and w
 from __future__ import annotations
 
 import asyncio
+import itertools
 from pathlib import Path
 
 from blackboard.client import Blackboard
@@ -94,4 +95,4 @@ def test_a_dropped_robot_is_braked_within_its_limits() -> None:
     lim = scen.robot("R1").limits
     step = lim.a_x_max_mps2 * scen.plant.control_period_s
     assert speeds[0] == 0.5 and speeds[-1] == 0.0, speeds
-    assert all(a - b <= step + 1e-9 and b >= 0.0 for a, b in zip(speeds, speeds[1:])), speeds
+    assert all(a - b <= step + 1e-9 and b >= 0.0 for a, b in itertools.pairwise(speeds)), speeds

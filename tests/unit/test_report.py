@@ -288,7 +288,8 @@ def test_report_main(run_dir: Path, tmp_path: Path) -> None:
     out = io.StringIO()
     assert report_main([str(clean)], out=out, err=err) == 0
     text = out.getvalue()
-    assert "OK" in text and "NOT OK" not in text and "makespan_s: 9.50" in text and "nmpc solve time: p50 3.5 ms" in text
+    assert "OK" in text and "NOT OK" not in text and "makespan_s: 9.50" in text
+    assert "nmpc solve time: p50 3.5 ms" in text
     assert str(RunDir(clean).metrics) in text
     assert report_main([str(run_dir / "absent")], out=out, err=err) == 2
     assert "absent is not a directory" in err.getvalue()
