@@ -472,3 +472,67 @@ def test_warehouse_200_agents_conflict_free_and_near_the_lower_bound() -> None:
     assert find_conflicts(res.paths) == []
     lb = sum(dist.steps(s, t) for s, t in zip(starts, goals, strict=True))
     assert lb <= res.sum_of_costs <= 1.1 * lb
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_weighted_sipp_stays_within_its_bound(seed: int) -> None:
+    g, starts, goals = random_instance(200 + seed, 16, 30, 0.15)
+    exact = SpaceTimePlanner(g, params=SpaceTimeParams(connectivity=4))
+    loose = SpaceTimePlanner(g, params=SpaceTimeParams(connectivity=4, weight=1.5))
+    higher: list[TimedPath] = []
+    for s, t in zip(starts, goals, strict=True):
+        try:
+            best = exact.plan_against(exact.reservations(higher), s, t)
+        except PlanningError:
+            continue
+        mine = loose.plan_against(loose.reservations(higher), s, t)
+        check_path(g, mine, s, t, 4)
+        assert best.cost_steps <= mine.cost_steps <= 1.5 * best.cost_steps
+        for h in higher:
+            assert independent_conflicts([h, mine]) == []
+        higher.append(best)
+    assert len(higher) >= 10
+    with pytest.raises(ValueError):
+        SpaceTimeParams(weight=0.9)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_repairs_keep_dense_instances_conflict_free(seed: int) -> None:
+    g, starts, goals = random_instance(300 + seed, 18, 70, 0.2)
+    res = plan_all(g, starts, goals, params=PrioritizedParams(order="shortest_first", seed=seed))
+    planned = [p for p in res.paths if p is not None]
+    assert len(planned) + len(res.failed) == 70 and len(planned) >= 60
+    assert independent_conflicts(list(res.paths)) == []
+    for i in res.failed:  # a robot without a path stays at its start: nobody runs into it
+        assert res.paths[i] is None
+        assert all(p.at(k) != starts[i] for p in planned for k in range(len(p.cells)))
+    for p, s, t in zip(res.paths, starts, goals, strict=True):
+        if p is not None:
+            check_path(g, p, s, t, 4)
+
+
+def test_the_navigator_plans_its_grid_path_with_sipp(monkeypatch: pytest.MonkeyPatch) -> None:
+    from agents.robot.navigation import sipp
+    from agents.robot.navigator import Navigator, OtherPath
+
+    calls: list[int] = []
+    original = sipp.SippPlanner.plan_against
+
+    def counting(self: sipp.SippPlanner, tab: SafeIntervalTable, start: Cell, goal: Cell) -> TimedPath:
+        calls.append(1)
+        return original(self, tab, start, goal)
+
+    monkeypatch.setattr(sipp.SippPlanner, "plan_against", counting)
+    sc = load_scenario(REPO / "scenarios" / "paper.toml")
+    r1, r2 = sc.robots[0], sc.robots[1]
+    nav1, nav2 = Navigator(sc, r1.id), Navigator(sc, r2.id)
+    m2, m3 = sc.machine("M2").dock, sc.machine("M3").dock
+    first = nav2.plan_leg(start_xy_m=(r2.start.x_m, r2.start.y_m), goal_xy_m=(m2.x_m, m2.y_m), t0_s=0.0)
+    other = OtherPath(robot_id=r2.id, t0_s=0.0, dt_s=first.path.dt_s, cells=first.path.cells,
+                      trajectory_xy_m=first.trajectory_xy_m, trajectory_t0_s=0.0)
+    second = nav1.plan_leg(start_xy_m=(r1.start.x_m, r1.start.y_m), goal_xy_m=(m3.x_m, m3.y_m), t0_s=0.0,
+                           higher=[other])
+    assert len(calls) == 2
+    assert f"space-time, clearance {sc.delta_m:.2f} m" in second.note
+    assert second.path.cells[-1] == nav1.grid.world_to_cell(m3.x_m, m3.y_m)
+    assert find_conflicts([first.path, second.path], delta_m=sc.delta_m, resolution_m=nav1.grid.resolution_m) == []

@@ -56,8 +56,8 @@ class SpaceTimeParams:
     the goal off for good.
     ``clearance_m``: cells whose centre is closer than this to a higher-priority robot's cell are
     reserved with it (0: the cell only; use the safe distance δ for real robots).
-    ``weight`` w >= 1 (sipp only): the search orders by arrival + w x distance, with re-expansion,
-    so a robot's arrival is at most w times the earliest (1: the earliest).
+    ``weight`` w >= 1 (sipp only): bounded-suboptimal SIPP, ordered by arrival + w x distance with
+    re-expansion, so a robot's arrival is at most w times its earliest (1, the default: the earliest).
     """
 
     connectivity: Connectivity = 4

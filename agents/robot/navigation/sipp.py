@@ -1,4 +1,4 @@
-"""Safe-interval path planning (SIPP) against higher-priority robots, and batched distance fields.
+"""Safe-interval path planning (SIPP) against higher-priority robots.
 
 Requires: a ``GridMap``, start and goal cells and the timed paths of the higher-priority robots
 (one cell per step on a common clock; a robot parks at its last cell for good).
@@ -10,13 +10,18 @@ Provides:
   them, forbids the reverse of each of its moves at that step (swap) and, for a diagonal move,
   the crossing diagonal; from its arrival on its goal's disk is taken for good. What is left of
   a cell's time line is a sorted list of disjoint safe intervals ``[lo, hi]`` (``hi`` may be
-  ``INF``).
+  ``INF``). ``add`` returns a ``Reservation`` that ``remove`` takes out again (the repairs of
+  ``mapf.plan_all``); ``park_owner`` says who parks where.
 - ``SippPlanner.plan_against(table, start, goal)``: the earliest-arrival path (unit-time moves,
   waiting allowed) that parks at the goal, conflict-free against the table: the same semantics
   as the time-expanded search in ``mapf.py`` (vertex, swap and diagonal-cross conflicts), but a
   search state is a (cell, safe interval) pair reached at its earliest time, so waiting costs no
-  expansions and the search space is finite without a horizon. Optimal for the arrival time;
-  the heuristic is the exact static step distance to the goal. Raises ``StartBlocked``,
+  expansions and the search space is finite without a horizon. Optimal for the arrival time
+  (``weight`` > 1: within that factor); the heuristic is the exact static step distance to the
+  goal (a ``distfield.BatchDistanceFields`` row). A step straight on (same f as the state being
+  expanded, which is the queue's minimum) is expanded next without going through the queue.
+  Swaps are only looked up where one is possible: entering a cell as its safe interval opens
+  while leaving one as its interval closes. Raises ``StartBlocked``,
   ``GoalBlocked`` or ``NoPathFound`` (static reachability, a goal taken for good, the horizon, a
   goal sealed off by parked robots, and ``max_expansions`` are checked, as in ``mapf.py``).
 - ``sealed_off``: the sound proof that parked robots seal a goal off (shared with ``mapf.py``).
