@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -29,6 +30,7 @@ import zenoh
 from fabcore.errors import BusError
 
 Mode = Literal["peer", "client", "router"]
+log = logging.getLogger("microfab.bus")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -162,7 +164,10 @@ def _secure_entries(settings: BusSettings, sec: SecureSettings) -> list[tuple[st
 
 
 def zenoh_config(settings: BusSettings) -> zenoh.Config:
-    """Build the zenoh config; a config file is the base, flags override it."""
+    """Build the zenoh config. A config file is the base: microfab's defaults (mode, scouting, lease,
+    keep-alive, retry, timestamping) fill only what the file leaves at zenoh's default, so a file's value is
+    never silently replaced (a mode the file sets over another ``--mode`` is kept and logged); endpoints given
+    as flags (``--connect``/``--listen``), secure mode and ``extra`` override the file."""
     try:
         conf = zenoh.Config.from_file(str(settings.config_file)) if settings.config_file else zenoh.Config()
     except Exception as err:  # zenoh raises ZError for an unreadable or invalid file
@@ -174,7 +179,7 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
             "period_increase_factor": 2,
         }
     )
-    entries: list[tuple[str, str]] = [
+    soft: list[tuple[str, str]] = [
         ("mode", json.dumps(settings.mode)),
         ("scouting/multicast/enabled", json.dumps(settings.multicast_scouting)),
         ("transport/link/tx/lease", str(settings.lease_ms)),
@@ -183,6 +188,17 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
         ("listen/retry", retry),
         ("timestamping/enabled", json.dumps({"router": True, "peer": True, "client": True})),
     ]
+    entries: list[tuple[str, str]] = []
+    if settings.config_file is None:
+        entries += soft
+    else:
+        pristine = zenoh.Config()
+        for key, value in soft:
+            in_file = conf.get_json(key)
+            if in_file == pristine.get_json(key):
+                entries.append((key, value))
+            elif key == "mode" and json.loads(in_file) != settings.mode:
+                log.info("zenoh config %s sets mode %s: kept over %s", settings.config_file, in_file, settings.mode)
     if settings.mode == "client" and not settings.connect and not settings.config_file:
         scheme = "tls" if settings.secure is not None else "tcp"
         entries.append(("connect/endpoints", json.dumps([f"{scheme}/127.0.0.1:7447"])))
@@ -193,7 +209,7 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
         entries.append(("connect/exit_on_failure", "false"))
     if settings.listen:
         entries.append(("listen/endpoints", json.dumps(list(settings.listen))))
-    elif settings.mode == "peer" and settings.secure is None:
+    elif settings.mode == "peer" and settings.secure is None and settings.config_file is None:
         entries.append(("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"])))
     if settings.secure is not None:
         entries.extend(_secure_entries(settings, settings.secure))
@@ -224,7 +240,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser, *, default_mode: Mode = "
                    help="zenoh endpoint to listen on (repeatable)")
     g.add_argument("--mode", "-m", choices=("peer", "client", "router"), default=default_mode)
     g.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
-                   help="JSON5 zenoh config file (flags override it)")
+                   help="JSON5 zenoh config file (its values win over microfab's defaults; --connect/--listen "
+                        "override its endpoints)")
     g.add_argument("--site", default=None, help="site id (keys live under fab/<site>/)")
     g.add_argument("--multicast-scouting", action="store_true", help="enable multicast scouting")
     g.add_argument("--secure", type=Path, default=None, metavar="DIR",

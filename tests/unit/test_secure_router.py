@@ -46,6 +46,20 @@ def test_the_config_files_endpoints_are_kept_without_listen_flags() -> None:
     assert effective_listen(zenoh_config(settings_of().bus)) == ["tcp/127.0.0.1:7447"]
 
 
+def test_a_config_files_values_are_never_replaced_by_microfabs_defaults(tmp_path: Path) -> None:
+    f = tmp_path / "z.json5"
+    f.write_text('{ mode: "router", transport: { link: { tx: { lease: 5000 } } }, '
+                 'listen: { endpoints: ["tcp/127.0.0.1:7999"] } }')
+    from bus.session import BusSettings
+
+    conf = zenoh_config(BusSettings(mode="peer", config_file=f))
+    assert conf.get_json("mode") == '"router"' and conf.get_json("transport/link/tx/lease") == "5000"
+    assert effective_listen(conf) == ["tcp/127.0.0.1:7999"]  # not the peer's default listen
+    assert conf.get_json("transport/link/tx/keep_alive") == "4"  # the file leaves it: microfab's default
+    plain = zenoh_config(BusSettings(mode="peer"))
+    assert plain.get_json("mode") == '"peer"' and plain.get_json("transport/link/tx/lease") == "2000"
+
+
 def test_non_loopback_listen_needs_secure_or_insecure(tmp_path: Path) -> None:
     rs = settings_of("--zenoh-config", str(ROUTER_JSON5))
     with pytest.raises(InsecureListen, match=r"0\.0\.0\.0"):
