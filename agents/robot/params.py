@@ -72,7 +72,7 @@ class RobotParams:
     obstacle_radius_m: float = 0.6
     obstacle_clearance_m: float = 0.04
     max_neighbours: int = 3
-    nmpc_mode: Literal["full", "rti"] = "rti"
+    nmpc_mode: Literal["full", "rti"] = "full"
     prediction_wait_s: float = 1.0
     slow_tick_warn_s: float = 1.0
     solve_off_loop: bool = True
