@@ -26,6 +26,7 @@ from bus.messages import (
     RobotState,
     encode,
 )
+from bus.samples import Received
 from bus.session import BusSettings, load_secure
 from deploy.secure import init_secure
 from fabcore.scenario import load_scenario
@@ -157,6 +158,40 @@ def test_robot_puts_only_its_own_keys(secure_cell: SecureCell) -> None:
             await wait_denied(secure_cell, "robot-R1", "Put", k.cmd("R2"))
             await wait_denied(secure_cell, "robot-R1", "Put", k.posture("R2"))
             await wait_denied(secure_cell, "robot-R1", "Put", k.posture("R1"))
+
+    run(main(), timeout_s=60)
+
+
+def test_no_agent_deletes_and_no_robot_writes_another_entitys_state(secure_cell: SecureCell) -> None:
+    async def main() -> None:
+        async with Bus.open(secure_cell.as_("viewer")) as viewer, Bus.open(secure_cell.as_("robot-R1")) as r1:
+            k = viewer.keys
+            states = viewer.subscribe(k.all_states("robot"), mode="fifo", include_deletes=True)
+            mine = RobotState(robot_id="R1", status="idle", t_s=0.0)
+            for _ in range(100):  # until the subscription is in place
+                r1.put(k.state("robot", "R1"), mine, block=True)
+                try:
+                    async with asyncio.timeout(0.2):
+                        await states.__anext__()
+                        break
+                except TimeoutError:
+                    continue
+            r1.delete(k.state("robot", "R2"))
+            r1.delete(k.state("robot", "R1"))  # not even its own: nothing in the cell deletes
+            r1.put(k.state("robot", "R2"), RobotState(robot_id="R2", status="idle", t_s=0.0), block=True)
+            r1.put(k.state("order", "O1"), OrderState(order_id="O1", status="failed", quantity=1, budget=0.0,
+                                                     t_s=0.0), block=True)
+            marker = RobotState(robot_id="R1", status="idle", t_s=99.0)
+            r1.put(k.state("robot", "R1"), marker, block=True)
+            got: list[Received[RobotState]] = []
+            async with asyncio.timeout(10):
+                while not got or got[-1].v is None or got[-1].v.t_s != 99.0:
+                    got.append(await states.__anext__())
+            assert all(r.key == k.state("robot", "R1") and not r.deleted for r in got), got
+            await wait_denied(secure_cell, "robot-R1", "Delete", k.state("robot", "R2"))
+            await wait_denied(secure_cell, "robot-R1", "Delete", k.state("robot", "R1"))
+            await wait_denied(secure_cell, "robot-R1", "Put", k.state("robot", "R2"))
+            await wait_denied(secure_cell, "robot-R1", "Put", k.state("order", "O1"))
 
     run(main(), timeout_s=60)
 
