@@ -18,6 +18,7 @@ import numpy as np
 from bus.messages import Posture
 from fabcore.errors import PlantError
 from fabcore.scenario import Scenario
+from plant.scene import edge_walls
 from plant.sim import Contact
 
 
@@ -36,7 +37,7 @@ class KinematicSim:
         self._t = 0.0
         self._substep_s = substep_s
         self._radius_m = scenario.robot_body.chassis_radius_m
-        self._boxes = scenario.obstacles()
+        self._boxes = [*scenario.obstacles(), *edge_walls(scenario)]  # the floor's edges are walls too
         self._touching: set[tuple[str, str]] = set()
 
     @property

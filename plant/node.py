@@ -49,6 +49,7 @@ Mode = Literal["lockstep", "realtime"]
 
 SCENARIO_TIMEOUT_S = 30.0
 GATE_POLL_S = 0.05  # lock-step: how often a tick still waiting looks for overdue robots
+HOLD_MAX_S = 15.0  # wall time a hold (an agent's negotiation) may stop the lock-step clock at most
 PAUSE_S = 0.5  # the lock-step wait not polled for this long: the plant itself was paused, not the robots
 RESUME_WAIT_S = 5.0  # how long a starting plant waits for a blackboard to resume from
 
@@ -169,6 +170,7 @@ class PlantNode:
         self._robot_ids = set(sim.robot_ids)
         self._pallet_pending: dict[str, str] = {}
         self._braking: set[str] = set()  # dropped robots the plant brings to a stop within their limits
+        self.holds: set[str] = set()  # live hold tokens (agents negotiating): lock-step time stands still
         self.contacts = 0
 
     # --- inputs ---------------------------------------------------------------------
@@ -184,6 +186,29 @@ class PlantNode:
                 self._pallet_pending[cmd.robot_id] = cmd.pallet
             self.gate.offer(cmd, self.k)
             self._wake.notify()
+
+    async def _watch_holds(self) -> None:
+        async for key, alive in self.bus.watch_alive(self.keys.all_holds()):
+            if alive:
+                self.holds.add(key)
+            else:
+                self.holds.discard(key)
+            self._wake.notify()
+
+    async def _wait_for_holds(self) -> None:
+        """Lock-step: while an agent holds the clock (a negotiation), no tick; a hold that lasts longer than
+        ``HOLD_MAX_S`` of wall time is logged and no longer waited for (a stuck holder must not freeze the cell;
+        a dead one's token vanishes by itself)."""
+        if not self.holds:
+            return
+        t0 = time.monotonic()
+
+        async def released() -> bool | None:
+            return True if not self.holds or time.monotonic() - t0 > HOLD_MAX_S else None
+
+        await poll_until(released, interval_s=GATE_POLL_S, timeout_s=None, what="the agents' holds", wake=self._wake)
+        if self.holds:
+            log.warning("tick %d: held for %.0f s by %s; going on", self.k, HOLD_MAX_S, sorted(self.holds))
 
     async def _watch_robots(self) -> None:
         async for key, alive in self.bus.watch_alive(self.keys.all_alive("robot")):
@@ -308,6 +333,7 @@ class PlantNode:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(self._consume_cmds())
                 tg.create_task(self._watch_robots())
+                tg.create_task(self._watch_holds())
                 await self._clock_loop(dt, recorder)
                 raise _Finished
         except* _Finished:
@@ -330,8 +356,10 @@ class PlantNode:
         t0 = self.sim.time_s
         self.publish()
         while self.settings.max_sim_s is None or self.sim.time_s < self.settings.max_sim_s:
-            if self.settings.mode == "lockstep" and not self.gate.ready():
-                await self._wait_for_commands(tick_start=time.monotonic())
+            if self.settings.mode == "lockstep":
+                await self._wait_for_holds()
+                if not self.gate.ready():
+                    await self._wait_for_commands(tick_start=time.monotonic())
             self._step()
             if recorder is not None:
                 recorder.maybe_capture()

@@ -34,7 +34,7 @@ import mujoco
 import numpy as np
 
 from fabcore.errors import PlantError
-from fabcore.scenario import Box, Robot, RobotBody, RobotLimits, Scenario
+from fabcore.scenario import Box, Robot, RobotBody, RobotLimits, Scenario, Wall
 
 FLOOR_BIT = 1
 CHASSIS_BIT = 2
@@ -102,6 +102,22 @@ def _distinct_rgba(
     hue = (hue0 + i * 0.618033988749895) % 1.0
     r, g, b = colorsys.hsv_to_rgb(hue, saturation, value)
     return (r, g, b, 1.0)
+
+
+EDGE_THICKNESS_M = 0.1
+EDGE_RGBA = (0.55, 0.55, 0.58, 1.0)
+
+
+def edge_walls(scenario: Scenario) -> list[Wall]:
+    """Four walls just outside the floor's rectangle, ``EDGE_THICKNESS_M`` thick: a robot cannot leave the floor,
+    and touching an edge is a contact like any wall (ids ``floor-edge-{west,east,south,north}``)."""
+    w, h, t = scenario.floor.width_m, scenario.floor.height_m, EDGE_THICKNESS_M
+    return [
+        Wall(id="floor-edge-west", x_m=-t / 2, y_m=h / 2, size_x_m=t, size_y_m=h + 2 * t),
+        Wall(id="floor-edge-east", x_m=w + t / 2, y_m=h / 2, size_x_m=t, size_y_m=h + 2 * t),
+        Wall(id="floor-edge-south", x_m=w / 2, y_m=-t / 2, size_x_m=w, size_y_m=t),
+        Wall(id="floor-edge-north", x_m=w / 2, y_m=h + t / 2, size_x_m=w, size_y_m=t),
+    ]
 
 
 def entity_rgba(scenario: Scenario) -> dict[str, tuple[float, float, float, float]]:
@@ -495,6 +511,8 @@ def build_spec(
 
     for wall in scenario.walls:
         _add_static(spec, wall, ident=wall.id, height_m=params.wall_height_m, rgba=colours[wall.id])
+    for edge in edge_walls(scenario):  # the floor's edges are walls (as the planners assume)
+        _add_static(spec, edge, ident=edge.id, height_m=params.wall_height_m, rgba=EDGE_RGBA)
     for machine in scenario.machines:
         _add_static(
             spec, machine, ident=machine.id, height_m=params.machine_height_m, rgba=colours[machine.id]

@@ -22,7 +22,15 @@ import numpy as np
 from bus.messages import Posture
 from fabcore.errors import PlantError
 from fabcore.scenario import Machine, Scenario, Station, Wall
-from plant.scene import SceneParams, build_spec, compile_spec, pallet_body, robot_part, wheel_speed_max_radps
+from plant.scene import (
+    SceneParams,
+    build_spec,
+    compile_spec,
+    edge_walls,
+    pallet_body,
+    robot_part,
+    wheel_speed_max_radps,
+)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -165,7 +173,8 @@ class PlantSim:
         geom_entity = np.full(m.ngeom, -1, dtype=np.intp)
         for i, r in enumerate(self.robot_ids):
             geom_entity[gid(robot_part(r, "chassis"))] = i
-        obstacles: list[Wall | Machine | Station] = [*scenario.walls, *scenario.machines, *scenario.stations]
+        obstacles: list[Wall | Machine | Station] = [*scenario.walls, *edge_walls(scenario), *scenario.machines,
+                                                     *scenario.stations]
         for obstacle in obstacles:
             geom_entity[gid(obstacle.id)] = len(self._entity_names)
             self._entity_names.append(obstacle.id)

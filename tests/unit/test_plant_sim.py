@@ -339,3 +339,16 @@ def test_restore_places_the_robots_moving_as_stored_with_their_pallets_and_the_t
     assert math.hypot(sim.posture("R2").x_m - 9.0, sim.posture("R2").y_m - 9.0) < 0.01
     with pytest.raises(PlantError, match="R9"):
         sim.restore({"R9": stored.model_copy(update={"robot_id": "R9"})}, 43.0)
+
+
+def test_the_floor_edges_are_walls() -> None:
+    """A robot driving at a floor edge stops there and the contact is reported (the planners treat the edges as
+    walls; so does the plant)."""
+    sim = PlantSim(open_floor({"id": "R1", "start": {"x_m": 1.0, "y_m": 10.0, "yaw_rad": math.pi}}))
+    contacts = []
+    sim.set_command("R1", 0.5, 0.0)
+    for _ in range(60):
+        contacts += sim.step_for(0.1)
+    p = sim.posture("R1")
+    assert p.x_m > 0.0, p
+    assert [(c.a, c.b) for c in contacts][:1] == [("R1", "floor-edge-west")], contacts
