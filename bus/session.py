@@ -139,12 +139,25 @@ def load_secure(root: Path, *, username: str, host: str | None = None) -> Secure
                           acl_json=d.acl_file.read_text(encoding="utf-8"))
 
 
+def config_endpoints(conf: zenoh.Config, section: Literal["connect", "listen"], mode: Mode) -> list[str]:
+    """The endpoints ``conf`` connects to or listens on in ``mode`` (zenoh takes a list or a per-mode map)."""
+    raw: object = json.loads(conf.get_json(f"{section}/endpoints"))
+    if isinstance(raw, dict):
+        raw = raw.get(mode, [])
+    return [str(e) for e in raw] if isinstance(raw, list) else []
+
+
+def _check_tls_only(conf: zenoh.Config, mode: Mode, source: str) -> None:
+    sections: tuple[Literal["connect", "listen"], ...] = ("connect", "listen")
+    for section in sections:
+        for ep in config_endpoints(conf, section, mode):
+            if not ep.startswith("tls/"):
+                raise BusError(f"secure mode: {section} endpoint {ep!r} ({source}) is not TLS (use tls/HOST:PORT)")
+
+
 def _secure_entries(settings: BusSettings, sec: SecureSettings) -> list[tuple[str, str]]:
     if settings.mode == "peer":
         raise BusError("secure mode: run clients of a router (peers would need a certificate each)")
-    for ep in (*settings.connect, *settings.listen):
-        if not ep.startswith("tls/"):
-            raise BusError(f"secure mode: endpoint {ep!r} is not TLS (use tls/HOST:PORT)")
     out: list[tuple[str, str]] = [
         ("transport/link/protocols", json.dumps(["tls"])),
         ("transport/link/tls/root_ca_certificate", json.dumps(str(sec.root_ca))),
@@ -219,6 +232,8 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
             conf.insert_json5(key, value)
         except Exception as err:
             raise BusError(f"invalid zenoh config entry {key}={value}: {err}") from None
+    if settings.secure is not None:
+        _check_tls_only(conf, settings.mode, f"flags or {settings.config_file}" if settings.config_file else "flags")
     return conf
 
 

@@ -21,7 +21,6 @@ import argparse
 import asyncio
 import contextlib
 import ipaddress
-import json
 import logging
 import os
 import re
@@ -36,7 +35,7 @@ import zenoh
 from bus.authz import RateLimitedLog
 from bus.bridge import Bus
 from bus.runtime import run_process
-from bus.session import BusSettings, SecureDir, load_secure, zenoh_config
+from bus.session import BusSettings, SecureDir, config_endpoints, load_secure, zenoh_config
 from fabcore.errors import BusError, MicrofabError
 
 log = logging.getLogger("microfab.router")
@@ -78,11 +77,8 @@ def is_loopback_endpoint(endpoint: str) -> bool:
 
 
 def effective_listen(conf: zenoh.Config) -> list[str]:
-    """The endpoints a router with config ``conf`` listens on (zenoh accepts a list or a per-mode map)."""
-    raw: Any = json.loads(conf.get_json("listen/endpoints"))
-    if isinstance(raw, dict):
-        raw = raw.get("router", [])
-    return [str(e) for e in raw or []]
+    """The endpoints a router with config ``conf`` listens on."""
+    return config_endpoints(conf, "listen", "router")
 
 
 def check_listen(settings: RouterSettings, conf: zenoh.Config) -> list[str]:

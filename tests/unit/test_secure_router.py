@@ -20,6 +20,7 @@ from deploy.router import (
     router_settings_from_args,
 )
 from deploy.secure import init_secure
+from fabcore.errors import BusError
 from fabcore.scenario import load_scenario
 from tests.conftest import REPO
 
@@ -115,3 +116,19 @@ def test_denials_are_the_decisions_followed_by_an_intercepted_message(caplog: py
     other = DenialLog(RateLimitedLog(logging.getLogger("t.acl2")))
     other.feed(CACHED_DENIAL[0].replace(ZID, "abcdef"))
     assert other.feed(CACHED_DENIAL[1]) is not None and other.denials[0].user == "(zenoh id abcdef)"
+
+
+def test_the_example_configs(tmp_path: Path) -> None:
+    init_secure(load_scenario(REPO / "scenarios" / "paper.toml"), tmp_path / "sec", hosts={"localhost": []})
+    sec = str(tmp_path / "sec")
+    rs = settings_of("--zenoh-config", str(REPO / "deploy" / "configs" / "router-secure.json5"), "--secure", sec)
+    assert check_listen(rs, zenoh_config(rs.bus)) == ["tls/0.0.0.0:7447"]
+    # The plain file in secure mode: refused naming the endpoint, not opened on plain TCP.
+    rs = settings_of("--zenoh-config", str(ROUTER_JSON5), "--secure", sec)
+    with pytest.raises(BusError, match=r"'tcp/0\.0\.0\.0:7447' \(flags or .*router.json5\) is not TLS"):
+        zenoh_config(rs.bus)
+    from bus.session import BusSettings, load_secure
+
+    agent = BusSettings(config_file=REPO / "deploy" / "configs" / "agent-client-secure.json5",
+                        secure=load_secure(tmp_path / "sec", username="robot-R1"))
+    assert zenoh_config(agent).get_json("connect/endpoints") == '["tls/ROUTER-HOST:7447"]'
