@@ -209,7 +209,9 @@ def acl_config(principals: Sequence[Principal], keys: Keys) -> dict[str, Any]:
             if not shared_done:
                 rules += [
                     _rule("read/subscribe", ["declare_subscriber"], "ingress", r.read_keys),
-                    _rule("read/liveliness", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", [alive]),
+                    # Liveliness is read site-wide (alive/** now; any other token family a reader may watch).
+                    _rule("read/liveliness", ["declare_liveliness_subscriber", "liveliness_query"], "ingress",
+                          r.read_keys),
                     _rule("read/query", ["query"], "ingress", r.read_queries),
                     # What the router sends a reader: samples, replies, declarations and interests (zenoh's
                     # routers tell a client what the others subscribe to, serve and hold tokens on).
