@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import fcntl
 import ipaddress
 import logging
 import os
@@ -153,24 +154,57 @@ class DenialLog:
         return None
 
 
+F_SETPIPE_SZ = 1031  # fcntl.F_SETPIPE_SZ (Linux; the constant is in fcntl from Python 3.10 on some builds only)
+PIPE_BYTES = 1 << 20
+READ_EVERY_S = 0.05
+
+
 @contextlib.contextmanager
-def capture_zenoh_log(denials: DenialLog) -> Iterator[None]:
+def capture_zenoh_log(denials: DenialLog, *, read_every_s: float = READ_EVERY_S) -> Iterator[None]:
     """Route this process's stdout (where zenoh's tracing writes) through ``denials`` on a reader thread;
-    the original stdout gets every other line. Restored on exit."""
+    the original stdout gets every other line. Restored on exit.
+
+    zenoh writes a line per message and hop: the reader drains the pipe in batches every ``read_every_s``
+    (non-blocking reads into a 1 MiB pipe) instead of waking on every line, so a line costs zenoh's thread
+    a copy into the pipe, not a wake-up of this one."""
     saved = os.dup(1)
     r, w = os.pipe()
+    with contextlib.suppress(OSError):  # a smaller pipe only means more frequent batches
+        fcntl.fcntl(w, F_SETPIPE_SZ, PIPE_BYTES)
     os.dup2(w, 1)
     os.close(w)
+    os.set_blocking(r, False)
     out = os.fdopen(saved, "w", buffering=1, closefd=False)
     denials.passthrough = out.write
+    stop = threading.Event()
+
+    def feed(text: str) -> None:
+        try:
+            denials.feed(text)
+        except Exception:  # never let a log line kill the reader: zenoh would block on a full pipe
+            log.exception("unparsable zenoh log line")
 
     def pump() -> None:
-        with os.fdopen(r, "r", errors="replace") as f:
-            for line in f:
+        tail = b""
+        eof = False
+        while not eof:
+            stopping = stop.wait(read_every_s)
+            while True:
                 try:
-                    denials.feed(line)
-                except Exception:  # never let a log line kill the reader: zenoh would block on a full pipe
-                    log.exception("unparsable zenoh log line")
+                    chunk = os.read(r, PIPE_BYTES)
+                except BlockingIOError:
+                    break
+                if not chunk:
+                    eof = True
+                    break
+                *lines, tail = (tail + chunk).split(b"\n")
+                for line in lines:
+                    feed(line.decode(errors="replace") + "\n")
+            if stopping and not eof:
+                continue  # drain until the write end is closed (EOF)
+        if tail:
+            feed(tail.decode(errors="replace"))
+        os.close(r)
 
     t = threading.Thread(target=pump, name="zenoh-log", daemon=True)
     t.start()
@@ -178,6 +212,7 @@ def capture_zenoh_log(denials: DenialLog) -> Iterator[None]:
         yield
     finally:
         os.dup2(saved, 1)  # closes the pipe's last write end: the reader sees EOF
+        stop.set()
         t.join(timeout=2.0)
         denials.limiter.flush()
         out.close()

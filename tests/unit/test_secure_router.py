@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 import pytest
@@ -132,3 +133,15 @@ def test_the_example_configs(tmp_path: Path) -> None:
     agent = BusSettings(config_file=REPO / "deploy" / "configs" / "agent-client-secure.json5",
                         secure=load_secure(tmp_path / "sec", username="robot-R1"))
     assert zenoh_config(agent).get_json("connect/endpoints") == '["tls/ROUTER-HOST:7447"]'
+
+
+def test_capture_reads_zenohs_stdout_in_batches_and_passes_other_lines_on(capfd: pytest.CaptureFixture[str]) -> None:
+    from deploy.router import capture_zenoh_log
+
+    dl = DenialLog(RateLimitedLog(logging.getLogger("t.cap"), interval_s=60.0))
+    with capture_zenoh_log(dl, read_every_s=0.01):
+        for _ in range(2000):  # more than one batch, lines split across reads
+            os.write(1, (CACHED_DENIAL[0] + "\n" + CACHED_DENIAL[1] + "\n").encode())
+        os.write(1, b"an ordinary line\n")
+    assert len(dl.denials) == 2000 and dl.denials[-1].key == "fab/demo/robot/R2/cmd"
+    assert "an ordinary line" in capfd.readouterr().out
