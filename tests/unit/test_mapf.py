@@ -536,3 +536,11 @@ def test_the_navigator_plans_its_grid_path_with_sipp(monkeypatch: pytest.MonkeyP
     assert f"space-time, clearance {sc.delta_m:.2f} m" in second.note
     assert second.path.cells[-1] == nav1.grid.world_to_cell(m3.x_m, m3.y_m)
     assert find_conflicts([first.path, second.path], delta_m=sc.delta_m, resolution_m=nav1.grid.resolution_m) == []
+
+
+def test_repair_needs_the_sipp_search() -> None:
+    with pytest.raises(ValueError, match="repair"):
+        PrioritizedParams(spacetime=SpaceTimeParams(search="time_expanded"))
+    PrioritizedParams(spacetime=SpaceTimeParams(search="time_expanded"), strategy="restart")
+    with pytest.raises(ValueError):
+        SpaceTimeParams(search="time_expanded", weight=1.2)

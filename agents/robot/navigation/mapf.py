@@ -364,8 +364,9 @@ def plan_against(
 
 @dataclass(frozen=True)
 class MapfResult:
-    """Paths of all robots (``None`` where a robot got none), the priority order used, the robots
-    that failed, and the conflicts left (validated; empty when none)."""
+    """Paths of all robots (``None`` where a robot got none), the priority order used (after
+    repairs: the order in which the final paths were made), the robots that failed, and the
+    conflicts left (validated; empty when none)."""
 
     method: str
     paths: tuple[TimedPath | None, ...]
@@ -405,6 +406,12 @@ class PrioritizedParams:
     strategy: Literal["repair", "restart"] = "repair"
     repairs: int = 100
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.strategy == "repair" and self.spacetime.search != "sipp":
+            raise ValueError("strategy 'repair' needs the sipp search (use strategy='restart')")
+        if self.restarts < 0 or self.repairs < 0:
+            raise ValueError("restarts and repairs must not be negative")
 
 
 def plan_all(
@@ -450,8 +457,6 @@ def plan_all(
             hopeless.add(i)
             notes.append(f"robot {i}: {e}")
     repair = params.strategy == "repair"
-    if repair and params.spacetime.search != "sipp":
-        raise ValueError("strategy 'repair' needs the sipp search")
     attempts = 0
     repairs_done = 0
     while True:
