@@ -16,7 +16,10 @@ The scenario is loaded once per process by the loader the plant shares
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -24,7 +27,7 @@ from blackboard.client import Blackboard
 from blackboard.scenario import ScenarioSource
 from bus.messages import AgentEvent
 from bus.periodic import Changed
-from bus.protocol import MessageBus
+from bus.protocol import LivelinessToken, MessageBus
 from bus.session import BusSettings
 from fabcore.scenario import Scenario
 
@@ -90,6 +93,37 @@ class SimClock:
             await self.wait_tick()
 
 
+class Hold:
+    """A liveliness token under ``hold/``: while one is alive the lock-step plant does not advance simulated time
+    (plant/node.py), so what the cell waits for — a negotiation, an acknowledged write, a robot planning its next
+    leg until it has joined the lock-step — takes no simulated time, whatever the machine's load. ``acquire`` and
+    ``release`` are idempotent; each acquisition is a token of its own (a unique key), and the token vanishes with
+    the process, so a dead holder never freezes the clock. Never hold across a wait on simulated time."""
+
+    _serial = itertools.count()
+
+    def __init__(self, bus: MessageBus, kind: str, agent_id: str, what: str) -> None:
+        self.bus = bus
+        self.kind = kind
+        self.agent_id = agent_id
+        self.what = what
+        self._token: LivelinessToken | None = None
+
+    @property
+    def held(self) -> bool:
+        return self._token is not None
+
+    def acquire(self) -> None:
+        if self._token is None:
+            name = f"{self.what}-{next(Hold._serial)}"
+            self._token = self.bus.declare_token(self.bus.keys.hold(self.kind, self.agent_id, name))
+
+    def release(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+
+
 @dataclass
 class AgentContext:
     settings: AgentSettings
@@ -101,6 +135,20 @@ class AgentContext:
     @property
     def source(self) -> str:
         return f"{self.settings.kind}-{self.settings.agent_id}"
+
+    def holder(self, what: str) -> Hold:
+        """A ``Hold`` of the lock-step clock named ``what`` (not yet acquired)."""
+        return Hold(self.bus, self.settings.kind, self.settings.agent_id, what)
+
+    @contextlib.contextmanager
+    def hold(self, what: str) -> Iterator[None]:
+        """While the block runs, the lock-step plant does not advance simulated time (see ``Hold``)."""
+        h = self.holder(what)
+        h.acquire()
+        try:
+            yield
+        finally:
+            h.release()
 
     def emit(self, what: str, **detail: Any) -> None:
         self.bus.put(self.bus.keys.events(self.source),

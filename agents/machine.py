@@ -132,7 +132,8 @@ class MachineAgent:
                 if rec.status == "awarded":
                     now = self.ctx.clock.now_s
                     nxt = rec.transition("processing", t_s=now, assignee=self.machine_id)
-                    version = await self.ctx.bb.put_acked(keys.task(rec.task_id), nxt, expect=held.timestamp)
+                    with self.ctx.hold("record"):  # the cell waits for this write: no simulated time passes
+                        version = await self.ctx.bb.put_acked(keys.task(rec.task_id), nxt, expect=held.timestamp)
                     self.view.note(Received(held.key, nxt, version))
                     held, rec, start = Received(held.key, nxt, version), nxt, now
                     self.ctx.emit("process_start", task_id=rec.task_id, order_id=rec.order_id, part=rec.part,
@@ -145,7 +146,8 @@ class MachineAgent:
                 self.publish_state()
                 await self.ctx.clock.sleep_until(self.busy_until_s)
                 done = rec.transition("done", t_s=self.ctx.clock.now_s, assignee=self.machine_id)
-                version = await self.ctx.bb.put_acked(keys.task(rec.task_id), done, expect=held.timestamp)
+                with self.ctx.hold("record"):
+                    version = await self.ctx.bb.put_acked(keys.task(rec.task_id), done, expect=held.timestamp)
                 self.view.note(Received(held.key, done, version))
                 self.ctx.emit("process_end", task_id=rec.task_id, order_id=rec.order_id, part=rec.part,
                               step=rec.step)

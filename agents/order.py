@@ -13,10 +13,13 @@ instead of waiting forever. When the robot holding an unfinished transport task 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import contextvars
 import logging
+from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 
-from agents.base import AgentContext
+from agents.base import AgentContext, Hold
 from agents.protocol import Auctioneer, AuctionParams, Kind
 from agents.taskview import TaskView
 from bus.messages import Announce, BidReply, OrderState, OrderStatus, TaskRecord, TaskStatus
@@ -33,6 +36,25 @@ BUSY_RETRY_S = 5.0  # simulated seconds between auctions of a task every able bi
 # given up: its job is re-opened and the part carried from its dock to another capable machine. Long enough for a
 # restarted machine process to come back (it resumes its jobs from the blackboard) and for a short link loss.
 MACHINE_LOST_GRACE_S = 30.0
+
+
+# The hold of the lock-step clock of the part being worked on (each part runs in a task of its own): held while the
+# order computes and negotiates, released while it waits on simulated time or on others (``_waiting``), so what
+# the order does between two waits takes no simulated time.
+_part_hold: contextvars.ContextVar[Hold | None] = contextvars.ContextVar("part_hold", default=None)
+
+
+@contextlib.asynccontextmanager
+async def _waiting() -> AsyncIterator[None]:
+    """Release the part's hold while the block waits; take it again after."""
+    h = _part_hold.get()
+    if h is not None:
+        h.release()
+    try:
+        yield
+    finally:
+        if h is not None:
+            h.acquire()
 
 
 class OrderFailed(MicrofabError):
@@ -167,8 +189,9 @@ class OrderAgent:
                 raise _MachineLost(rec)
             return settled(rec)
 
-        return await poll_until(reached, interval_s=RECHECK_S, timeout_s=None, what=f"task {task_id}",
-                                wake=self._changed)
+        async with _waiting():
+            return await poll_until(reached, interval_s=RECHECK_S, timeout_s=None, what=f"task {task_id}",
+                                    wake=self._changed)
 
     # --- auctions -------------------------------------------------------------------
     async def auction(self, rec: TaskRecord, kind: Kind) -> TaskRecord:
@@ -202,13 +225,15 @@ class OrderAgent:
         while True:
             try:
                 async with self._auction_lock:
-                    return await self.auction(self.newest(rec.task_id), kind)
+                    with self.ctx.hold(f"auction-{kind}"):  # a negotiation takes no simulated time
+                        return await self.auction(self.newest(rec.task_id), kind)
             except AuctionBusy as err:
                 if self.ctx.clock.now_s >= self.spec.due_s:
                     raise AuctionError(f"{err} — still busy at the due date {self.spec.due_s:g} s") from None
                 log.info("%s: every %s is busy for %s; trying again in %g s", self.order_id, kind, rec.task_id,
                          BUSY_RETRY_S)
-                await self.ctx.clock.sleep(BUSY_RETRY_S)
+                async with _waiting():
+                    await self.ctx.clock.sleep(BUSY_RETRY_S)
 
     async def transport(self, task_id: str, part: int, step: str | None, source: str, target: str) -> None:
         """Carry the part from ``source`` to ``target``: adopt the stored record if there is one (a restarted
@@ -266,6 +291,15 @@ class OrderAgent:
         await self.transport(tid, part, step, source, machine)
 
     async def run_part(self, part: int) -> None:
+        hold = self.ctx.holder(f"part{part}")
+        _part_hold.set(hold)
+        hold.acquire()
+        try:
+            await self._run_part(part)
+        finally:
+            hold.release()
+
+    async def _run_part(self, part: int) -> None:
         routing = self.ctx.scenario.product(self.spec.product).routing
         location = self.spec.input_of(part)
         out_id = f"{self.order_id}-p{part}-out"

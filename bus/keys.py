@@ -273,6 +273,16 @@ class Keys:
     def all_events(self) -> str:
         return f"{self.prefix}/events/*"
 
+    def hold(self, kind: str, entity_id: str, what: str) -> str:
+        """A liveliness token an agent holds while the cell waits for it (a negotiation): the lock-step plant
+        does not advance simulated time while any ``hold`` token is alive (plant/node.py)."""
+        if kind not in AGENT_KINDS:
+            raise KeyExprError(f"unknown agent kind {kind!r}; expected one of {AGENT_KINDS}")
+        return f"{self.prefix}/hold/{kind}/{check_id(f'{kind} id', entity_id)}/{check_id('hold', what)}"
+
+    def all_holds(self) -> str:
+        return f"{self.prefix}/hold/**"
+
     def all_alive(self, kind: str | None = None) -> str:
         if kind is None:
             return f"{self.prefix}/alive/**"
@@ -305,6 +315,10 @@ class Keys:
         if head == "alive" and len(parts) == 3 and parts[1] in AGENT_KINDS:
             check_id("agent id", parts[2])
             return ParsedKey("alive", parts[2], parts[1])
+        if head == "hold" and len(parts) == 4 and parts[1] in AGENT_KINDS:
+            check_id("agent id", parts[2])
+            check_id("hold", parts[3])
+            return ParsedKey("hold", parts[2], parts[3])
         if head == "@blackboard" and len(parts) == 2 and parts[1] in ("put", "stats"):
             return ParsedKey("blackboard", None, parts[1])
         raise KeyExprError(f"unknown key {key!r}")

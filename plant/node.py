@@ -170,7 +170,8 @@ class PlantNode:
         self._robot_ids = set(sim.robot_ids)
         self._pallet_pending: dict[str, str] = {}
         self._braking: set[str] = set()  # dropped robots the plant brings to a stop within their limits
-        self.holds: set[str] = set()  # live hold tokens (agents negotiating): lock-step time stands still
+        self._stale_holds: set[str] = set()
+        self.holds: dict[str, float] = {}  # live hold tokens (agents negotiating) -> when first seen (wall)
         self.contacts = 0
 
     # --- inputs ---------------------------------------------------------------------
@@ -190,25 +191,35 @@ class PlantNode:
     async def _watch_holds(self) -> None:
         async for key, alive in self.bus.watch_alive(self.keys.all_holds()):
             if alive:
-                self.holds.add(key)
+                self.holds.setdefault(key, time.monotonic())
             else:
-                self.holds.discard(key)
+                self.holds.pop(key, None)
             self._wake.notify()
 
+    def _active_holds(self) -> list[str]:
+        """The holds the clock waits for: a hold older than ``HOLD_MAX_S`` (wall) is stale — logged once, then no
+        longer waited for (a stuck holder must not freeze the cell; a dead one's token vanishes by itself)."""
+        now = time.monotonic()
+        active = []
+        for key, since in self.holds.items():
+            if now - since < HOLD_MAX_S:
+                active.append(key)
+            elif key not in self._stale_holds:
+                self._stale_holds.add(key)
+                log.warning("tick %d: %s has held the clock for %.0f s; no longer waiting for it", self.k, key,
+                            HOLD_MAX_S)
+        return active
+
     async def _wait_for_holds(self) -> None:
-        """Lock-step: while an agent holds the clock (a negotiation), no tick; a hold that lasts longer than
-        ``HOLD_MAX_S`` of wall time is logged and no longer waited for (a stuck holder must not freeze the cell;
-        a dead one's token vanishes by itself)."""
-        if not self.holds:
+        """Lock-step: while an agent holds the clock (a negotiation, a write the cell waits for, a robot
+        planning its leg), no tick."""
+        if not self._active_holds():
             return
-        t0 = time.monotonic()
 
         async def released() -> bool | None:
-            return True if not self.holds or time.monotonic() - t0 > HOLD_MAX_S else None
+            return True if not self._active_holds() else None
 
         await poll_until(released, interval_s=GATE_POLL_S, timeout_s=None, what="the agents' holds", wake=self._wake)
-        if self.holds:
-            log.warning("tick %d: held for %.0f s by %s; going on", self.k, HOLD_MAX_S, sorted(self.holds))
 
     async def _watch_robots(self) -> None:
         async for key, alive in self.bus.watch_alive(self.keys.all_alive("robot")):

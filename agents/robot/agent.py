@@ -25,7 +25,7 @@ from typing import Literal
 
 import numpy as np
 
-from agents.base import AgentContext
+from agents.base import AgentContext, Hold
 from agents.protocol import Bidder
 from agents.robot.bidding import Pricer
 from agents.robot.drivetrain import BusDrivetrain, Drivetrain, Pallet
@@ -104,6 +104,9 @@ class RobotAgent:
                                         keep_away_xy=docks + list(self.spots.values())))
         self.stall = stall or StallParams()
         self.waiting: Wait | None = None  # the robot standing at my goal, while I wait for it
+        # Taken when an idle robot accepts an award (while the order's negotiation still holds the clock) and
+        # given back once the leg's own hold is taken: from the award to driving, no simulated time passes.
+        self._award_hold = ctx.holder("award")
         self.queue: list[TaskRecord] = []
         self.current: TaskRecord | None = None
         self.status: RobotStatus = "idle"
@@ -134,6 +137,8 @@ class RobotAgent:
         if len([t for t in self._held() if t.task_id != award.task.task_id]) >= self.params.max_queue:
             return AwardReply(auction_id=award.auction_id, bidder=self.rid, accepted=False, reason="queue full")
         if award.task.task_id not in {t.task_id for t in self._held()}:
+            if self.current is None and not self.queue and self.leg is None:
+                self._award_hold.acquire()
             self.queue.append(award.task)
             self._queue_changed.set()
         self.publish_state()
@@ -259,18 +264,25 @@ class RobotAgent:
                                        static_robots_xy_m=inputs.static_robots_xy_m)
 
     async def _plan_with_retries(self, goal_xy: XY, purpose: LegPurpose, task_id: str | None,
-                                 prio: Priority) -> LegPlan | None:
+                                 prio: Priority, hold: Hold) -> LegPlan | None:
         """A plan for the leg, retried while the goal is busy or no path exists yet; None: given up (the
         reason in ``self.failure``). A goal blocked by a robot that is not alive (a dead robot's body) is given
-        up after ``dead_block_wall_s`` of wall time — long enough for a restarted robot to come back."""
+        up after ``dead_block_wall_s`` of wall time — long enough for a restarted robot to come back.
+
+        Each attempt holds the lock-step clock (``hold``: planning takes no simulated time); a plan is returned
+        with the hold still held (the caller releases it once the robot has joined the lock-step), a failed
+        attempt releases it before waiting."""
         dead_since: float | None = None
         loop = asyncio.get_running_loop()
         for attempt in range(1, self.params.max_plan_attempts + 1):
+            hold.acquire()
+            self._award_hold.release()
             try:
                 plan = await self._plan(goal_xy, prio)
                 self._set_waiting(None)
                 return plan
             except PlanningError as err:
+                hold.release()
                 if isinstance(err, GoalBlocked):
                     verdict = await self._on_blocked(goal_xy, purpose, task_id, err.blocker)
                     if verdict == "given_up":
@@ -414,8 +426,16 @@ class RobotAgent:
         prio = priority or self._priority()
         self.status = purpose
         self.publish_state()
+        hold = self.ctx.holder("leg")  # from planning until the robot is in the lock-step: no simulated time
+        try:
+            return await self._drive_to(goal_xy, purpose, task_id, then=then, prio=prio, hold=hold)
+        finally:
+            hold.release()
+
+    async def _drive_to(self, goal_xy: XY, purpose: LegPurpose, task_id: str | None, *, then: Pallet,
+                        prio: Priority, hold: Hold) -> LegOutcome | None:
         while True:
-            plan = await self._plan_with_retries(goal_xy, purpose, task_id, prio)
+            plan = await self._plan_with_retries(goal_xy, purpose, task_id, prio, hold)
             if plan is None:
                 return None
             if not plan.note.startswith("trajectory optimised"):
@@ -433,7 +453,7 @@ class RobotAgent:
             try:
                 outcome = await drive(self.leg, drivetrain=self.drivetrain, world=self.world,
                                       publish=self._publish_prediction, on_result=self._on_result,
-                                      then=then)
+                                      then=then, joined=hold.release)
             finally:
                 self.leg = None
                 self._publish_idle_path()  # standing still until the next leg: an obstacle for the others
@@ -474,7 +494,8 @@ class RobotAgent:
         """Move the record on, only if it is still the version this robot read (fencing): ``StaleWrite`` if
         someone — the order, re-awarding it — wrote it since."""
         rec = held.v.transition(status, t_s=self.ctx.clock.now_s, assignee=self.rid, reason=reason)
-        version = await self.ctx.bb.put_acked(self.keys.task(rec.task_id), rec, expect=held.timestamp or "any")
+        with self.ctx.hold("record"):  # the cell waits for this write: it takes no simulated time
+            version = await self.ctx.bb.put_acked(self.keys.task(rec.task_id), rec, expect=held.timestamp or "any")
         return Received(held.key, rec, version)
 
     def _fenced(self, task_id: str, err: StaleWrite, *, carrying: bool) -> None:
@@ -506,8 +527,10 @@ class RobotAgent:
 
     async def _carry(self, task: TaskRecord) -> None:
         """Execute one transport task while its stored record names this robot (exactly-once, fenced)."""
-        held = await self._mine(task.task_id)
+        with self.ctx.hold("read"):
+            held = await self._mine(task.task_id)
         if held is None:
+            self._award_hold.release()
             log.warning("%s: %s is no longer mine; skipping", self.rid, task.task_id)
             return
         src = self.ctx.scenario.dock(task.source or "")
@@ -520,7 +543,8 @@ class RobotAgent:
                     return
                 if outcome is LegOutcome.ABORTED:
                     return
-                held_now = await self._mine(task.task_id)
+                with self.ctx.hold("read"):
+                    held_now = await self._mine(task.task_id)
                 if held_now is None:
                     log.warning("%s: %s was reassigned while I drove to it; dropping it", self.rid, task.task_id)
                     return
@@ -576,6 +600,7 @@ class RobotAgent:
             try:
                 await self._carry(self.current)
             finally:
+                self._award_hold.release()
                 self.current = None
                 self.publish_state()
 

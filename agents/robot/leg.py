@@ -121,8 +121,10 @@ OnResult = Callable[[Posture, NmpcResult], None]
 
 
 async def drive(leg: Leg, *, drivetrain: Drivetrain, world: World, publish: PublishPrediction,
-                on_result: OnResult | None = None, then: Pallet = "keep") -> LegOutcome:
-    """Run ``leg`` tick by tick (steps A-F) until it ends; leave the lock-step with ``then`` done."""
+                on_result: OnResult | None = None, then: Pallet = "keep",
+                joined: Callable[[], None] | None = None) -> LegOutcome:
+    """Run ``leg`` tick by tick (steps A-F) until it ends; leave the lock-step with ``then`` done. ``joined`` is
+    called once the robot has commanded its first tick (it is in the lock-step wait from then on)."""
     params, nmpc = leg.params, leg.nmpc
     n, dtau = nmpc.params.horizon_steps, nmpc.params.dtau_s
     loop = asyncio.get_running_loop()
@@ -136,6 +138,8 @@ async def drive(leg: Leg, *, drivetrain: Drivetrain, world: World, publish: Publ
     p = await drivetrain.next_posture()
     publish(standing_still(leg, p, n, dtau))
     drivetrain.command(p.k, 0.0, 0.0)
+    if joined is not None:
+        joined()
     try:
         while True:
             p = await drivetrain.next_posture()  # (A)

@@ -59,3 +59,34 @@ def test_commands_wake_the_tick_and_a_silent_robot_is_dropped() -> None:
     assert answered_s < 0.8 * TICKS * GATE_POLL_S, answered_s
     assert ev.robot_id == "R1" and f"within {TIMEOUT_S} s" in ev.reason
     assert TIMEOUT_S * 0.9 <= dropped_after_s < TIMEOUT_S + 1.0, dropped_after_s
+
+
+def test_a_hold_stops_simulated_time_until_it_is_released() -> None:
+    """An agent negotiating holds the clock (a ``hold/`` liveliness token): no tick while it is alive, so a
+    negotiation takes no simulated time however long it takes on the machine."""
+    scen = scenario()
+
+    async def go() -> tuple[int, int, int]:
+        net = MemoryNetwork()
+        async with net.bus(scen.site) as plant_bus, net.bus(scen.site) as bus:
+            k = bus.keys
+            node = PlantNode(plant_bus, KinematicSim(scen), scen, settings=PlantNodeSettings(
+                bus=BusSettings(site=scen.site), max_rtf=None))
+            async with asyncio.TaskGroup() as tg:
+                plant = tg.create_task(node.run())
+                while node.k < 5:  # running freely: nobody drives
+                    await asyncio.sleep(0.01)
+                token = bus.declare_token(k.hold("order", "O1", "auction-robot"))
+                await asyncio.sleep(0.1)
+                k_held = node.k
+                await asyncio.sleep(0.3)
+                k_after_wait = node.k
+                token.undeclare()
+                await asyncio.sleep(0.2)
+                k_released = node.k
+                plant.cancel()
+        return k_held, k_after_wait, k_released
+
+    k_held, k_after_wait, k_released = asyncio.run(go())
+    assert k_after_wait == k_held, (k_held, k_after_wait)
+    assert k_released > k_held + 5, (k_held, k_released)
