@@ -107,6 +107,11 @@ def stored_selectors(k: Keys) -> tuple[str, ...]:
     return (str(k.scenario()), *robot, str(k.all_states("machine")), str(k.all_states("order")), str(k.all_tasks()))
 
 
+def _holds(k: Keys, kind: str, agent_id: str) -> str:
+    """The agent's own hold tokens (agents/base.py ``Hold``): ``hold/<kind>/<id>/*``."""
+    return k.hold(kind, agent_id, "x").rsplit("/", 1)[0] + "/*"
+
+
 def rights_for(p: Principal, k: Keys) -> Rights:
     """What ``p`` may do on site ``k`` (see the module docstring); every key expression absolute."""
     reads = (k.everything(), f"{k.prefix}/@blackboard/**")
@@ -119,7 +124,7 @@ def rights_for(p: Principal, k: Keys) -> Rights:
             declare_queryable=(str(k.bid("robot", p.id)), str(k.award("robot", p.id))),
             reply=(str(k.bid("robot", p.id)), str(k.award("robot", p.id))),
             serves=(str(k.all_bids("robot")), str(k.bid("robot", p.id)), str(k.award("robot", p.id))),
-            query=acked, liveliness_token=(k.alive("robot", p.id),), acked_put=(str(k.all_tasks()),),
+            query=acked, liveliness_token=(k.alive("robot", p.id), _holds(k, "robot", p.id)), acked_put=(str(k.all_tasks()),),
             read_keys=reads, read_queries=read_queries)
     if p.role == "machine":
         return Rights(
@@ -127,14 +132,14 @@ def rights_for(p: Principal, k: Keys) -> Rights:
             declare_queryable=(str(k.bid("machine", p.id)), str(k.award("machine", p.id))),
             reply=(str(k.bid("machine", p.id)), str(k.award("machine", p.id))),
             serves=(str(k.all_bids("machine")), str(k.bid("machine", p.id)), str(k.award("machine", p.id))),
-            query=acked, liveliness_token=(k.alive("machine", p.id),), acked_put=(str(k.all_tasks()),),
+            query=acked, liveliness_token=(k.alive("machine", p.id), _holds(k, "machine", p.id)), acked_put=(str(k.all_tasks()),),
             read_keys=reads, read_queries=read_queries)
     if p.role == "order":
         negotiation = (str(k.all_bids("robot")), str(k.all_bids("machine")),
                        f"{k.prefix}/robot/*/award", f"{k.prefix}/machine/*/award")
         return Rights(
             put=(str(k.state("order", p.id)), k.events(f"order-{p.id}")),
-            query=(*acked, *negotiation), liveliness_token=(k.alive("order", p.id),),
+            query=(*acked, *negotiation), liveliness_token=(k.alive("order", p.id), _holds(k, "order", p.id)),
             acked_put=(str(k.all_tasks()), str(k.state("order", p.id))), read_keys=reads, read_queries=read_queries)
     if p.role == "plant":
         return Rights(put=(str(k.all_robots("posture")), str(k.clock()), k.events(PLANT_EVENTS_SOURCE)),

@@ -122,7 +122,8 @@ def test_robots_put_only_their_own_keys_and_only_the_plant_puts_postures() -> No
     assert rights_for(r1, K).declare_queryable == (K.bid("robot", "R1"), K.award("robot", "R1"))
     bb = rights_for(Principal("blackboard", "bb"), K)
     assert K.everything() in bb.declare_queryable and K.blackboard_put() in bb.declare_queryable
-    assert rights_for(r1, K).liveliness_token == (K.alive("robot", "R1"),)
+    # Its own liveliness token and its own holds of the lock-step clock (agents/base.py Hold), nobody else's.
+    assert rights_for(r1, K).liveliness_token == (K.alive("robot", "R1"), "fab/demo/hold/robot/R1/*")
 
 
 def test_only_orders_query_bids_and_awards_and_no_read_query_reaches_a_bidder() -> None:
