@@ -48,6 +48,7 @@ from typing import IO, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
+from bus.authz import stored_selectors
 from bus.messages import (
     EVENT_ADAPTER,
     PREDICTION_STANDING_STILL,
@@ -161,7 +162,10 @@ class McapRecorder:
         if self.params.liveliness:
             self._watch = self.bus.watch_alive(keys.all_alive(), history=True)
         if self.params.snapshot:
-            replies = await self.bus.query_raw(keys.everything(), timeout_s=self.params.snapshot_timeout_s)
+            # One get per stored collection (not of fab/<site>/**: that would reach the bidders' queryables too,
+            # and the ACL refuses it in a secure cell).
+            replies = [r for sel in stored_selectors(keys)
+                       for r in await self.bus.query_raw(sel, timeout_s=self.params.snapshot_timeout_s)]
             for r in replies:
                 if isinstance(r, RawSample):
                     self._write(r.key, "delete" if r.deleted else "put", r.payload, self._started_ns,

@@ -54,6 +54,9 @@ class RunSettings:
     agent_log_level: str = "INFO"
     resume: bool = False  # keep the run directory's blackboard (else every run starts from a fresh one)
     view_port: int | None = None  # serve the live view (deploy/view.py) on this local port while the cell runs
+    # A secure directory (microfab secure init): every process on TLS with its own credentials under the ACL. Made
+    # for the scenario (host localhost) if it does not exist yet.
+    secure: Path | None = None
     start_concurrency: int = 4  # agent processes started at once (each waited for by its liveliness token)
     restart_delay_s: float = 1.0  # a crashed process is started again after this long (wall time)
 
@@ -128,11 +131,20 @@ async def run_cell(settings: RunSettings) -> int:
     out = settings.out_dir
     out.mkdir(parents=True, exist_ok=True)
     port = settings.port or free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"{'tls' if settings.secure is not None else 'tcp'}/127.0.0.1:{port}"
+    secure = None
+    if settings.secure is not None:
+        from bus.session import load_secure
+        from deploy.secure import init_secure
+
+        if not (settings.secure / "ca").exists():
+            init_secure(scenario, settings.secure, hosts={"localhost": []})
+            log.info("secure directory made for %s in %s", scenario.name, settings.secure)
+        secure = load_secure(settings.secure, username="launcher")
     site = scenario.site
     scen = str(settings.scenario_path)
     common = ["--connect", endpoint, "--site", site]
-    launcher = Launcher(None)
+    launcher = Launcher(None, secure=settings.secure)
     run_dir = RunDir(out)
     if not settings.resume:
         # A fresh blackboard: an earlier run's records in the same folder would be taken for this run's.
@@ -150,7 +162,7 @@ async def run_cell(settings: RunSettings) -> int:
         await launcher.start(ProcSpec(name="router", infrastructure=True, max_restarts=RESTARTS,
                                       restart_delay_s=settings.restart_delay_s,
                                       argv=python_module_argv("router", "--listen", endpoint, "--site", site)))
-        async with Bus.open(BusSettings(site=site, mode="client", connect=(endpoint,))) as bus:
+        async with Bus.open(BusSettings(site=site, mode="client", connect=(endpoint,), secure=secure)) as bus:
             launcher.bus = bus
             k = bus.keys
             await bus.wait_alive([k.alive("router", "router")], timeout_s=30)
@@ -300,7 +312,7 @@ def _run(args: argparse.Namespace) -> int:
         realtime=args.realtime, port=args.port, max_rtf=args.max_rtf, max_sim_s=args.max_sim_s,
         max_wall_s=args.max_wall_s, seed=args.seed, record_video=args.record,
         agent_log_level=args.agent_log_level, resume=args.resume, restart_delay_s=args.restart_delay_s,
-        view_port=args.view,
+        view_port=args.view, secure=args.secure,
     )
     # A stopped run still stops its processes (one shared grace period each for users and infrastructure) and
     # writes its report before the watchdog would exit hard; it exits non-zero.
@@ -328,6 +340,9 @@ def build_subcommands(sub: argparse._SubParsersAction) -> None:
                    help=f"a crashed process is restarted (same id, at most {RESTARTS} times) after this many seconds")
     p.add_argument("--view", type=int, nargs="?", const=8765, default=None, metavar="PORT",
                    help="serve the live view on http://127.0.0.1:PORT/ while the cell runs (default port 8765)")
+    p.add_argument("--secure", type=Path, default=None, metavar="DIR",
+                   help="TLS, a credential per process and the scenario's ACL (DIR from microfab secure init; made "
+                        "for this scenario if absent)")
     p.add_argument("--resume", action="store_true",
                    help="keep the blackboard of an earlier run in --out (default: every run starts from a fresh one)")
     p.add_argument("--log-level", default="INFO")
