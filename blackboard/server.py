@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from blackboard.store import Store
+from bus.authz import RateLimitedLog, payload_matches_key
 from bus.bridge import Bus
 from bus.keyexpr import is_wildcard
 from bus.messages import BlackboardAck, BlackboardPut, BlackboardStats, decode
@@ -45,6 +46,7 @@ log = logging.getLogger("microfab.blackboard")
 
 MAX_VALUE_BYTES = 512 * 1024
 MAX_FUTURE_S = 2.0  # a plain put stamped further ahead of the blackboard's clock is refused
+INVALID_LOG_INTERVAL_S = 10.0  # a refused write is logged once per key per interval (with the count held back)
 PUT_BATCH = 64  # plain puts applied between two turns of the event loop (queries are served in between)
 MAX_BACKLOG = 20_000  # pending plain puts beyond which the backlog is coalesced (newest per key)
 
@@ -65,6 +67,7 @@ class BlackboardServer:
         self.keys = bus.keys
         self.counts: collections.Counter[str] = collections.Counter()
         self.invalid_by_reason: collections.Counter[str] = collections.Counter()
+        self._log_invalid = RateLimitedLog(log, interval_s=INVALID_LOG_INTERVAL_S)  # one line per key per interval
         self._ready = asyncio.Event()
 
     async def wait_ready(self) -> None:
@@ -74,7 +77,7 @@ class BlackboardServer:
     def _invalid(self, key: str, category: str, reason: str) -> None:
         self.counts["invalid"] += 1
         self.invalid_by_reason[category] += 1
-        log.warning("dropped write to %r (%s): %s", key, category, reason)
+        self._log_invalid.log(key, "dropped write to %r (%s): %s", key, category, reason)
 
     def _check(self, key: str, value: bytes) -> str | None:
         """None if ``value`` may be stored under ``key``; else the category of the refusal."""
@@ -97,11 +100,15 @@ class BlackboardServer:
             self._invalid(key, "unknown_key", "no model for this key")
             return "unknown_key"
         try:
-            decode(key, value, model)
+            msg = decode(key, value, model)
         except PayloadError as err:
             category = "not_json" if err.reason.startswith("not JSON") else "schema"
             self._invalid(key, category, err.reason)
             return category
+        lie = payload_matches_key(key, msg)
+        if lie is not None:  # a payload naming another id than its key (a posture of R1 under R2's key)
+            self._invalid(key, "id_mismatch", lie)
+            return "id_mismatch"
         return None
 
     # --- the three entry points ----------------------------------------------------
