@@ -175,6 +175,22 @@ def test_killed_robot_is_restarted_its_task_reauctioned_and_the_order_completes(
     assert later and max(e["detail"]["bids"] for e in later) == 2, later
 
 
+@pytest.mark.timeout(960)  # the run's own limit (microfab_run: 900 s) plus the report
+def test_a_secure_run_completes_and_no_process_doing_its_job_is_denied(tmp_path: Path) -> None:
+    """`microfab run --secure DIR`: TLS on loopback, a credential per process, the scenario's ACL (default deny);
+    the secure directory is made for the scenario. The router logs every denial: a cell doing its job has none."""
+    scen = REPO / "scenarios" / "paper.toml"
+    out = tmp_path / "secure-run"
+    secure_dir = tmp_path / "secure"
+    res = microfab_run(scen, out, "--secure", str(secure_dir))
+    assert res.returncode == 0, res.stderr[-4000:]
+    assert (secure_dir / "ca").is_dir() and (secure_dir / "credentials" / "robot-R1.json").is_file()
+    assert "ACL denied" not in res.stderr, [ln for ln in res.stderr.splitlines() if "ACL denied" in ln][:5]
+    assert "tls/127.0.0.1:" in res.stderr  # the processes were started on TLS endpoints
+    m = load(out, "metrics.json")
+    assert m["ok"] and m["all_orders_done"], m["verdict"]
+
+
 @pytest.mark.timeout(960)
 def test_a_killed_plant_is_restarted_and_resumes_the_run_where_it_stood(tmp_path: Path) -> None:
     """kill -9 of the plant while a robot carries a part: the launcher restarts it, it resumes from the stored
