@@ -381,9 +381,10 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
     "": ("microfab run", "microfab run --scenario scenarios/cell.toml --out out/cell",
          "microfab router --listen tcp/127.0.0.1:7447", "microfab view --connect tcp/127.0.0.1:7447",
          "microfab robot --help"),
-    "router": ("microfab router --listen tcp/127.0.0.1:7447", "microfab router --listen tcp/0.0.0.0:7447"),
+    "router": ("microfab router --listen tcp/127.0.0.1:7447", "microfab router --listen tcp/0.0.0.0:7447 --insecure",
+               "microfab router --secure secure/ --listen tls/0.0.0.0:7447"),
     "blackboard": ("microfab blackboard --connect tcp/127.0.0.1:7447 --site demo --db bb.sqlite3",),
-    "up": ("microfab up", "microfab up --listen tcp/0.0.0.0:7447 --site demo --db bb.sqlite3"),
+    "up": ("microfab up", "microfab up --listen tcp/127.0.0.1:7447 --site demo --db bb.sqlite3"),
     "scenario": ("microfab scenario check scenarios/paper.toml", "microfab scenario generate --robots 4 "
                  "--machines 3 --orders 5 --seed 1 --out floor.toml"),
     "scenario generate": ("microfab scenario generate --robots 4 --machines 3 --orders 5 --seed 1 --out floor.toml",
