@@ -124,7 +124,8 @@ def rights_for(p: Principal, k: Keys) -> Rights:
             declare_queryable=(str(k.bid("robot", p.id)), str(k.award("robot", p.id))),
             reply=(str(k.bid("robot", p.id)), str(k.award("robot", p.id))),
             serves=(str(k.all_bids("robot")), str(k.bid("robot", p.id)), str(k.award("robot", p.id))),
-            query=acked, liveliness_token=(k.alive("robot", p.id), _holds(k, "robot", p.id)), acked_put=(str(k.all_tasks()),),
+            query=acked, liveliness_token=(k.alive("robot", p.id), _holds(k, "robot", p.id)),
+            acked_put=(str(k.all_tasks()),),
             read_keys=reads, read_queries=read_queries)
     if p.role == "machine":
         return Rights(
@@ -132,7 +133,8 @@ def rights_for(p: Principal, k: Keys) -> Rights:
             declare_queryable=(str(k.bid("machine", p.id)), str(k.award("machine", p.id))),
             reply=(str(k.bid("machine", p.id)), str(k.award("machine", p.id))),
             serves=(str(k.all_bids("machine")), str(k.bid("machine", p.id)), str(k.award("machine", p.id))),
-            query=acked, liveliness_token=(k.alive("machine", p.id), _holds(k, "machine", p.id)), acked_put=(str(k.all_tasks()),),
+            query=acked, liveliness_token=(k.alive("machine", p.id), _holds(k, "machine", p.id)),
+            acked_put=(str(k.all_tasks()),),
             read_keys=reads, read_queries=read_queries)
     if p.role == "order":
         negotiation = (str(k.all_bids("robot")), str(k.all_bids("machine")),
