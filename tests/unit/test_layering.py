@@ -13,7 +13,8 @@ FORBIDDEN = {
     # layer modules -> packages that must not be imported as a consequence
     "agents.robot.navigation.grid agents.robot.navigation.astar agents.robot.navigation.mapf "
     "agents.robot.navigation.validate agents.robot.navigation.trajopt agents.robot.navigation.nmpc "
-    "agents.robot.navigation.unicycle":
+    "agents.robot.navigation.unicycle agents.robot.navigation.sipp agents.robot.navigation.distfield "
+    "agents.robot.navigation.nmpc_ocp":
         ["zenoh", "pydantic", "mujoco", "bus", "blackboard", "plant", "deploy", "fabcore.scenario"],
     "bus.bridge bus.keys bus.messages bus.session bus.runtime bus.memory bus.protocol bus.streams bus.samples "
     "bus.keyexpr bus.waker": ["blackboard", "agents", "plant", "deploy"],
