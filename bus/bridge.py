@@ -38,11 +38,21 @@ from typing import TYPE_CHECKING, Any, Literal, TypeVar, overload
 import zenoh
 from pydantic import BaseModel
 
+from bus.authz import RateLimitedLog
 from bus.keys import Key, Keys, check_value, resolve_model
 from bus.messages import decode, encode
 from bus.samples import TS_ATTACHMENT_PREFIX, RawSample, Received, ts_order
 from bus.session import BusSettings, open_session
-from bus.streams import AliveStream, DecodedStream, RawStream, decode_replies, run_handler, wait_alive
+from bus.streams import (
+    INVALID_LOG_INTERVAL_S,
+    AliveStream,
+    DecodedStream,
+    RawStream,
+    decode_checked,
+    decode_replies,
+    run_handler,
+    wait_alive,
+)
 from bus.waker import LoopWaker
 from fabcore.errors import BusClosed, BusError, KeyExprError, PayloadError
 
@@ -168,7 +178,7 @@ class Subscription(DecodedStream[M]):
         if sample.kind == _DELETE:
             return Received(key, None, ts, True, zenoh_ts=zenoh_ts)
         try:
-            value = decode(key, sample.payload.to_bytes(), self._model)
+            value = decode_checked(key, sample.payload.to_bytes(), self._model)
         except PayloadError as err:
             return err
         return Received(key, value, ts, False, zenoh_ts=zenoh_ts)
@@ -253,6 +263,7 @@ class Bus:
         self.loop = loop
         self.waker = LoopWaker(loop)
         self.invalid: collections.Counter[str] = collections.Counter()
+        self._log_invalid = RateLimitedLog(log, interval_s=INVALID_LOG_INTERVAL_S)
         self._subs: list[DecodedStream[Any] | RawStream | AliveWatch] = []
         self._queryables: list[Any] = []
         self._tokens: list[LivelinessToken] = []
@@ -304,7 +315,7 @@ class Bus:
     # --- errors ---------------------------------------------------------------------
     def count_invalid(self, err: PayloadError) -> None:
         self.invalid[err.key] += 1
-        log.warning("dropped %s", err)
+        self._log_invalid.log(err.key, "dropped %s", err)  # one line per key per interval, with the count
 
     @property
     def invalid_total(self) -> int:

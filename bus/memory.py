@@ -55,11 +55,20 @@ from typing import TYPE_CHECKING, Any, Literal, TypeVar, overload
 
 from pydantic import BaseModel
 
+from bus.authz import RateLimitedLog
 from bus.keyexpr import KeyExprCache
 from bus.keys import Key, Keys, check_value, resolve_model
 from bus.messages import decode, encode
 from bus.samples import RawSample, Received
-from bus.streams import AliveStream, DecodedStream, RawStream, decode_replies, run_handler, wait_alive
+from bus.streams import (
+    INVALID_LOG_INTERVAL_S,
+    AliveStream,
+    DecodedStream,
+    RawStream,
+    decode_replies,
+    run_handler,
+    wait_alive,
+)
 from fabcore.errors import BusClosed, BusError, KeyExprError, PayloadError
 
 if TYPE_CHECKING:
@@ -352,6 +361,7 @@ class MemoryBus:
         self.loop = loop
         self.zid = f"{secrets.randbits(128) | (1 << 127):032x}"  # like a zenoh id: 32 hex digits
         self.invalid: collections.Counter[str] = collections.Counter()
+        self._log_invalid = RateLimitedLog(log, interval_s=INVALID_LOG_INTERVAL_S)
         self.streams: list[MemorySubscription[Any] | MemoryRawSubscription] = []
         self.watches: list[MemoryAliveWatch] = []
         self.queryables: list[_Queryable] = []
@@ -433,7 +443,7 @@ class MemoryBus:
     # --- errors -------------------------------------------------------------------------
     def count_invalid(self, err: PayloadError) -> None:
         self.invalid[err.key] += 1
-        log.warning("dropped %s", err)
+        self._log_invalid.log(err.key, "dropped %s", err)  # one line per key per interval, with the count
 
     @property
     def invalid_total(self) -> int:

@@ -26,11 +26,26 @@ from typing import Any, Generic, Literal, Protocol, TypeVar
 
 from pydantic import BaseModel
 
+from bus.authz import payload_matches_key
 from bus.messages import decode
 from bus.samples import RawSample, Received
 from fabcore.errors import BusClosed, BusError, BusTimeout, PayloadError
 
 log = logging.getLogger("microfab.bus")
+
+INVALID_LOG_INTERVAL_S = 10.0  # an invalid payload is logged once per key per interval (with the count held back)
+
+
+def decode_checked(key: str, payload: bytes, model: type[M]) -> M:
+    """``decode``, and refuse a payload that names another id than its key (a posture of R1 under R2's key, a
+    reply signed by another bidder): PayloadError, counted and dropped like any invalid payload."""
+    value = decode(key, payload, model)
+    lie = payload_matches_key(key, value)
+    # Only an id that contradicts the key is a lie here; which model a key carries is the typed keys' business
+    # (and tools read keys with models of their choosing).
+    if lie is not None and (", the key names " in lie or "come from the plant only" in lie):
+        raise PayloadError(key, lie)
+    return value
 
 M = TypeVar("M", bound=BaseModel)
 _Item = TypeVar("_Item")
@@ -186,7 +201,7 @@ class DecodedStream(Stream["Received[M] | PayloadError"], Generic[M]):
         if deleted:
             return Received(key, None, timestamp, True, zenoh_ts=native_ts)
         try:
-            value = decode(key, payload or b"", self._model)
+            value = decode_checked(key, payload or b"", self._model)
         except PayloadError as err:
             return err
         return Received(key, value, timestamp, False, zenoh_ts=native_ts)
@@ -283,7 +298,7 @@ def decode_replies(
         if r.deleted:
             continue
         try:
-            out.append(Received(r.key, decode(r.key, r.payload, model), r.timestamp))
+            out.append(Received(r.key, decode_checked(r.key, r.payload, model), r.timestamp))
         except PayloadError as err:
             count_invalid(err)
     return out

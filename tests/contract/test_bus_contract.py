@@ -148,6 +148,24 @@ def test_an_invalid_payload_is_counted_and_skipped(impl: Impl) -> None:
     run(main(), 60)
 
 
+def test_a_payload_naming_another_id_than_its_key_is_dropped(impl: Impl) -> None:
+    """Payloads cannot lie: a posture of R1 put under R2's key never reaches R2's subscribers (counted)."""
+
+    async def main() -> None:
+        async with impl.network() as net, net.bus() as a, net.bus() as b:
+            key = a.keys.posture("R2")
+            sub = b.subscribe(key, mode="fifo")
+            await net.settle()
+            forged = posture(3).model_copy(update={"robot_id": "R1"})
+            a.put(key, forged, block=True)
+            a.put(key, posture(4).model_copy(update={"robot_id": "R2"}), block=True)
+            got = (await sub.next(5)).v
+            assert got.robot_id == "R2" and got.k == 4
+            assert b.invalid[key] == 1
+
+    run(main(), 60)
+
+
 def test_a_typed_key_gives_its_model_and_refuses_another(impl: Impl) -> None:
     async def main() -> None:
         async with impl.network() as net, net.bus() as a, net.bus() as b:
