@@ -18,6 +18,7 @@ import asyncio
 import json
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -173,3 +174,33 @@ def test_every_process_kind_survives_the_fault(mode: str, tmp_path: Path) -> Non
     assert check_run(scenario, tasks, orders) == [], (str(log), tail)
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["ok"], (metrics["verdict"], str(log))
+    # The blackboard's store survived every kill -9 intact.
+    with sqlite3.connect(out / "blackboard.sqlite3") as db:
+        assert db.execute("PRAGMA integrity_check").fetchone() == ("ok",)
+    # Nothing acknowledged was lost: every task record the blackboard published during the run (it publishes
+    # an acknowledged write only after its commit; run.mcap recorded them) is an ancestor of the final record —
+    # its history is a prefix of the final history.
+    seen = acknowledged_task_records(out / "run.mcap")
+    assert seen, "no task record in the recording"
+    for tid, histories in seen.items():
+        final = [list(h) for h in tasks[tid].history]
+        for h in histories:
+            assert final[:len(h)] == h, (tid, h, final)
+
+
+def acknowledged_task_records(path: Path) -> dict[str, list[list[list[Any]]]]:
+    """The histories of every task record value recorded in ``path`` (an MCAP file of the run), per task."""
+    from mcap.reader import make_reader
+
+    out: dict[str, list[list[list[Any]]]] = {}
+    with path.open("rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages():
+            if "/task/" not in channel.topic or not message.data:
+                continue
+            try:
+                rec = json.loads(message.data)
+            except ValueError:
+                continue
+            if isinstance(rec, dict) and "history" in rec and "task_id" in rec:
+                out.setdefault(rec["task_id"], []).append([list(h) for h in rec["history"]])
+    return out
