@@ -464,6 +464,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _check_scenario_file(args: argparse.Namespace) -> None:
+    """Load (and so check) the scenario file a process was given, raising ScenarioError (exit 2) for a bad one."""
+    from fabcore.scenario import load_scenario
+
+    if not hasattr(args, "mode"):  # no bus to join: the command checks its file itself
+        return
+    for name in ("scenario", "scenario_flag", "file"):
+        path = getattr(args, name, None)
+        if isinstance(path, Path) and path.suffix == ".toml" and args.command != "run":
+            load_scenario(path)
+
+
 def _run_scenario(args: argparse.Namespace) -> None:
     """``microfab run --scenario FILE`` is ``microfab run FILE``."""
     from fabcore.errors import ScenarioError
@@ -509,6 +521,7 @@ def _main(argv: list[str]) -> int:
     setup_logging(getattr(args, "proc", args.command), level=getattr(args, "log_level", "INFO"))
     try:
         _run_scenario(args)
+        _check_scenario_file(args)  # a bad file is exit 2 naming the element, before any bus is tried
         _check_bus_args(args)
         code: int = args.func(args)
     except NoRouter as err:
