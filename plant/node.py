@@ -125,11 +125,11 @@ class TickGate:
         prev = self.latest.get(rid)
         if prev is not None and prev.active and prev.k == cmd.k and cmd.k == k_now and rid in self.answered:
             return  # a duplicate for this tick: the first command of a tick is the one applied
-        stale = cmd.k < k_now
-        if not stale or (rid in self.participants and (prev is None or not prev.active or prev.k < cmd.k)):
-            # A command for a tick already past answers an old posture: a robot joining (or rejoining after a
-            # drop) with it is counted in from the next tick but not driven by it (a dropped robot keeps
-            # braking), and it never replaces a newer command.
+        if cmd.k >= k_now:
+            # Only a command for this tick (or a later one) drives the robot. A command for a tick already past
+            # answers an old posture (it came late: a robot joining or rejoining after a drop, a burst after a
+            # router pause): the robot is counted in from the next tick but not driven by it (a dropped robot
+            # keeps braking until it answers a current posture).
             self.latest[rid] = cmd
         if rid not in self.participants:
             self.participants.add(rid)

@@ -68,3 +68,12 @@ def test_a_stale_command_of_a_rejoining_robot_counts_it_in_but_does_not_drive_it
     assert not g.ready()  # from the next tick on it is waited for
     g.offer(cmd("R1", 6), 6)
     assert g.ready() and g.latest["R1"].k == 6
+
+
+def test_a_late_command_of_a_participant_never_drives_it() -> None:
+    g = TickGate(timeout_s=1.0, clock=FakeClock())
+    g.offer(cmd("R1", 7), 7)
+    g.next_tick()
+    late = RobotCmd(robot_id="R1", k=6, v_mps=0.4, omega_radps=0.0, active=True)  # a burst after a pause
+    g.offer(late, 8)
+    assert g.latest["R1"].k == 7 and not g.ready()  # still the tick-7 command, and tick 8 still waits for R1
