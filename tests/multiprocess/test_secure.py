@@ -286,10 +286,10 @@ def test_allowed_operations_work_through_the_blackboard(secure_cell: SecureCell)
             assert got is not None and got.v.name == scenario.name
             state = RobotState(robot_id="R1", status="idle", t_s=1.0)
             bb = Blackboard(viewer)
-            for _ in range(100):
+            for _ in range(100):  # (an earlier test of this module stored another state of R1: wait for ours)
                 r1.put(k.state("robot", "R1"), state, block=True)
                 stored = await bb.get(k.state("robot", "R1"))
-                if stored is not None:
+                if stored is not None and stored.v == state:
                     break
                 await asyncio.sleep(0.05)
             assert stored is not None and stored.v == state
