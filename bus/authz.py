@@ -191,21 +191,25 @@ def may_write_acked(p: Principal, k: Keys, key: str, new: BaseModel, stored: Bas
     return None
 
 
-def payload_matches_key(key: str, msg: BaseModel) -> str | None:
+def payload_matches_key(key: str, msg: BaseModel, *, strict: bool = True) -> str | None:
     """None if the ids ``msg`` names agree with those ``key`` names, else the reason (a receiver drops the
     sample). ``key`` is a concrete key ``fab/<site>/...``; keys without an id (scenario, clock) always match.
 
     robot/<id>/{posture,cmd,path,trajectory,prediction,state}: ``robot_id`` (and a path's, trajectory's or
     prediction's ``priority.robot_id``); machine/<id>/state, order/<id>/state: ``machine_id``, ``order_id``;
     <kind>/<id>/bid and award replies: ``bidder``; task/<id>: ``task_id``; events/<source>: an agent event's
-    ``source``, contacts and dropped robots from the plant only."""
+    ``source``, contacts and dropped robots from the plant only.
+
+    ``strict=False`` (receivers on the bus) objects only to an id that contradicts the key: a key it cannot
+    parse, or a model the key does not carry, is not its business there (tools read keys with models of their
+    choosing)."""
     parts = key.split("/")
     if len(parts) < 3:
-        return f"{key!r} is not a key of a site"
+        return f"{key!r} is not a key of a site" if strict else None
     try:
         parsed = Keys(parts[1]).parse(key)
     except KeyExprError as err:
-        return str(err)
+        return str(err) if strict else None
     ident = parsed.entity
 
     def differs(field_name: str, value: str) -> str | None:
@@ -229,7 +233,7 @@ def payload_matches_key(key: str, msg: BaseModel) -> str | None:
             return differs("source", msg.source)
         if isinstance(msg, (ContactEvent, RobotDropped)):
             return None if ident == PLANT_EVENTS_SOURCE else f"{msg.kind} events come from the plant only"
-    if parsed.kind in ("scenario", "clock"):
+    if parsed.kind in ("scenario", "clock") or not strict:
         return None
     return f"{type(msg).__name__} is not a value of {key!r}"
 

@@ -40,10 +40,8 @@ def decode_checked(key: str, payload: bytes, model: type[M]) -> M:
     """``decode``, and refuse a payload that names another id than its key (a posture of R1 under R2's key, a
     reply signed by another bidder): PayloadError, counted and dropped like any invalid payload."""
     value = decode(key, payload, model)
-    lie = payload_matches_key(key, value)
-    # Only an id that contradicts the key is a lie here; which model a key carries is the typed keys' business
-    # (and tools read keys with models of their choosing).
-    if lie is not None and (", the key names " in lie or "come from the plant only" in lie):
+    lie = payload_matches_key(key, value, strict=False)
+    if lie is not None:
         raise PayloadError(key, lie)
     return value
 
