@@ -57,7 +57,7 @@ class RobotParams:
     handling_s: float = 1.0
     replan_pause_s: float = 1.0
     max_plan_attempts: int = 600
-    dead_block_wall_s: float = 10.0
+    dead_block_wall_s: float = 30.0  # a killed robot restarted by the launcher took 14 s to come back on 2 loaded cores
     max_queue: int = 2
     queue_price_per_s: float = 0.1
     back_out_m: float = 0.35
