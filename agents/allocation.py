@@ -53,7 +53,6 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from fabcore.errors import AuctionError
 
@@ -397,6 +396,10 @@ def optimal_assignment(tasks: Sequence[TransportTask], robots: Sequence[RobotSpe
     cost = np.repeat(per_robot, cap, axis=0).T  # N tasks x (M * cap) slots, slot s -> robot s // cap
     finite = np.isfinite(cost)
     big = (float(cost[finite].max()) + 1.0) * (n + 1) if finite.any() else 1.0
+    # NOTE: imported here: scipy.optimize costs ~0.5 s and ~40 MB at import, and only the benchmark's optimum
+    # needs it (robots and orders price and allocate without it).
+    from scipy.optimize import linear_sum_assignment
+
     rows, cols = linear_sum_assignment(np.where(finite, cost, big))
     if n and not finite[rows, cols].all():
         bad = [tasks[r].task_id for r, c in zip(rows, cols, strict=True) if not finite[r, c]]

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import itertools
 import logging
 import math
 import time
@@ -24,6 +23,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
+
+import numpy as np
 
 from agents.base import AgentContext, AgentSettings, SimClock
 from agents.machine import MachineAgent
@@ -99,21 +100,27 @@ class _Separation:
         self.docks = docks
         self.dock_radius_m = dock_radius_m
         self.dock_crowd: dict[str, int] = dict.fromkeys(docks, 0)
+        self._dock_xy = np.array(list(docks.values()), dtype=float).reshape(-1, 2)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.sim, name)
 
     def step_for(self, duration_s: float) -> list[Any]:
         seen = list(self.sim.step_for(duration_s))
-        ps = self.sim.postures()
-        for a, b in itertools.combinations(sorted(ps), 2):
-            d = math.hypot(ps[a].x_m - ps[b].x_m, ps[a].y_m - ps[b].y_m)
-            if d < self.min_m:
-                self.min_m, self.pair = d, (a, b)
+        xy = self.sim.positions_m()
+        ids = self.sim.robot_ids
+        if len(ids) > 1:
+            d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+            d[np.tril_indices(len(ids))] = math.inf
+            i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+            if d[i, j] < self.min_m:
+                self.min_m, self.pair = float(d[i, j]), (ids[i], ids[j])
         self.contacts.extend((c.a, c.b, c.t_s) for c in seen)
-        for place, (x, y) in self.docks.items():
-            n = sum(1 for p in ps.values() if math.hypot(p.x_m - x, p.y_m - y) < self.dock_radius_m)
-            self.dock_crowd[place] = max(self.dock_crowd[place], n)
+        if self._dock_xy.size:
+            gap = np.hypot(xy[:, None, 0] - self._dock_xy[None, :, 0], xy[:, None, 1] - self._dock_xy[None, :, 1])
+            for place, n in zip(self.docks, (gap < self.dock_radius_m).sum(axis=0), strict=True):
+                if n > self.dock_crowd[place]:
+                    self.dock_crowd[place] = int(n)
         return seen
 
 

@@ -38,6 +38,9 @@ class KinematicSim:
         self._substep_s = substep_s
         self._radius_m = scenario.robot_body.chassis_radius_m
         self._boxes = [*scenario.obstacles(), *edge_walls(scenario)]  # the floor's edges are walls too
+        self._box_ids = [str(getattr(b, "id", "wall")) for b in self._boxes]
+        self._box_lo = np.array([[b.x_min_m, b.y_min_m] for b in self._boxes], dtype=float).reshape(-1, 2)
+        self._box_hi = np.array([[b.x_max_m, b.y_max_m] for b in self._boxes], dtype=float).reshape(-1, 2)
         self._touching: set[tuple[str, str]] = set()
 
     @property
@@ -88,23 +91,26 @@ class KinematicSim:
         return started
 
     def _contacts(self) -> list[Contact]:
+        """The contacts that started in this sub-step (vectorised: every robot pair and robot-box pair at once;
+        Python only for the pairs that touch)."""
         now: set[tuple[str, str]] = set()
         where: dict[tuple[str, str], tuple[float, float]] = {}
         r = self._radius_m
         xy = self._pose[:, :2]
-        for i, a in enumerate(self.robot_ids):
-            for j in range(i + 1, len(self.robot_ids)):
-                if float(np.hypot(*(xy[i] - xy[j]))) < 2 * r:
-                    pair = (a, self.robot_ids[j])
-                    now.add(pair)
-                    where[pair] = (float((xy[i, 0] + xy[j, 0]) / 2), float((xy[i, 1] + xy[j, 1]) / 2))
-            for b in self._boxes:
-                px = min(max(float(xy[i, 0]), b.x_min_m), b.x_max_m)
-                py = min(max(float(xy[i, 1]), b.y_min_m), b.y_max_m)
-                if math.hypot(px - xy[i, 0], py - xy[i, 1]) < r:
-                    pair = (a, getattr(b, "id", "wall"))
-                    now.add(pair)
-                    where[pair] = (px, py)
+        n = len(self.robot_ids)
+        if n > 1:
+            d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+            for i, j in zip(*np.nonzero(np.triu(d < 2 * r, k=1)), strict=True):
+                pair = (self.robot_ids[i], self.robot_ids[j])
+                now.add(pair)
+                where[pair] = (float((xy[i, 0] + xy[j, 0]) / 2), float((xy[i, 1] + xy[j, 1]) / 2))
+        if len(self._boxes):
+            near = np.clip(xy[:, None, :], self._box_lo[None, :, :], self._box_hi[None, :, :])  # n x B x 2
+            gap = np.hypot(near[..., 0] - xy[:, None, 0], near[..., 1] - xy[:, None, 1])
+            for i, b in zip(*np.nonzero(gap < r), strict=True):
+                pair = (self.robot_ids[i], self._box_ids[b])
+                now.add(pair)
+                where[pair] = (float(near[i, b, 0]), float(near[i, b, 1]))
         started = [Contact(a=p[0], b=p[1], t_s=self._t, pos_m=where[p]) for p in sorted(now - self._touching)]
         self._touching = now
         return started
@@ -117,6 +123,10 @@ class KinematicSim:
 
     def postures(self, *, k: int = 0) -> dict[str, Posture]:
         return {rid: self.posture(rid, k=k) for rid in self.robot_ids}
+
+    def positions_m(self) -> np.ndarray:
+        """Every robot's (x, y) [m], in ``robot_ids`` order (a copy; cheaper than ``postures``)."""
+        return self._pose[:, :2].copy()
 
     def attach_pallet(self, robot_id: str) -> None:
         self._carrying[self._robot(robot_id)] = True

@@ -330,6 +330,10 @@ class PlantSim:
         """Postures of every robot, keyed by id."""
         return {rid: self._posture(i, k) for i, rid in enumerate(self.robot_ids)}
 
+    def positions_m(self) -> np.ndarray:
+        """Every robot's (x, y) [m], in ``robot_ids`` order (cheaper than ``postures``)."""
+        return np.array([[self.data.qpos[a], self.data.qpos[a + 1]] for a in self._qpos_adr], dtype=float)
+
     def tilt_rad(self, robot_id: str) -> float:
         """Angle between the chassis' z axis and the world's vertical [rad] (0 upright; > π/2 tipped over)."""
         a = self._qpos_adr[self._robot(robot_id)]
