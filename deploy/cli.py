@@ -125,6 +125,8 @@ def _check_bus_args(args: argparse.Namespace) -> None:
         check_endpoint(ep)
     if getattr(args, "mode", None) != "client" or args.command in _STARTS_ROUTER:
         return
+    if getattr(args, "from_recording", None) is not None:
+        return  # `microfab view --recording FILE.mcap --rrd OUT.rrd` reads a file, it joins no bus
     if getattr(args, "zenoh_config", None) is not None and not connect:
         return  # the endpoints are in the file
     if not connect:

@@ -29,14 +29,15 @@ import json
 import logging
 import math
 import threading
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from pydantic import BaseModel
 
+from bus.keys import Keys
 from bus.messages import (
     Clock,
     MachineState,
@@ -48,8 +49,8 @@ from bus.messages import (
     TaskRecord,
     TrajectoryMsg,
 )
-from bus.protocol import MessageBus, Subscription
-from fabcore.errors import BlackboardUnavailable, BusTimeout, MicrofabError
+from bus.protocol import MessageBus, Mode, Subscription
+from fabcore.errors import BlackboardUnavailable, BusTimeout, KeyExprError, MicrofabError
 from fabcore.scenario import Scenario
 
 log = logging.getLogger("microfab.view")
@@ -67,6 +68,98 @@ def _dump(msg: BaseModel) -> dict[str, Any]:
     return msg.model_dump(mode="json", exclude={"schema_version"})
 
 
+@dataclass(frozen=True, slots=True)
+class SeparationSample:
+    """The smallest robot-robot distance R_ij at ``t_s`` and the pair (``"R1-R2"``) it is between."""
+
+    t_s: float
+    r_m: float
+    pair: str
+
+
+class SeparationTracker:
+    """min R_ij over time from a stream of postures: every robot's latest posture, and one sample per simulated
+    time once every robot's posture of that time arrived (robots seen so far; fewer than two: no sample)."""
+
+    def __init__(self) -> None:
+        self._latest: dict[str, Posture] = {}
+        self._last_t_s = -math.inf
+
+    def update(self, p: Posture) -> SeparationSample | None:
+        self._latest[p.robot_id] = p
+        t_s = p.t_s
+        if t_s <= self._last_t_s:
+            return None
+        pts = list(self._latest.items())
+        if len(pts) < 2 or any(abs(q.t_s - t_s) > 1e-9 for _, q in pts):
+            return None  # wait until every robot's posture of this time arrived
+        best = (math.inf, "")
+        for i, (a, pa) in enumerate(pts):
+            for b, pb in pts[i + 1:]:
+                d = math.hypot(pa.x_m - pb.x_m, pa.y_m - pb.y_m)
+                if d < best[0]:
+                    best = (d, f"{a}-{b}")
+        self._last_t_s = t_s
+        return SeparationSample(t_s=t_s, r_m=best[0], pair=best[1])
+
+
+class CellSink(Protocol):
+    """What follows the cell's samples (``apply_sample``): the page's ``ViewState``, the rerun recording
+    (``deploy.rrd.RerunSink``)."""
+
+    def set_scenario(self, sc: Scenario) -> None: ...
+    def set_clock(self, c: Clock) -> None: ...
+    def set_posture(self, p: Posture) -> None: ...
+    def set_path(self, m: PathMsg) -> None: ...
+    def set_trajectory(self, m: TrajectoryMsg) -> None: ...
+    def set_prediction(self, m: PredictionMsg) -> None: ...
+    def set_robot_state(self, m: RobotState) -> None: ...
+    def set_machine(self, m: MachineState) -> None: ...
+    def set_order(self, m: OrderState) -> None: ...
+    def set_task(self, m: TaskRecord) -> None: ...
+    def drop(self, what: str, entity: str, leaf: str | None = None) -> None: ...
+
+
+def apply_sample(sink: CellSink, keys: Keys, key: str, value: BaseModel | None) -> bool:
+    """Hand one sample (``value`` None: a delete) of ``key`` to ``sink``; False for what a sink does not follow
+    (other keys, a delete of anything but a task or a robot's path/trajectory/prediction)."""
+    if value is None:
+        try:
+            parsed = keys.parse(key)
+        except KeyExprError:
+            return False
+        if parsed.kind == "task" and parsed.entity is not None:
+            sink.drop("task", parsed.entity)
+        elif parsed.kind == "robot" and parsed.entity is not None and parsed.leaf is not None:
+            sink.drop("robot", parsed.entity, parsed.leaf)
+        else:
+            return False
+        return True
+    if isinstance(value, Posture):
+        sink.set_posture(value)
+    elif isinstance(value, Clock):
+        sink.set_clock(value)
+    elif isinstance(value, PathMsg):
+        sink.set_path(value)
+    elif isinstance(value, TrajectoryMsg):
+        sink.set_trajectory(value)
+    elif isinstance(value, PredictionMsg):
+        sink.set_prediction(value)
+    elif isinstance(value, RobotState):
+        sink.set_robot_state(value)
+    elif isinstance(value, MachineState):
+        sink.set_machine(value)
+    elif isinstance(value, OrderState):
+        sink.set_order(value)
+    elif isinstance(value, TaskRecord):
+        sink.set_task(value)
+    elif isinstance(value, Scenario):
+        sink.set_scenario(value)
+    else:
+        return False
+    return True
+
+
 class ViewState:
     """The latest state of the cell, as the page draws it (see the module docstring). Thread-safe."""
 
@@ -82,7 +175,7 @@ class ViewState:
         self.orders: dict[str, dict[str, Any]] = {}
         self.tasks: dict[str, dict[str, Any]] = {}
         self.separation: collections.deque[tuple[float, float, str]] = collections.deque(maxlen=separation_points)
-        self._last_sep_t = -math.inf
+        self._separation = SeparationTracker()
 
     def _robot(self, rid: str) -> dict[str, Any]:
         return self.robots.setdefault(rid, {"id": rid})
@@ -102,24 +195,10 @@ class ViewState:
     def set_posture(self, p: Posture) -> None:
         with self._lock:
             self._robot(p.robot_id)["posture"] = _dump(p)
-            self._sample_separation(p.t_s)
+            sample = self._separation.update(p)
+            if sample is not None:
+                self.separation.append((round(sample.t_s, 3), round(sample.r_m, 4), sample.pair))
             self._version += 1
-
-    def _sample_separation(self, t_s: float) -> None:
-        """The smallest distance between two robots' latest postures, once per simulated time (lock held)."""
-        if t_s <= self._last_sep_t:
-            return
-        pts = [(rid, r["posture"]) for rid, r in self.robots.items() if "posture" in r]
-        if len(pts) < 2 or any(abs(p["t_s"] - t_s) > 1e-9 for _, p in pts):
-            return  # wait until every robot's posture of this time arrived
-        best = (math.inf, "")
-        for i, (a, pa) in enumerate(pts):
-            for b, pb in pts[i + 1:]:
-                d = math.hypot(pa["x_m"] - pb["x_m"], pa["y_m"] - pb["y_m"])
-                if d < best[0]:
-                    best = (d, f"{a}-{b}")
-        self._last_sep_t = t_s
-        self.separation.append((round(t_s, 3), round(best[0], 4), best[1]))
 
     def set_path(self, m: PathMsg) -> None:
         with self._lock:
@@ -193,10 +272,11 @@ class LiveView:
     Requires: an open bus; ``start``/``stop``/``run`` on its loop. Provides ``url`` once started."""
 
     def __init__(self, bus: MessageBus, *, settings: ViewSettings | None = None,
-                 scenario: Scenario | None = None) -> None:
+                 scenario: Scenario | None = None, sinks: Sequence[CellSink] = ()) -> None:
         self.bus = bus
         self.settings = settings or ViewSettings()
         self.state = ViewState()
+        self.sinks = tuple(sinks)  # fed with every sample the page's state takes (e.g. a rerun recording)
         self._scenario = scenario
         self._server: ThreadingHTTPServer | None = None
         self._thread: threading.Thread | None = None
@@ -213,7 +293,7 @@ class LiveView:
         """Serve the page and follow the bus until ``stop``."""
         self._serve()
         if self._scenario is not None:
-            self.state.set_scenario(self._scenario)
+            self._apply(self.bus.keys.scenario(), self._scenario)
         subs = self._subscribe()
         self._task = asyncio.create_task(self._follow(subs), name="live view")
         if self._scenario is None:
@@ -284,13 +364,15 @@ class LiveView:
     def _subscribe(self) -> list[Subscription[Any]]:
         k = self.bus.keys
         b = self.bus
+        # The page draws the latest of each key; a recording (a sink) keeps every posture and prediction.
+        stream: Mode = "fifo" if self.sinks else "latest"
         return [
             b.subscribe(k.scenario(), mode="latest"),
             b.subscribe(k.clock(), mode="latest"),
-            b.subscribe(k.all_robots("posture"), mode="latest"),
-            b.subscribe(k.all_robots("path"), mode="latest", include_deletes=True),
-            b.subscribe(k.all_robots("trajectory"), mode="latest", include_deletes=True),
-            b.subscribe(k.all_robots("prediction"), mode="latest", include_deletes=True),
+            b.subscribe(k.all_robots("posture"), mode=stream),
+            b.subscribe(k.all_robots("path"), mode=stream, include_deletes=True),
+            b.subscribe(k.all_robots("trajectory"), mode=stream, include_deletes=True),
+            b.subscribe(k.all_robots("prediction"), mode=stream, include_deletes=True),
             b.subscribe(k.all_states("robot"), mode="latest"),
             b.subscribe(k.all_states("machine"), mode="latest"),
             b.subscribe(k.all_states("order"), mode="latest"),
@@ -306,7 +388,7 @@ class LiveView:
         try:
             got = await bb.get(k.scenario())
             if got is not None and got.value is not None:
-                self.state.set_scenario(got.value)
+                self._apply(got.key, got.value)
             for sel in (k.all_tasks(), k.all_states("order"), k.all_states("machine"), k.all_robots("posture"),
                         k.all_robots("path")):
                 for r in (await bb.get_many(sel)).values():
@@ -322,61 +404,70 @@ class LiveView:
 
     async def _pump(self, sub: Subscription[Any]) -> None:
         async for r in sub:
-            if r.deleted or r.value is None:
-                parts = r.key.split("/")
-                if len(parts) >= 4 and parts[2] == "task":
-                    self.state.drop("task", parts[3])
-                elif len(parts) >= 5 and parts[2] == "robot":
-                    self.state.drop("robot", parts[3], parts[4])
-                continue
-            self._apply(r.key, r.value)
+            self._apply(r.key, None if r.deleted else r.value)
 
-    def _apply(self, key: str, v: BaseModel) -> None:
-        s = self.state
-        if isinstance(v, Posture):
-            s.set_posture(v)
-        elif isinstance(v, Clock):
-            s.set_clock(v)
-        elif isinstance(v, PathMsg):
-            s.set_path(v)
-        elif isinstance(v, TrajectoryMsg):
-            s.set_trajectory(v)
-        elif isinstance(v, PredictionMsg):
-            s.set_prediction(v)
-        elif isinstance(v, RobotState):
-            s.set_robot_state(v)
-        elif isinstance(v, MachineState):
-            s.set_machine(v)
-        elif isinstance(v, OrderState):
-            s.set_order(v)
-        elif isinstance(v, TaskRecord):
-            s.set_task(v)
-        elif isinstance(v, Scenario):
-            s.set_scenario(v)
-        else:
+    def _apply(self, key: str, v: BaseModel | None) -> None:
+        keys = self.bus.keys
+        if not apply_sample(self.state, keys, key, v):
             log.debug("view: %s not drawn (%s)", key, type(v).__name__)
+            return
+        for sink in self.sinks:
+            apply_sample(sink, keys, key, v)
 
 
 # --- CLI ----------------------------------------------------------------------------------------------------------
 def _view(args: argparse.Namespace) -> int:
-    from bus.bridge import Bus
-    from bus.runtime import run_process
-    from bus.session import bus_settings_from_args
     from fabcore.scenario import load_scenario
 
     scenario = None if args.scenario is None else load_scenario(args.scenario)
+    if args.from_recording is not None:
+        return _convert(args.from_recording, args.rrd, scenario)
+    from bus.bridge import Bus
+    from bus.runtime import run_process
+    from bus.session import bus_settings_from_args
+
     bus_settings = bus_settings_from_args(args, site=scenario.site if scenario else None)
     settings = ViewSettings(host=args.host, port=args.port)
+    if args.rrd is not None:
+        from deploy.rrd import import_rerun
+
+        import_rerun()  # RerunMissing (exit 2, naming the extra) before any bus is joined
 
     async def main() -> int:
-        async with Bus.open(bus_settings) as bus:
-            view = LiveView(bus, settings=settings, scenario=scenario)
-            await view.start()
-            print(f"live view of site {bus.keys.site}: {view.url}  (Ctrl-C stops it)", flush=True)
-            await view.run()
+        sinks: list[CellSink] = []
+        rrd = None
+        if args.rrd is not None:
+            from deploy.rrd import RerunSink
+
+            rrd = RerunSink(args.rrd)
+            sinks.append(rrd)
+        try:
+            async with Bus.open(bus_settings) as bus:
+                view = LiveView(bus, settings=settings, scenario=scenario, sinks=sinks)
+                await view.start()
+                also = f"; recording it into {args.rrd} (open with `rerun {args.rrd}`)" if rrd is not None else ""
+                print(f"live view of site {bus.keys.site}: {view.url}{also}  (Ctrl-C stops it)", flush=True)
+                await view.run()
+        finally:
+            if rrd is not None:
+                done = rrd.close()
+                print(f"rerun recording {done.path}: {sum(done.logged.values())} samples, up to "
+                      f"t = {done.end_s:.1f} s", flush=True)
         return 0
 
     return run_process(main, name="view")
+
+
+def _convert(recording: Path, rrd: Path | None, scenario: Scenario | None) -> int:
+    """``microfab view --recording FILE.mcap --rrd OUT.rrd``: no bus, no page."""
+    from deploy.rrd import recording_to_rrd
+
+    if rrd is None:
+        raise ViewError("--recording converts a recording: give the rerun file to write with --rrd OUT.rrd")
+    done = recording_to_rrd(recording, rrd, scenario=scenario)
+    print(f"rerun recording {done.path}: {len(done.robots)} robots, {len(done.tasks)} tasks, "
+          f"{sum(done.logged.values())} samples, up to t = {done.end_s:.1f} s (open with `rerun {done.path}`)")
+    return 0
 
 
 def build_subcommands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -385,16 +476,25 @@ def build_subcommands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     p = sub.add_parser(
         "view", help="a live view of the cell in the browser (floor, robots, paths, tasks, R_ij against δ)",
         description="Serve a live view of a cell on a local port: open the printed URL in a browser. It only reads "
-        "the bus (works on a replay too).",
+        "the bus (works on a replay too). With --rrd it also writes what it sees as a rerun recording (the floor, "
+        "robots, paths, NMPC predictions, task states and Gantt lanes, R_ij and the inputs against their limits, "
+        "on simulated time; needs `pip install 'microfab[view]'`); with --recording it converts an MCAP recording "
+        "(microfab run's run.mcap) into one, without a bus.",
         epilog="examples:\n  microfab view --connect tcp/127.0.0.1:7447\n"
         "  microfab view --connect tcp/127.0.0.1:7447 --site demo --port 8080\n"
-        "  microfab view --connect tcp/ROUTER:7447 --host 0.0.0.0   # reachable from other hosts",
+        "  microfab view --connect tcp/ROUTER:7447 --host 0.0.0.0   # reachable from other hosts\n"
+        "  microfab view --connect tcp/127.0.0.1:7447 --rrd cell.rrd   # and record it for rerun\n"
+        "  microfab view --recording out/paper/run.mcap --rrd out/paper/run.rrd   # then: rerun out/paper/run.rrd",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
     p.add_argument("--log-level", default="INFO")
     p.add_argument("--scenario", type=Path, default=None, help="scenario TOML (default: read it from the bus)")
     p.add_argument("--host", default="127.0.0.1", help="address the page is served on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port of the page (default {DEFAULT_PORT}; 0: any)")
+    p.add_argument("--rrd", type=Path, default=None, metavar="OUT.rrd",
+                   help="also write a rerun recording of what the view sees (until Ctrl-C)")
+    p.add_argument("--recording", type=Path, default=None, dest="from_recording", metavar="FILE.mcap",
+                   help="convert this MCAP recording into --rrd OUT.rrd and exit (no bus, no page)")
     p.set_defaults(func=_view, proc="view")
 
 
