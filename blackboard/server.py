@@ -18,9 +18,29 @@ memory bus in-process, see ``blackboard.memory``) and a ``Store``. Provides, on 
 - a get of one stored key that holds no value is answered with a delete ("known absent"), so
   readers can tell an absent record from an unavailable blackboard;
 - ``fab/<site>/@blackboard/stats``: counters (``BlackboardStats``);
-- a liveliness token ``fab/<site>/alive/blackboard/<id>``.
+- a liveliness token ``fab/<site>/alive/blackboard/<id>``;
+- ``fab/<site>/@blackboard/replica/<id>``: the replica protocol (``blackboard.replica``).
 
 Non-acknowledged writes are committed in batches every ``commit_interval_s``.
+
+Replicas: any number of blackboards (each its own id and SQLite file) may serve one site. Every one stores
+the plain puts it sees and answers gets (the client takes the newest answer by stored timestamp). A starting
+replica first pulls every entry (tombstones included) from the replicas alive, merges them newest-wins, and
+only then declares its get/put queryables and its token; it pulls again from a replica whose token appears
+later (a restarted peer, a healed partition). Acknowledged puts are decided by one replica, the primary (the
+smallest id alive that serves): it checks compare-and-set, stamps, sends the entry to every replica and waits
+until each one it knows alive committed it (or its token vanished), then commits it itself and answers. The
+others do not answer a client's acknowledged put, so the client gets one answer. A replica that serves refuses
+an entry from a larger id (which has not seen it yet): the sender then answers nobody and the client's retry
+reaches the primary. Guarantee: **an acknowledged put is committed (fsynced) on every replica alive — by
+liveliness, as the primary saw it — when it was answered; with two replicas alive, either may be killed
+(kill -9) without losing an acknowledged write.** Not guaranteed: during a partition each side's replica
+decides alone (availability over consistency); once the sides see each other again, their entries merge
+newest-timestamp-wins, so of two acknowledged writes of one key made on both sides the older is overwritten,
+and a compare-and-set does not fence across the partition. The primary's stamps come from its clock: replicas'
+clocks must agree to well within a failover's duration (liveliness loss: milliseconds on a closed connection,
+zenoh's lease of 10 s on a silent host). A replica that keeps its token but stops answering (a frozen process)
+holds acknowledged writes back until it answers or its lease expires.
 """
 
 from __future__ import annotations
@@ -29,18 +49,32 @@ import asyncio
 import collections
 import itertools
 import logging
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
+from pydantic import ValidationError
+
+from blackboard.replica import (
+    REQUEST_ADAPTER,
+    ReplicaEntry,
+    ReplicaReply,
+    Replicate,
+    Sync,
+    chunks,
+    missing_acks,
+    primary,
+    refuses_replicate,
+)
 from blackboard.store import Store
 from bus.authz import RateLimitedLog, payload_matches_key
 from bus.bridge import Bus
 from bus.keyexpr import is_wildcard
-from bus.messages import BlackboardAck, BlackboardPut, BlackboardStats, decode
-from bus.protocol import LivelinessToken, MessageBus, RawSubscription, Request
+from bus.messages import BlackboardAck, BlackboardPut, BlackboardStats, decode, encode
+from bus.protocol import AliveWatch, LivelinessToken, MessageBus, RawSubscription, Request
 from bus.samples import RawSample, ts_order
 from bus.session import BusSettings
-from fabcore.errors import BlackboardError, KeyExprError, PayloadError
+from fabcore.errors import BlackboardError, BusError, KeyExprError, PayloadError
 
 log = logging.getLogger("microfab.blackboard")
 
@@ -57,6 +91,8 @@ class BlackboardSettings:
     db: Path | None
     server_id: str = "bb"
     commit_interval_s: float = 0.02
+    replicate_attempt_s: float = 1.0  # one round of sending an entry to the replicas (retried while one is missing)
+    sync_timeout_s: float = 5.0  # how long a starting replica waits for the others' entries
 
 
 class BlackboardServer:
@@ -69,6 +105,14 @@ class BlackboardServer:
         self.invalid_by_reason: collections.Counter[str] = collections.Counter()
         self._log_invalid = RateLimitedLog(log, interval_s=INVALID_LOG_INTERVAL_S)  # one line per key per interval
         self._ready = asyncio.Event()
+        self.peers: set[str] = set()  # the other replicas alive (liveliness)
+        self.serving = False  # synced; answering clients' gets and acknowledged puts
+        self._key_locks: collections.defaultdict[str, asyncio.Lock] = collections.defaultdict(asyncio.Lock)
+
+    @property
+    def is_primary(self) -> bool:
+        """Whether this replica decides acknowledged writes now (``blackboard.replica.primary``)."""
+        return self.serving and primary(self.settings.server_id, self.peers) == self.settings.server_id
 
     async def wait_ready(self) -> None:
         await self._ready.wait()
@@ -170,6 +214,9 @@ class BlackboardServer:
     async def on_acked_put(self, req: Request) -> None:
         """Commit, then reply, then re-publish. The blackboard stamps the value itself (newer than what it
         stores: no writer can freeze a record with a far-future timestamp) and honours compare-and-set."""
+        if not self.is_primary:
+            self.counts["not_primary"] += 1  # the primary answers; a second answer could contradict it
+            return
         put = req.decode(BlackboardPut)
         value = put.value.encode()
         ack_key = self.keys.blackboard_put()
@@ -179,6 +226,11 @@ class BlackboardServer:
             req.reply(ack_key, BlackboardAck(key=put.key, timestamp=put.timestamp, committed=False,
                                              outcome="refused", reason=reason))
             return
+        async with self._key_locks[put.key]:  # compare-and-set, replication and commit of one key in turn
+            await self._decide(req, put, value)
+
+    async def _decide(self, req: Request, put: BlackboardPut, value: bytes) -> None:
+        ack_key = self.keys.blackboard_put()
         cur = self.store.get(put.key)
         expected = put.expect
         matches = (expected == "any" or (expected == "absent" and cur is None)
@@ -194,6 +246,8 @@ class BlackboardServer:
                                              reason=f"expected {expected}"))
             return
         ts = self._next_ts(cur.ts if cur is not None else None)
+        if not await self._replicate([ReplicaEntry(key=put.key, value=put.value, ts=ts)]):
+            return  # fenced off by a replica with a smaller id: the client's retry reaches it
         self.store.apply_put(put.key, value, ts)
         self.store.commit()
         self.counts["acked_puts"] += 1
@@ -211,21 +265,148 @@ class BlackboardServer:
             refused=c["refused"], gets=c["gets"], conflicts=c["conflicts"], coalesced=c["coalesced"],
         )
 
+    # --- replicas -------------------------------------------------------------------
+    async def _replicate(self, entries: list[ReplicaEntry]) -> bool:
+        """Send ``entries`` to every replica; True once each one alive (liveliness) confirmed their commit (one
+        whose token vanishes meanwhile is no longer waited for), False if a replica with a smaller id that serves
+        refused them (it is the primary)."""
+        me = self.settings.server_id
+        body = encode(Replicate(sender=me, entries=entries))
+        applied: set[str] = set()
+        attempt = 0
+        while True:
+            attempt += 1
+            replies = await self.bus.query_raw(self.keys.all_blackboard_replicas(), payload=body,
+                                               timeout_s=self.settings.replicate_attempt_s)
+            for r in self._replica_replies(replies):
+                if r.outcome == "refused":
+                    self.counts["fenced"] += 1
+                    log.info("%s is not the primary (%s refused the write: %s); leaving it to %s", me, r.replica,
+                             r.reason, r.replica)
+                    return False
+                if r.outcome == "applied":
+                    applied.add(r.replica)
+            missing = missing_acks(self.peers, applied)
+            if not missing:
+                return True
+            (log.warning if attempt % 5 == 0 else log.debug)(
+                "replication of %s: no commit from %s after %d attempts; retrying while they are alive",
+                entries[0].key, ", ".join(sorted(missing)), attempt)
+
+    def _replica_replies(self, replies: Iterable[RawSample | str]) -> list[ReplicaReply]:
+        out: list[ReplicaReply] = []
+        for r in replies:
+            if isinstance(r, str) or r.deleted:
+                continue
+            try:
+                rep = decode(r.key, r.payload, ReplicaReply)
+            except PayloadError as err:
+                self.bus.count_invalid(err)
+                continue
+            if rep.replica != self.settings.server_id:
+                out.append(rep)
+        return out
+
+    def _apply_entries(self, entries: Iterable[ReplicaEntry]) -> int:
+        """Merge ``entries`` newest-wins and commit (fsynced); the number that changed the store."""
+        changed = 0
+        for e in entries:
+            if e.value is None:
+                if any(c in e.key for c in "*$"):
+                    continue
+                changed += self.store.apply_delete(e.key, e.ts) == "stored"
+                continue
+            value = e.value.encode()
+            if self._check(e.key, value) is not None:
+                continue
+            changed += self.store.apply_put(e.key, value, e.ts) == "stored"
+        self.store.commit()
+        return changed
+
+    async def _pull(self, target: str) -> int:
+        """Merge the entries of the replicas under ``target`` (one replica's key, or all of them)."""
+        body = encode(Sync(sender=self.settings.server_id))
+        replies = await self.bus.query_raw(target, payload=body, timeout_s=self.settings.sync_timeout_s)
+        got = [r for r in self._replica_replies(replies) if r.outcome == "entries"]
+        changed = self._apply_entries(e for r in got for e in r.entries)
+        sources = sorted({r.replica for r in got})
+        self.counts["synced"] += changed
+        log.info("blackboard %s synced %d entries (%d changed) from %s", self.settings.server_id,
+                 sum(len(r.entries) for r in got), changed, ", ".join(sources) or "no other replica")
+        return changed
+
+    async def on_replica(self, req: Request) -> None:
+        me = self.settings.server_id
+        try:
+            msg = REQUEST_ADAPTER.validate_json(req.payload or b"")
+        except ValidationError as err:
+            req.reply_err(f"not a replica request: {err.errors()[0]['msg']}")
+            return
+        if msg.sender == me:
+            return  # our own query reaches our own queryable: no answer
+        key = self.keys.blackboard_replica(me)
+        if isinstance(msg, Sync):
+            entries = (ReplicaEntry(key=k, value=None if e.value is None else e.value.decode(), ts=e.ts)
+                       for k, e in self.store.entries())
+            for chunk in chunks(entries):
+                req.reply(key, ReplicaReply(replica=me, outcome="entries", serving=self.serving, entries=chunk))
+            return
+        if refuses_replicate(me, serving=self.serving, sender=msg.sender):
+            self.counts["refused_replicas"] += 1
+            req.reply(key, ReplicaReply(replica=me, outcome="refused", serving=True,
+                                        reason=f"{me} serves and is the primary"))
+            return
+        self._apply_entries(msg.entries)
+        self.counts["replicated"] += len(msg.entries)
+        req.reply(key, ReplicaReply(replica=me, outcome="applied", serving=self.serving))
+
+    async def _watch_peers(self, watch: AliveWatch, tg: asyncio.TaskGroup) -> None:
+        """Keep ``peers`` from the replicas' tokens; pull from one that appears once this replica serves."""
+        me = self.settings.server_id
+        async for key, alive in watch:
+            peer = key.rsplit("/", 1)[-1]
+            if peer == me:
+                continue
+            if not alive:
+                self.peers.discard(peer)
+                log.info("blackboard %s: replica %s gone (primary now %s)", me, peer, primary(me, self.peers))
+                continue
+            if peer in self.peers:
+                continue
+            self.peers.add(peer)
+            log.info("blackboard %s: replica %s alive (primary now %s)", me, peer, primary(me, self.peers))
+            if self.serving:
+                tg.create_task(self._pull_logged(peer))
+
+    async def _pull_logged(self, peer: str) -> None:
+        try:
+            await self._pull(self.keys.blackboard_replica(peer))
+        except BusError as err:
+            log.warning("blackboard %s: pull from %s failed: %s", self.settings.server_id, peer, err)
+
     # --- lifecycle ------------------------------------------------------------------
     async def run(self) -> None:
         """Serve until cancelled or the bus closes. Its subscription and token go when it ends; its
         queryables stay declared until the bus closes (give the blackboard a bus of its own)."""
         sub: RawSubscription = self.bus.subscribe_raw(self.keys.everything(), mode="fifo")
+        watch = self.bus.watch_alive(self.keys.all_alive("blackboard"), history=True)
         token: LivelinessToken | None = None
         try:
-            self.bus.serve(self.keys.everything(), self.on_get, complete=True)
-            self.bus.serve(self.keys.blackboard_put(), self.on_acked_put)
-            self.bus.serve(self.keys.blackboard_stats(), self.on_stats)
-            token = self.bus.declare_token(self.keys.alive("blackboard", self.settings.server_id))
-            log.info("blackboard %s serving %s (%d keys from %s)", self.settings.server_id,
-                     self.keys.everything(), len(self.store), self.settings.db)
-            self._ready.set()
             async with asyncio.TaskGroup() as tg:
+                # Align first: what the other replicas hold (plain puts meanwhile queue in ``sub``; entries an
+                # acknowledged put replicates meanwhile reach the replica queryable), then serve.
+                self.bus.serve(self.keys.blackboard_replica(self.settings.server_id), self.on_replica)
+                tg.create_task(self._watch_peers(watch, tg))
+                await self._pull(self.keys.all_blackboard_replicas())
+                self.bus.serve(self.keys.everything(), self.on_get, complete=True)
+                self.bus.serve(self.keys.blackboard_put(), self.on_acked_put)
+                self.bus.serve(self.keys.blackboard_stats(), self.on_stats)
+                self.serving = True
+                token = self.bus.declare_token(self.keys.alive("blackboard", self.settings.server_id))
+                log.info("blackboard %s serving %s (%d keys from %s; replicas alive: %s)", self.settings.server_id,
+                         self.keys.everything(), len(self.store), self.settings.db,
+                         ", ".join(sorted(self.peers)) or "none")
+                self._ready.set()
                 tg.create_task(self._committer())
                 while True:
                     try:
@@ -242,6 +423,7 @@ class BlackboardServer:
             pass
         finally:
             sub.close()
+            watch.close()
             if token is not None:
                 token.undeclare()
 

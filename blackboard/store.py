@@ -4,8 +4,9 @@ Requires: a database path (or ``None``: SQLite's ``:memory:``, nothing survives 
 the in-process blackboard of ``blackboard.memory`` uses). Provides ``Store``:
 ``apply_put`` / ``apply_delete`` (last writer wins by timestamp, never an older value over a
 newer one; deletes leave a tombstone so a late older put cannot resurrect the key),
-``commit`` (one transaction for everything applied since the last commit, fsynced:
-``synchronous=FULL``), and ``match`` (the live entries under a key expression).
+``entries`` (all of them, tombstones included: a replica's sync), ``commit`` (one transaction for everything
+applied since the last commit, fsynced: ``synchronous=FULL``), and ``match`` (the live entries under a key
+expression).
 
 Everything is kept in memory too, so gets never touch the disk; SQLite is the durable log.
 """
@@ -97,6 +98,10 @@ class Store:
             self._db.execute("ROLLBACK")
             raise BlackboardError(f"commit to {self.path} failed: {err}") from None
         self._dirty.clear()
+
+    def entries(self) -> list[tuple[str, Entry]]:
+        """Every entry, tombstones included (what a replica hands a starting one)."""
+        return list(self._mem.items())
 
     def get(self, key: str) -> Entry | None:
         e = self._mem.get(key)

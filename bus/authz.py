@@ -150,9 +150,11 @@ def rights_for(p: Principal, k: Keys) -> Rights:
         # It re-publishes what it commits through the acknowledged put, and nothing else: the keys some role
         # may write that way (not postures: only the plant puts those).
         republished = (str(k.scenario()), str(k.all_states("order")), str(k.all_tasks()))
-        served = (k.everything(), str(k.blackboard_put()), str(k.blackboard_stats()))
+        # Its own replica queryable, and queries of the others' (only replicas query replicas).
+        served = (k.everything(), str(k.blackboard_put()), str(k.blackboard_stats()), k.blackboard_replica(p.id))
         return Rights(put=republished, declare_queryable=served, reply=(*reads,), serves=reads,
-                      liveliness_token=(k.alive("blackboard", p.id),), read_keys=reads, read_queries=read_queries)
+                      query=(k.all_blackboard_replicas(),), liveliness_token=(k.alive("blackboard", p.id),),
+                      read_keys=reads, read_queries=read_queries)
     if p.role == "launcher":
         return Rights(query=acked, acked_put=(str(k.scenario()),), read_keys=reads, read_queries=read_queries)
     if p.role == "viewer":

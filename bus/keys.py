@@ -28,6 +28,7 @@ Layout::
     fab/<site>/alive/<kind>/<id>                 liveliness token
     fab/<site>/@blackboard/{put,stats}           queryable of the blackboard (``@`` chunks are
                                                  verbatim: ``fab/<site>/**`` never matches them)
+    fab/<site>/@blackboard/replica/<id>          a blackboard replica's own queryable (replication, sync)
 """
 
 from __future__ import annotations
@@ -223,6 +224,14 @@ class Keys:
 
     def blackboard_stats(self) -> Key[BlackboardStats]:
         return Key(f"{self.prefix}/@blackboard/stats", BlackboardStats)
+
+    def blackboard_replica(self, server_id: str) -> str:
+        """The queryable of blackboard replica ``server_id`` that only other replicas query
+        (``blackboard.replica``: replication of acknowledged writes, the sync of a starting replica)."""
+        return f"{self.prefix}/@blackboard/replica/{check_id('blackboard id', server_id)}"
+
+    def all_blackboard_replicas(self) -> str:
+        return f"{self.prefix}/@blackboard/replica/*"
 
     # Selectors --------------------------------------------------------------------
     def everything(self) -> str:
