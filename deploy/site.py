@@ -2,8 +2,9 @@
 
 Requires: a site plan (``SitePlan``, TOML) naming the scenario, and for every host its router's endpoint and
 the processes it runs; the scenario file on every host. Provides, on the named host: its router (listening on
-the host's endpoint, linked to every other host's router), then its blackboard (if it holds one; once it is
-up, this host publishes the scenario on it), the plant, machines, robots and orders the plan gives it — each a
+the host's endpoint, linked to every other host's router), then its blackboard replica (if it holds one; once
+it is up, this host publishes the scenario on it — idempotently: a stored scenario equal to its own is left as
+it is), the plant, machines, robots and orders the plan gives it — each a
 client of this host's router with the other routers as fallback — supervised (a crashed process is restarted
 with the same id, ``RESTARTS`` times; not the plant) until a signal stops them all. ``--secure DIR`` runs all of
 it with TLS, per-process credentials and the ACL (``microfab secure init SCENARIO --site-plan SITE.toml``
@@ -16,12 +17,18 @@ Site plan::
     [[hosts]]
     name = "infra"
     router = "tls/10.0.0.1:7447"             # its router listens here; the others connect here
-    blackboard = "bb"                        # this host holds the blackboard (and publishes the scenario)
+    blackboard = "bb-a"                      # this host holds a blackboard replica (and publishes the scenario)
     [[hosts]]
     name = "floor"
     router = "tls/10.0.0.2:7447"
     plant = true
     robots = ["R1", "R2"]                    # or "all"; likewise machines, orders
+    [[hosts]]
+    name = "cell"
+    router = "tls/10.0.0.3:7447"
+    blackboard = "bb-b"                      # a second replica (blackboard/server.py: what it guarantees)
+    machines = "all"
+    orders = "all"
 """
 
 from __future__ import annotations
@@ -45,7 +52,7 @@ from bus.runtime import run_process
 from bus.session import BusSettings, load_secure
 from deploy.launcher import Launcher, ProcSpec, python_module_argv
 from deploy.router import _endpoint_host
-from fabcore.errors import LaunchError, ScenarioError
+from fabcore.errors import LaunchError, ScenarioError, StaleWrite
 from fabcore.scenario import Scenario, load_scenario
 
 log = logging.getLogger("microfab.host")
@@ -79,8 +86,11 @@ class SitePlan(BaseModel):
             raise ValueError(f"hosts must be named uniquely (got {names})")
         if sum(h.plant for h in self.hosts) != 1:
             raise ValueError("exactly one host runs the plant")
-        if not any(h.blackboard for h in self.hosts):
+        bbs = [h.blackboard for h in self.hosts if h.blackboard]
+        if not bbs:
             raise ValueError("some host must hold the blackboard")
+        if len(set(bbs)) != len(bbs):
+            raise ValueError(f"blackboard replicas must have distinct ids (got {bbs})")
         return self
 
     def host(self, name: str) -> HostPlan:
@@ -191,6 +201,25 @@ def router_spec(st: HostSettings) -> ProcSpec:
                                             "--id", st.name, *extra))
 
 
+async def publish_scenario(bb: Blackboard, scenario: Scenario) -> str:
+    """Store ``scenario`` unless the blackboard holds it already (every host with a replica publishes it, and a
+    restarted host again); a different stored scenario is replaced (logged). Returns the stored version."""
+    key = bb.keys.scenario()
+    try:
+        version = await bb.put_acked(key, scenario, expect=None)
+        log.info("published scenario %r (version %s)", scenario.name, version)
+        return version
+    except StaleWrite:
+        stored = await bb.get(key)
+    if stored is not None and stored.v == scenario:
+        log.info("scenario %r already published (version %s)", scenario.name, stored.timestamp)
+        return stored.timestamp or ""
+    version = await bb.put_acked(key, scenario)
+    log.warning("replaced the stored scenario %r with %r (version %s)", stored.v.name if stored else None,
+                scenario.name, version)
+    return version
+
+
 async def serve_host(st: HostSettings, *, poll_s: float = 0.5) -> int:
     """Start this host's processes, publish the scenario if it holds the blackboard, supervise until
     cancelled; everything is stopped on the way out."""
@@ -207,8 +236,7 @@ async def serve_host(st: HostSettings, *, poll_s: float = 0.5) -> int:
             for spec in host_specs(st, bus.keys):
                 await launcher.start(spec)
                 if spec.name == "blackboard":
-                    version = await Blackboard(bus).put_acked(bus.keys.scenario(), st.scenario)
-                    log.info("published scenario %r (version %s)", st.scenario.name, version)
+                    await publish_scenario(Blackboard(bus), st.scenario)
             log.info("host %s is up: %d processes", st.name, len(launcher.running))
             while True:
                 await launcher.revive()

@@ -67,3 +67,42 @@ def test_only_blackboards_declare_and_query_replica_keys() -> None:
         r = rights_for(p, k)
         for exprs in (r.declare_queryable, r.query, r.read_queries, r.put):
             assert not any(includes(e, mine) for e in exprs), (p, exprs)
+
+
+def test_every_replica_host_publishes_the_scenario_idempotently() -> None:
+    import asyncio
+    from pathlib import Path
+
+    from blackboard.client import Blackboard
+    from blackboard.memory import memory_blackboard
+    from bus.memory import MemoryNetwork
+    from deploy.site import publish_scenario
+    from fabcore.scenario import load_scenario
+
+    scenario = load_scenario(Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml")
+    other = scenario.model_copy(update={"name": "another"})
+
+    async def main() -> None:
+        net = MemoryNetwork()
+        async with memory_blackboard(net, scenario.site, server_id="bb-a"), net.bus(scenario.site) as bus:
+            bb = Blackboard(bus)
+            first = await publish_scenario(bb, scenario)
+            assert await publish_scenario(bb, scenario) == first  # left as it is
+            replaced = await publish_scenario(bb, other)
+            assert replaced != first
+            got = await bb.get(bus.keys.scenario())
+            assert got is not None and got.v.name == "another"
+
+    asyncio.run(asyncio.wait_for(main(), 30))
+
+
+def test_a_site_plan_refuses_two_replicas_with_one_id() -> None:
+    from deploy.site import SitePlan
+
+    hosts = [{"name": "a", "router": "tcp/10.0.0.1:7447", "blackboard": "bb", "plant": True},
+             {"name": "b", "router": "tcp/10.0.0.2:7447", "blackboard": "bb"}]
+    with pytest.raises(ValidationError, match="distinct ids"):
+        SitePlan.model_validate({"scenario": "x.toml", "hosts": hosts})
+    hosts[1]["blackboard"] = "bb-b"
+    plan = SitePlan.model_validate({"scenario": "x.toml", "hosts": hosts})
+    assert [h.blackboard for h in plan.hosts] == ["bb", "bb-b"]
