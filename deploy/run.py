@@ -3,8 +3,9 @@
 Requires: a scenario file (default ``scenarios/paper.toml``). Provides: router, blackboard, plant
 and every machine, robot and order started as separate OS processes (each waited for by its
 liveliness token), the scenario published on the blackboard, a recording of the run (postures,
-commands, NMPC solve times, events, final task and order records), progress lines (orders and
-tasks done, simulated time, real-time factor), everything stopped at the end, and the report in
+commands, NMPC solve times, events, final task and order records), progress (deploy/progress.py: a
+live display on a terminal, log lines otherwise — orders and tasks done of fixed totals, simulated time,
+real-time factor, min R_ij so far), everything stopped at the end, a summary table, and the report in
 DIR (deploy/report.py): the Gantt chart, trajectories, R_ij(t) against δ, inputs against their
 limits, metrics.json and the events log. Exit code 1 if any order failed or any process crashed.
 """
@@ -20,6 +21,7 @@ import socket
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from blackboard.client import Blackboard
 from bus.bridge import Bus
@@ -29,6 +31,9 @@ from bus.session import BusSettings
 from deploy.launcher import Launcher, ProcSpec, Running, python_module_argv
 from fabcore.errors import LaunchError
 from fabcore.scenario import Scenario, load_scenario
+
+if TYPE_CHECKING:
+    from deploy.progress import RunProgress
 
 log = logging.getLogger("microfab.run")
 
@@ -219,8 +224,11 @@ async def run_cell(settings: RunSettings) -> int:
                 argv=python_module_argv("order", "--id", oid, *common, "--scenario", scen))) for oid in orders))
             log.info("cell up: %d machines, %d robots, %d orders", len(scenario.machines), len(scenario.robots),
                      len(orders))
-            failure = await _supervise(launcher, bus, bb, recorder, orders, settings, t_wall0,
-                                       tasks_total=_tasks_total(scenario))
+            from deploy.progress import RunProgress
+
+            async with RunProgress(bus, log, orders_total=len(orders), tasks_total=_tasks_total(scenario),
+                                   delta_m=scenario.delta_m, progress_every_s=settings.progress_every_s) as progress:
+                failure = await _supervise(launcher, bus, bb, recorder, orders, settings, t_wall0, progress=progress)
             if view is not None:
                 await view.stop()
                 view = None
@@ -256,7 +264,9 @@ async def run_cell(settings: RunSettings) -> int:
         log.error("run failed: %s", failure)
     metrics = write_report(out)
     log.info("report written to %s (ok=%s)", out, metrics.ok)
-    print(metrics.summary(), flush=True)  # the console ends with the run's summary and verdict
+    from deploy.progress import print_summary
+
+    print_summary(metrics)  # the console ends with the run's summary table and verdict
     if ok and not metrics.ok:
         log.error("the run is not ok: %s", "; ".join(metrics.verdict or metrics.notes))
     return 0 if ok and metrics.ok else EXIT_FAILED
@@ -269,11 +279,10 @@ def _tasks_total(scenario: Scenario) -> int:
 
 
 async def _supervise(launcher: Launcher, bus: Bus, bb: Blackboard, recorder: Recorder, orders: list[str],
-                     settings: RunSettings, t_wall0: float, *, tasks_total: int) -> str:
+                     settings: RunSettings, t_wall0: float, *, progress: RunProgress) -> str:
     """Until every order process exited; returns a failure description or ''."""
     order_procs = [r for r in launcher.running if r.spec.name.startswith("order-")]
     essential = [r for r in launcher.running if r.spec.essential]
-    last_progress = 0.0
 
     def final(r: Running) -> bool:  # exited, and not to be restarted
         return r.proc.returncode is not None and not (r.crashed and r.restarts < r.spec.max_restarts)
@@ -294,14 +303,12 @@ async def _supervise(launcher: Launcher, bus: Bus, bb: Blackboard, recorder: Rec
             return f"wall-clock limit {settings.max_wall_s} s reached"
         if settings.max_sim_s is not None and recorder.t_s > settings.max_sim_s:
             return f"simulated-time limit {settings.max_sim_s} s reached"
-        if wall - last_progress >= settings.progress_every_s:
-            last_progress = wall
+        if progress.due(wall):
             tasks = await bb.get_many(bus.keys.all_tasks(), TaskRecord)
             done = sum(1 for t in tasks.values() if t.v.status in ("delivered", "done"))
             orders_done = sum(1 for r in order_procs if r.proc.returncode == 0)
-            log.info("t=%.1f s sim, %.1f s wall (rtf %.1f): orders %d/%d done, tasks %d/%d done",
-                     recorder.t_s, wall, recorder.t_s / max(wall, 1e-9), orders_done, len(orders), done,
-                     max(tasks_total, len(tasks)))
+            progress.show(sim_s=recorder.t_s, wall_s=wall, orders_done=orders_done, tasks_done=done,
+                          tasks_seen=len(tasks))
         await asyncio.sleep(0.2)
 
 
