@@ -17,9 +17,9 @@ What is in it (entity paths; every time on the timeline ``TIMELINE``, in simulat
     cell/floor                the floor's outline (static)
     cell/walls, cell/stations boxes, labelled (static); cell/docks: a point per dock, labelled (static)
     cell/machines/<id>        the machine's box, coloured by its state (idle, busy, ...)
-    cell/robots/<id>          the robot: its position (radius: the chassis), labelled with its status
-    cell/robots/<id>/heading  an arrow along its yaw
-    cell/robots/<id>/delta    the δ/2 circle (two circles touch at R_ij = δ)
+    cell/robots/<id>          the robot: its position (Points3D, radius: the chassis; labelled with its status),
+                              an arrow along its yaw (Arrows3D) and the δ/2 circle (LineStrips3D: two circles
+                              touch at R_ij = δ)
     cell/robots/<id>/path, /trajectory, /prediction   the planned grid path, the long-term trajectory R*, the
                               NMPC prediction Q* (cleared when the robot deletes them)
     gantt/<robot or machine>  the task chart: one lane per robot and machine (StateChange: "travel IN1 → M2",
@@ -30,7 +30,8 @@ What is in it (entity paths; every time on the timeline ``TIMELINE``, in simulat
     log                       every task transition and robot, machine and order status change (TextLog)
     plots/separation/min_r_ij the smallest robot-robot distance R_ij, and plots/separation/delta: δ
     plots/<q>/<robot id>      v_mps, omega_radps, a_x_mps2 (dv/dt between postures, unsmoothed), a_y_mps2 (v ω)
-    plots/<q>/<robot id>/limit   ± the robot's limit of that quantity (scenario: robots[].limits)
+    plots/<q>/<robot id>/limit   ± the robot's limit of that quantity (scenario: robots[].limits), a point every
+                              LIMITS_EVERY_S and at the robot's last posture
 """
 
 from __future__ import annotations
@@ -78,6 +79,9 @@ STATION_RGBA = {"input": 0x3C9D5DFF, "output": 0xC9743AFF}
 WALL_RGBA = 0x555A60FF
 FLOOR_RGBA = 0xC9C6B8FF
 CIRCLE_SEGMENTS = 48
+_UNIT_CIRCLE = [(math.cos(2 * math.pi * i / CIRCLE_SEGMENTS), math.sin(2 * math.pi * i / CIRCLE_SEGMENTS))
+                for i in range(CIRCLE_SEGMENTS + 1)]
+LIMITS_EVERY_S = 1.0  # simulated seconds between two points of a limit's (flat) line
 # Quantities plotted per robot against their limits: (entity name, limit field of RobotLimits).
 LIMITED = (("v_mps", "v_max_mps"), ("omega_radps", "omega_max_radps"), ("a_x_mps2", "a_x_max_mps2"),
            ("a_y_mps2", "a_y_max_mps2"))
@@ -139,6 +143,7 @@ class RerunSink:
         self._now_s = 0.0
         self._separation = SeparationTracker()
         self._last_motion: dict[str, tuple[float, float]] = {}  # robot -> (t_s, v_mps) of its last posture
+        self._limits_at: dict[str, float] = {}  # robot ("": δ) -> when its limit lines were last extended
         self._status: dict[str, str] = {}  # robot -> its status (the robot's label)
         self._tasks: dict[str, TaskRecord] = {}
         self._history_seen: dict[str, int] = {}
@@ -214,39 +219,42 @@ class RerunSink:
         self.logged["posture"] += 1
         rid = p.robot_id
         self._at(p.t_s)
-        col = rgba(self._colour.get(rid, PALETTE[len(self._colour) % len(PALETTE)]))
+        col = _c([rgba(self._colour.get(rid, PALETTE[len(self._colour) % len(PALETTE)]))])
         body_r = self._scenario.robot_body.chassis_radius_m if self._scenario is not None else 0.15
         status = self._status.get(rid)
-        base = f"cell/robots/{rid}"
-        self._log(base, rr.Points3D([(p.x_m, p.y_m, 0.0)], radii=[body_r], colors=_c([col]),
-                                    labels=[f"{rid} {status}" if status else rid]))
-        self._log(f"{base}/heading", rr.Arrows3D(
-            origins=[(p.x_m, p.y_m, 0.0)],
-            vectors=[(1.6 * body_r * math.cos(p.yaw_rad), 1.6 * body_r * math.sin(p.yaw_rad), 0.0)],
-            colors=_c([0x111111FF])))
+        body = [rr.Points3D([(p.x_m, p.y_m, 0.0)], radii=[body_r], colors=col,
+                            labels=[f"{rid} {status}" if status else rid]),
+                rr.Arrows3D(origins=[(p.x_m, p.y_m, 0.0)], colors=_c([0x111111FF]),
+                            vectors=[(1.6 * body_r * math.cos(p.yaw_rad), 1.6 * body_r * math.sin(p.yaw_rad), 0.0)])]
         if self._scenario is not None:
             r = self._scenario.delta_m / 2
-            ring = [(p.x_m + r * math.cos(a), p.y_m + r * math.sin(a), 0.0)
-                    for a in (2 * math.pi * i / CIRCLE_SEGMENTS for i in range(CIRCLE_SEGMENTS + 1))]
-            self._log(f"{base}/delta", rr.LineStrips3D([ring], colors=_c([col])))
-        # v, ω, a_x, a_y against the limits
+            body.append(rr.LineStrips3D([[(p.x_m + r * c, p.y_m + r * s, 0.0) for c, s in _UNIT_CIRCLE]], colors=col))
+        self._log(f"cell/robots/{rid}", *body)  # one call: rerun's logging costs per call, and this is per tick
+        # v, ω, a_x, a_y against the limits (the limits once per LIMITS_EVERY_S and at the end: a flat line)
         prev = self._last_motion.get(rid)
         self._last_motion[rid] = (p.t_s, p.v_mps)
         values: dict[str, float] = {"v_mps": p.v_mps, "omega_radps": p.omega_radps, "a_y_mps2": p.v_mps * p.omega_radps}
         if prev is not None and p.t_s > prev[0]:
             values["a_x_mps2"] = (p.v_mps - prev[1]) / (p.t_s - prev[0])
-        limits = self._limits(rid)
-        for q, field in LIMITED:
-            if q in values:
-                self._log(f"plots/{q}/{rid}", rr.Scalars([values[q]]))
-            if limits is not None:
-                lim = float(getattr(limits, field))
-                self._log(f"plots/{q}/{rid}/limit", rr.Scalars([lim, -lim]))
+        for q, v in values.items():
+            self._log(f"plots/{q}/{rid}", rr.Scalars([v]))
+        if p.t_s - self._limits_at.get(rid, -math.inf) >= LIMITS_EVERY_S:
+            self._log_limits(rid, p.t_s)
         sample = self._separation.update(p)
         if sample is not None:
             self._log("plots/separation/min_r_ij", rr.Scalars([sample.r_m]))
-            if self._scenario is not None:
+            if self._scenario is not None and sample.t_s - self._limits_at.get("", -math.inf) >= LIMITS_EVERY_S:
+                self._limits_at[""] = sample.t_s
                 self._log("plots/separation/delta", rr.Scalars([self._scenario.delta_m]))
+
+    def _log_limits(self, rid: str, t_s: float) -> None:
+        limits = self._limits(rid)
+        if limits is None:
+            return
+        self._limits_at[rid] = t_s
+        for q, field in LIMITED:
+            lim = float(getattr(limits, field))
+            self._log(f"plots/{q}/{rid}/limit", self._rr.Scalars([lim, -lim]))
 
     def _limits(self, rid: str) -> RobotLimits | None:
         if self._scenario is None:
@@ -370,6 +378,10 @@ class RerunSink:
         """Flush the recording into its file (idempotent) and say what it holds."""
         if not self._closed:
             self._closed = True
+            for rid, (t_s, _) in self._last_motion.items():  # the limit lines reach the last posture
+                if self._limits_at.get(rid) != t_s:
+                    self._at(t_s)
+                    self._log_limits(rid, t_s)
             self._rec.flush()
             self._rec.disconnect()
         robots = sorted(self._last_motion) if self._scenario is None else \

@@ -8,6 +8,7 @@ assertions compare what rerun read back with what was published."""
 from __future__ import annotations
 
 import asyncio
+import math
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -83,13 +84,20 @@ def check_cell(rrd: Rrd, scenario: Scenario, postures: list[Posture], tasks: dic
         for (t_want, x_want, y_want), (t_got, x_got, y_got) in zip(mine, got, strict=True):
             assert t_got == pytest.approx(t_want, abs=1e-6)
             assert (x_got, y_got) == pytest.approx((x_want, y_want), abs=1e-5)  # float32 in rerun
-        for leaf in ("heading", "delta"):
-            assert len(rrd.series(f"/cell/robots/{r.id}/{leaf}", {"heading": "Arrows3D:vectors",
-                                                                   "delta": "LineStrips3D:strips"}[leaf])) == len(mine)
+        heading = rrd.series(f"/cell/robots/{r.id}", "Arrows3D:vectors")
+        assert len(heading) == len(mine)
+        yaw = [p.yaw_rad for p in sorted(postures, key=lambda p: p.t_s) if p.robot_id == r.id]
+        assert [math.atan2(v[0][1], v[0][0]) for _, v in heading] == pytest.approx(yaw, abs=1e-5)
+        circles = rrd.series(f"/cell/robots/{r.id}", "LineStrips3D:strips")
+        assert len(circles) == len(mine)
+        x0, y0 = mine[0][1], mine[0][2]
+        radii = [math.hypot(px - x0, py - y0) for px, py, _ in circles[0][1][0]]
+        assert radii == pytest.approx([scenario.delta_m / 2] * len(radii), abs=1e-5)
         v = rrd.series(f"/plots/v_mps/{r.id}", "Scalars:scalars")
         assert [x[1][0] for x in v] == pytest.approx([p.v_mps for p in postures if p.robot_id == r.id])
         limit = rrd.series(f"/plots/v_mps/{r.id}/limit", "Scalars:scalars")
         assert limit[0][1] == pytest.approx([r.limits.v_max_mps, -r.limits.v_max_mps])
+        assert limit[0][0] == pytest.approx(mine[0][0]) and limit[-1][0] == pytest.approx(mine[-1][0])
         assert rrd.series(f"/plots/a_x_mps2/{r.id}", "Scalars:scalars")
     # R_ij: one sample per tick where both robots have a posture of that time, against δ
     sep = rrd.series("/plots/separation/min_r_ij", "Scalars:scalars")
