@@ -165,6 +165,7 @@ class HostSettings:
     db: Path = Path("blackboard.sqlite3")
     max_rtf: float = 20.0
     log_level: str = "INFO"
+    agents_wait_s: float = 600.0  # the plant waits this long for every agent: the hosts of a site start one by one
 
 
 def host_specs(st: HostSettings, keys: Keys) -> list[ProcSpec]:
@@ -183,7 +184,8 @@ def host_specs(st: HostSettings, keys: Keys) -> list[ProcSpec]:
     if a.host.plant:
         specs.append(ProcSpec(name="plant", ready_key=keys.alive("plant", "plant"),
                               argv=python_module_argv("plant", *common, *scen, "--max-rtf", str(st.max_rtf),
-                                                      "--wait-for-robots")))
+                                                      "--wait-for-agents", "--wait-for-agents-s",
+                                                      str(st.agents_wait_s))))
     for kind, ids in (("machine", a.machines), ("robot", a.robots), ("order", a.orders)):
         for aid in ids:
             specs.append(ProcSpec(name=f"{kind}-{aid}", ready_key=keys.alive(kind, aid), essential=kind == "machine",
@@ -252,7 +254,7 @@ def _host(args: argparse.Namespace) -> int:
     plan, scenario = load_plan(args.site_plan)
     plan.host(args.name)
     st = HostSettings(plan=plan, scenario=scenario, name=args.name, secure=args.secure, db=args.db,
-                      max_rtf=args.max_rtf, log_level=args.log_level)
+                      max_rtf=args.max_rtf, log_level=args.log_level, agents_wait_s=args.agents_wait_s)
     return run_process(lambda: serve_host(st), name=f"host {args.name}")
 
 
@@ -266,5 +268,7 @@ def build_subcommands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
                    help="TLS + credentials + ACL from DIR (microfab secure init --site-plan SITE.toml)")
     p.add_argument("--db", type=Path, default=Path("blackboard.sqlite3"), help="the blackboard's SQLite file")
     p.add_argument("--max-rtf", type=float, default=20.0, help="the plant's cap on simulated/wall speed")
+    p.add_argument("--agents-wait-s", type=float, default=600.0, metavar="S",
+                   help="how long the plant waits for every agent of the site (the hosts start one by one)")
     p.add_argument("--log-level", default="INFO")
     p.set_defaults(func=_host, proc="host")
