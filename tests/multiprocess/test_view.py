@@ -5,6 +5,7 @@ both robots. Also: what the page reads (``/state.json``) while synthetic traffic
 from __future__ import annotations
 
 import asyncio
+import importlib.util
 import json
 import os
 import shutil
@@ -111,6 +112,14 @@ def test_the_live_view_in_headless_chromium_while_the_paper_cell_runs(tmp_path: 
 
     monkeypatch.setattr(deploy.inprocess, "MemoryNetwork", Network)
     shot = tmp_path / "view.png"
+    rrd_path = tmp_path / "view.rrd"
+    sinks: list[Any] = []
+    if importlib.util.find_spec("rerun") is None and os.environ.get("CI"):
+        pytest.fail("rerun-sdk is not installed (.ci/run installs the [view] extra)")
+    if importlib.util.find_spec("rerun") is not None:  # the [view] extra: the view records what it sees
+        from deploy.rrd import RerunSink
+
+        sinks.append(RerunSink(rrd_path))
 
     async def main() -> dict[str, Any]:
         cell = asyncio.create_task(run_in_process(scenario, settings=InProcessSettings(max_rtf=5.0)))
@@ -119,7 +128,7 @@ def test_the_live_view_in_headless_chromium_while_the_paper_cell_runs(tmp_path: 
                 await asyncio.sleep(0.05)
             async with nets[0].bus(scenario.site) as vb:
                 # the in-process tier hands the scenario to its agents (no blackboard copy): `microfab view --scenario`
-                view = LiveView(vb, settings=ViewSettings(port=0), scenario=scenario)
+                view = LiveView(vb, settings=ViewSettings(port=0), scenario=scenario, sinks=sinks)
                 await view.start()
                 try:
                     async with asyncio.timeout(240):  # until both robots drive
@@ -134,6 +143,8 @@ def test_the_live_view_in_headless_chromium_while_the_paper_cell_runs(tmp_path: 
                     return await asyncio.to_thread(fetch_state, view.url)
                 finally:
                     await view.stop()
+                    for sink in sinks:
+                        sink.close()
         finally:
             cell.cancel()
             with pytest.raises(asyncio.CancelledError):
@@ -157,11 +168,35 @@ def test_the_live_view_in_headless_chromium_while_the_paper_cell_runs(tmp_path: 
     x_m = {rid: state["robots"][rid]["posture"]["x_m"] for rid in ROBOT_RGB}
     if abs(x_m["R1"] - x_m["R2"]) > 1.0:  # clearly apart (they move between the shot and this read)
         assert (xs_px["R1"] < xs_px["R2"]) == (x_m["R1"] < x_m["R2"]), (xs_px, x_m)
+    if sinks:
+        check_rrd_of_the_cell(rrd_path, scenario, state)
+
+
+def check_rrd_of_the_cell(path: Path, scenario: Any, state: dict[str, Any]) -> None:
+    """The rerun recording the view made of the real cell (read back with rerun's reader): the floor, every robot
+    driving within it, their NMPC predictions, the machines and every task the page showed."""
+    from tests.unit.test_rrd import Rrd
+
+    rrd = Rrd(path)
+    assert "/cell/floor" in rrd.static
+    assert rrd.entities("/cell/machines/") == {f"/cell/machines/{m.id}" for m in scenario.machines}
+    w, h = scenario.floor.width_m, scenario.floor.height_m
+    for r in scenario.robots:
+        track = rrd.series(f"/cell/robots/{r.id}", "Points3D:positions")
+        assert len(track) > 10, r.id
+        times = [t for t, _ in track]
+        assert times == sorted(times)
+        assert all(0 <= p[0][0] <= w and 0 <= p[0][1] <= h for _, p in track), r.id
+        assert max(abs(v[0]) for _, v in rrd.series(f"/plots/v_mps/{r.id}", "Scalars:scalars")) > 0.05
+    assert any(rrd.series(f"/cell/robots/{r.id}/prediction", "LineStrips3D:strips") for r in scenario.robots)
+    assert {f"/tasks/{t}" for t in state["tasks"]} <= rrd.entities("/tasks/")
+    assert rrd.series("/plots/separation/min_r_ij", "Scalars:scalars")
 
 
 @pytest.mark.timeout(120)
-def test_microfab_view_serves_what_the_bus_carries(cell: Cell) -> None:
-    """`microfab view --connect` as its own process on a zenoh router: the page's state follows the puts."""
+def test_microfab_view_serves_what_the_bus_carries(cell: Cell, tmp_path: Path) -> None:
+    """`microfab view --connect … --rrd` as its own process on a zenoh router: the page's state follows the puts,
+    and on Ctrl-C the rerun recording holds them (when rerun-sdk, the [view] extra, is installed)."""
     import signal
     import time
     import urllib.error
@@ -171,7 +206,10 @@ def test_microfab_view_serves_what_the_bus_carries(cell: Cell) -> None:
     from tests.conftest import free_port, run
 
     port = free_port()
-    proc = cell.spawn("view", "view", "--connect", cell.endpoint, "--site", cell.site, "--port", str(port))
+    rrd = tmp_path / "view.rrd"
+    with_rrd = importlib.util.find_spec("rerun") is not None or bool(os.environ.get("CI"))
+    proc = cell.spawn("view", "view", "--connect", cell.endpoint, "--site", cell.site, "--port", str(port),
+                      *(["--rrd", str(rrd)] if with_rrd else []))
     url = f"http://127.0.0.1:{port}/"
     scenario = load_scenario(REPO / "scenarios" / "paper.toml").model_copy(update={"site": cell.site})
 
@@ -200,3 +238,10 @@ def test_microfab_view_serves_what_the_bus_carries(cell: Cell) -> None:
     proc.popen.send_signal(signal.SIGINT)
     assert proc.popen.wait(20) == 0, proc.log()
     assert "Traceback" not in proc.log()
+    if with_rrd:
+        from tests.unit.test_rrd import Rrd
+
+        assert f"rerun recording {rrd}" in proc.log()
+        rec = Rrd(rrd)
+        assert "/cell/floor" in rec.static
+        assert rec.entities("/cell/machines/") == {f"/cell/machines/{m.id}" for m in scenario.machines}
