@@ -8,11 +8,17 @@ library's HTTP server and a browser. Provides:
   every robot's posture, planned path, long-term trajectory, NMPC prediction and state, machine and order
   states, the task records (the page draws their Gantt chart) and the minimum robot-robot distance R_ij over
   time (against δ);
-- ``LiveView(bus, host=..., port=...)``: ``await start()`` / ``await stop()`` (in-process, e.g. next to
+- ``SeparationTracker``: min R_ij over time from a stream of postures (the page's chart, the rerun recording's
+  series, ``microfab run``'s progress);
+- ``CellSink`` and ``apply_sample(sink, keys, key, value)``: what follows the cell's samples, and the one dispatch
+  of a sample (or a delete) to it — ``ViewState`` and ``deploy.rrd.RerunSink`` are sinks;
+- ``LiveView(bus, host=..., port=..., sinks=...)``: ``await start()`` / ``await stop()`` (in-process, e.g. next to
   ``microfab run``'s cell) or ``await run()``; serves the page on ``url``:
   ``/`` the page (``deploy/view.html``: a canvas drawn by its own script, polling ``/state.json`` every
-  ``POLL_MS``), ``/state.json``;
-- ``build_subcommands``: ``microfab view``.
+  ``POLL_MS``), ``/state.json``; every sample its state takes also goes to each of ``sinks`` (with sinks it
+  subscribes to postures, paths, trajectories and predictions in order, not just the latest of each);
+- ``build_subcommands``: ``microfab view`` (``--rrd OUT.rrd``: a rerun recording of what it sees;
+  ``--recording FILE.mcap --rrd OUT.rrd``: a recording converted, no bus; deploy/rrd.py).
 
 Why a page of our own rather than rerun's web viewer: rerun's viewer is a WebGPU/WebGL2 application; the page
 here is a 2-D canvas, which every browser draws (headless Chromium included, with no GPU), needs no extra
@@ -70,7 +76,7 @@ def _dump(msg: BaseModel) -> dict[str, Any]:
 
 @dataclass(frozen=True, slots=True)
 class SeparationSample:
-    """The smallest robot-robot distance R_ij at ``t_s`` and the pair (``"R1-R2"``) it is between."""
+    """The smallest robot-robot distance R_ij at ``t_s`` and the pair it is between (``"R1-R2"``: ids sorted)."""
 
     t_s: float
     r_m: float
@@ -98,7 +104,7 @@ class SeparationTracker:
             for b, pb in pts[i + 1:]:
                 d = math.hypot(pa.x_m - pb.x_m, pa.y_m - pb.y_m)
                 if d < best[0]:
-                    best = (d, f"{a}-{b}")
+                    best = (d, "-".join(sorted((a, b))))
         self._last_t_s = t_s
         return SeparationSample(t_s=t_s, r_m=best[0], pair=best[1])
 
@@ -120,9 +126,17 @@ class CellSink(Protocol):
     def drop(self, what: str, entity: str, leaf: str | None = None) -> None: ...
 
 
+#: The ``CellSink`` method that takes each model (a key's model: ``bus.messages.KEY_SPECS``).
+_SETTERS: dict[type[BaseModel], str] = {
+    Scenario: "set_scenario", Clock: "set_clock", Posture: "set_posture", PathMsg: "set_path",
+    TrajectoryMsg: "set_trajectory", PredictionMsg: "set_prediction", RobotState: "set_robot_state",
+    MachineState: "set_machine", OrderState: "set_order", TaskRecord: "set_task",
+}
+
+
 def apply_sample(sink: CellSink, keys: Keys, key: str, value: BaseModel | None) -> bool:
     """Hand one sample (``value`` None: a delete) of ``key`` to ``sink``; False for what a sink does not follow
-    (other keys, a delete of anything but a task or a robot's path/trajectory/prediction)."""
+    (other keys, a delete of anything but a task or a robot's leaf: path, trajectory, prediction, ...)."""
     if value is None:
         try:
             parsed = keys.parse(key)
@@ -135,28 +149,10 @@ def apply_sample(sink: CellSink, keys: Keys, key: str, value: BaseModel | None) 
         else:
             return False
         return True
-    if isinstance(value, Posture):
-        sink.set_posture(value)
-    elif isinstance(value, Clock):
-        sink.set_clock(value)
-    elif isinstance(value, PathMsg):
-        sink.set_path(value)
-    elif isinstance(value, TrajectoryMsg):
-        sink.set_trajectory(value)
-    elif isinstance(value, PredictionMsg):
-        sink.set_prediction(value)
-    elif isinstance(value, RobotState):
-        sink.set_robot_state(value)
-    elif isinstance(value, MachineState):
-        sink.set_machine(value)
-    elif isinstance(value, OrderState):
-        sink.set_order(value)
-    elif isinstance(value, TaskRecord):
-        sink.set_task(value)
-    elif isinstance(value, Scenario):
-        sink.set_scenario(value)
-    else:
+    setter = _SETTERS.get(type(value))
+    if setter is None:
         return False
+    getattr(sink, setter)(value)
     return True
 
 

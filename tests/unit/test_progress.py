@@ -102,6 +102,11 @@ def test_separation_watch_takes_a_sample_once_every_robot_reported() -> None:
     assert w.min_m is None  # one robot: no pair yet
     w.take(Posture(robot_id="R2", k=0, t_s=0.0, x_m=3.0, y_m=4.0, yaw_rad=0.0, v_mps=0.0, omega_radps=0.0))
     assert w.min_m == pytest.approx(5.0) and w.pair == "R1-R2"
+    w = SeparationWatch(bus=None)  # type: ignore[arg-type]
+    for rid in ("R2", "R1"):  # the pair is named by sorted ids, whoever reported first
+        w.take(Posture(robot_id=rid, k=0, t_s=0.0, x_m=0.0, y_m=float(rid == "R1"), yaw_rad=0.0, v_mps=0.0,
+                       omega_radps=0.0))
+    assert w.min_m == pytest.approx(1.0) and w.pair == "R1-R2"
 
 
 def test_the_summary_table_of_a_clean_and_of_a_failed_run(tmp_path: Path) -> None:
