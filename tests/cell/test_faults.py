@@ -68,19 +68,21 @@ def test_one_fault_on_the_paper_scenario(paper: Scenario, tmp_path: Path, target
             print(f"attempt 1 failed (retrying once): {err}")
 
 
+RANDOM_RUNS = int(os.environ.get("MICROFAB_FAULT_RUNS", "10"))
+
+
 @pytest.mark.slow
-@pytest.mark.skipif(os.environ.get("MICROFAB_FAULT_SOAK") != "1",
-                    reason="soak: set MICROFAB_FAULT_SOAK=1 (ten runs, ~10 min; not in CI's time budget)")
-@pytest.mark.timeout(660 * 10)
+@pytest.mark.timeout(660 * RANDOM_RUNS)
 def test_faults_at_random_moments(paper: Scenario, tmp_path: Path) -> None:
-    """Ten runs, each one fault of the matrix at a random simulated time; the seed is printed to replay."""
+    """Ten runs (``MICROFAB_FAULT_RUNS``), each one fault of the matrix at a random simulated time; the seed is
+    printed to replay (``MICROFAB_FAULT_SEED``)."""
     seed = int(os.environ.get("MICROFAB_FAULT_SEED", random.SystemRandom().randrange(1_000_000)))
     print(f"MICROFAB_FAULT_SEED={seed}")
     rng = random.Random(seed)
-    for i in range(10):
+    for i in range(RANDOM_RUNS):
         target, action, duration_s = rng.choice(MATRIX)
         at = rng.uniform(5.0, 80.0)
-        print(f"run {i}: {action} {target} at t={at:.1f} s")
+        print(f"run {i}: {action} {target} at t={at:.1f} s (MICROFAB_FAULT_SEED={seed})")
         res = run_cell(paper, faults=[Fault(at_sim_s=at, target=target, action=action, duration_s=duration_s)],
                        db_path=tmp_path / f"bb{i}.sqlite3")
         assert_cell_ok(res)

@@ -64,16 +64,8 @@ def test_paper_scenario_completes_safely(tmp_path: Path) -> None:
         assert (out / png).stat().st_size > 10_000
 
 
-@pytest.mark.timeout(1560)  # the run's own limit (1500 s) plus the report
-def test_cell_scenario_completes(tmp_path: Path) -> None:
-    scen = REPO / "scenarios" / "cell.toml"
-    out = tmp_path / "cell"
-    res = microfab_run(scen, out, timeout_s=1500)
-    assert res.returncode == 0, res.stderr[-4000:]
-    m = load(out, "metrics.json")
-    assert m["ok"] and m["all_orders_done"] and m["tasks"]["awarded_once"]
-    assert m["contacts"]["robot_robot"] == 0
-    check_capabilities(scen, load(out, "tasks.json"))
+# scenarios/cell.toml on real processes: tests/multiprocess/test_faults.py (the run has a robot and the blackboard
+# killed on the way, and must still end ok).
 
 
 @pytest.mark.timeout(960)

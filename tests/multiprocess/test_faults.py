@@ -1,11 +1,14 @@
 """The fault matrix on real processes (`microfab run`, zenoh over loopback TCP): in one run of
 ``scenarios/paper.toml`` each process kind — a robot carrying a part, a machine processing one, the order, the
 plant, the blackboard and the router — suffers the same fault, one after another (each once the previous victim
-is back). Three runs, one per fault:
+is back), a random 0-2 s after the victim is found (seeded: ``MICROFAB_FAULT_SEED``, printed). Three runs, one
+per fault:
 
 - ``kill``: kill -9; the launcher restarts it after 1 s (deploy/run.py's restart policy);
 - ``kill-restart-3s``: kill -9; restarted after 3 s (``--restart-delay-s 3``);
 - ``stop-5s``: SIGSTOP, 5 s, SIGCONT (a paused process: its lease may lapse, its work must not be lost).
+
+And ``scenarios/cell.toml`` (6 robots) with a robot carrying a part and then the blackboard killed.
 
 Each run must end ok (exit 0: every order done, no contact, separation >= δ, no limit violation, no crash left
 unrestarted) with the run's invariants over the final blackboard (deploy/invariants.py), and every fault must
@@ -17,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import random
 import signal
 import sqlite3
 import subprocess
@@ -76,8 +80,13 @@ def children(pid: int) -> dict[str, int]:
     return roles
 
 
-async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, log: Log) -> None:
-    settings = BusSettings(site="demo", mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, log: Log,
+                           kinds: tuple[str, ...] = KINDS, rng: random.Random | None = None,
+                           site: str = "demo") -> None:
+    """Fault each of ``kinds`` in turn (``mode``), each once the previous victim is back; with ``rng``, each
+    fault comes a random 0-2 s of wall time after its victim was found (a robot carrying, a machine processing)."""
+    rng = rng or random.Random(0)
+    settings = BusSettings(site=site, mode="client", connect=(f"tcp/127.0.0.1:{port}",))
     async with Bus.open(settings) as bus:
         k = bus.keys
         records: dict[str, TaskRecord] = {}
@@ -110,7 +119,7 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
 
         followers = [asyncio.create_task(follow_tasks()), asyncio.create_task(follow_clock())]
         try:
-            for kind in KINDS:
+            for kind in kinds:
                 if kind == "robot":
                     victim = f"robot {await until(carrying_robot, 'robot carrying a part')}"
                 elif kind == "machine":
@@ -120,6 +129,7 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
                 else:
                     victim = kind
                 pid = (await until(lambda v=victim: children(proc.pid).get(v), f"process {victim}", 60.0))
+                await asyncio.sleep(rng.uniform(0.0, 2.0))
                 alive_key = (k.alive("router", "router") if kind == "router" else
                              k.alive("blackboard", "bb") if kind == "blackboard" else
                              k.alive("plant", "plant") if kind == "plant" else
@@ -144,29 +154,31 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
                 f.cancel()
 
 
-@pytest.mark.timeout(1500)
-@pytest.mark.parametrize("mode", ["kill", "kill-restart-3s", "stop-5s"])
-def test_every_process_kind_survives_the_fault(mode: str, tmp_path: Path) -> None:
-    scen_path = REPO / "scenarios" / "paper.toml"
-    out = tmp_path / mode
+def faulted_run(scen_path: Path, out: Path, mode: str, kinds: tuple[str, ...], *extra: str,
+                bound_s: float = 900.0) -> None:
+    """``microfab run`` of ``scen_path`` with ``kinds`` faulted one after another (``mode``); then every check of
+    the module docstring."""
     port = free_port()
     proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", str(scen_path), "--out", str(out),
-                             "--port", str(port), "--max-rtf", "0.7", "--restart-delay-s", str(RESTART_DELAY_S[mode])],
+                             "--port", str(port), "--restart-delay-s", str(RESTART_DELAY_S[mode]), *extra],
                             cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     log = Log()
     err = ""
+    seed = int(os.environ.get("MICROFAB_FAULT_SEED", random.SystemRandom().randrange(1_000_000)))
+    print(f"faults {mode} of {', '.join(kinds)} at random moments: MICROFAB_FAULT_SEED={seed}")
     try:
         try:
-            run(fault_every_kind(proc, port, mode, log), 900)
+            run(fault_every_kind(proc, port, mode, log, kinds, random.Random(seed),
+                                 site=load_scenario(scen_path).site), bound_s)
         finally:
-            _, err = proc.communicate(timeout=900)
+            _, err = proc.communicate(timeout=bound_s)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait(30)
         subprocess.run(["pkill", "-f", f"tcp/127.0.0.1:{port}"], check=False)
-    tail = err[-4000:]
-    assert [a.kind for a in log.applied] == list(KINDS), (str(log), tail)
+    tail = f"MICROFAB_FAULT_SEED={seed}\n" + err[-4000:]
+    assert [a.kind for a in log.applied] == list(kinds), (str(log), tail)
     assert proc.returncode == 0, (str(log), tail)
     scenario = load_scenario(scen_path)
     tasks = {t["task_id"]: TaskRecord.model_validate(t) for t in json.loads((out / "tasks.json").read_text())}
@@ -186,6 +198,21 @@ def test_every_process_kind_survives_the_fault(mode: str, tmp_path: Path) -> Non
         final = [list(h) for h in tasks[tid].history]
         for h in histories:
             assert final[:len(h)] == h, (tid, h, final)
+
+
+@pytest.mark.timeout(1500)
+@pytest.mark.parametrize("mode", ["kill", "kill-restart-3s", "stop-5s"])
+def test_every_process_kind_survives_the_fault(mode: str, tmp_path: Path) -> None:
+    faulted_run(REPO / "scenarios" / "paper.toml", tmp_path / mode, mode, KINDS, "--max-rtf", "0.7")
+
+
+@pytest.mark.timeout(1800)  # the run's bound (1500 s) plus the report
+def test_cell_scenario_survives_a_robot_carrying_a_part_and_the_blackboard_killed(tmp_path: Path) -> None:
+    """``scenarios/cell.toml`` (6 robots, 3 orders) on real processes, kill -9 of a robot carrying a part and
+    then of the blackboard (each restarted by the launcher after 1 s): every order done, ok, invariants, store
+    intact, nothing acknowledged lost. (This is also the multiprocess tier's cell.toml run.)"""
+    faulted_run(REPO / "scenarios" / "cell.toml", tmp_path / "cell", "kill", ("robot", "blackboard"),
+                bound_s=1500.0)
 
 
 def acknowledged_task_records(path: Path) -> dict[str, list[list[list[Any]]]]:
