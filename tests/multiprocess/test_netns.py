@@ -1,13 +1,16 @@
 """A secure cell across four network namespaces joined by veth links, each started by ``microfab host``.
 
-Hosts (the issue's layout, one blackboard): infra (router + blackboard), plant (router + plant), robots
-(router + robots), orders (router + machines + orders). The namespaces hang off a bridge in a fifth
-("switch") namespace, so the test changes nothing in the root namespace; they and every process in them are
-removed at the end whatever happens. Needs root and ``ip netns``: without them the test fails loudly, unless
-``MICROFAB_ALLOW_NO_NETNS=1`` lets it skip (CI must not set it).
+Hosts (the issue's layout, two blackboard replicas): infra (router + replica bb-a), plant (router + plant), robots
+(router + robots), orders (router + machines + orders + replica bb-b). Mid-run every process of the infra host (its
+supervisor, router and bb-a) is killed with SIGKILL and the host started again, then the robots' link goes down for
+3 s (if the run is still going): the run completes, bb-a comes back (it aligned from bb-b before its token), and
+nothing acknowledged is lost (every task record seen on the bus during the run is an ancestor of the final record).
+The namespaces hang off a bridge in a fifth ("switch") namespace, so the test changes nothing in the root
+namespace; they and every process in them are removed at the end whatever happens. Needs root and ``ip netns``:
+without them the test fails loudly, unless ``MICROFAB_ALLOW_NO_NETNS=1`` lets it skip (CI must not set it).
 
-The probe runs inside the orders namespace (``python -m tests.multiprocess.test_netns probe ...``): it is a
-viewer client of that host's router, so everything it sees crossed the routers' links.
+The probe runs inside the orders namespace (``python -m tests.multiprocess.test_netns probe ...``): it is a viewer
+client of that host's router, so everything it sees crossed the routers' links.
 """
 
 from __future__ import annotations
@@ -98,6 +101,16 @@ class Netns:
     def link(self, host: str, up: bool) -> None:
         _ip("link", "set", "eth0", "up" if up else "down", ns=self.ns(host))
 
+    def kill_all(self, host: str) -> list[int]:
+        """SIGKILL every process of ``host``'s namespace (its host's crash); the pids killed."""
+        pids = subprocess.run(["ip", "netns", "pids", self.ns(host)], capture_output=True, text=True, timeout=30)
+        killed = []
+        for pid in pids.stdout.split():
+            with contextlib.suppress(ProcessLookupError, ValueError):
+                os.kill(int(pid), signal.SIGKILL)
+                killed.append(int(pid))
+        return killed
+
     def destroy(self) -> None:
         for ns in reversed(self.made):
             pids = subprocess.run(["ip", "netns", "pids", ns], capture_output=True, text=True, timeout=30)
@@ -119,8 +132,8 @@ def namespaces(hosts: tuple[str, ...]) -> Iterator[Netns]:
 
 
 def write_site_plan(path: Path, net: Netns, scenario: Path) -> None:
-    roles = {"infra": 'blackboard = "bb"', "plant": "plant = true", "robots": 'robots = "all"',
-             "orders": 'machines = "all"\norders = "all"'}
+    roles = {"infra": 'blackboard = "bb-a"', "plant": "plant = true", "robots": 'robots = "all"',
+             "orders": 'blackboard = "bb-b"\nmachines = "all"\norders = "all"'}
     text = f'scenario = "{scenario}"\n'
     for host in net.hosts:
         text += f'\n[[hosts]]\nname = "{host}"\nrouter = "tls/{net.address(host)}:{PORT}"\n{roles[host]}\n'
@@ -145,10 +158,11 @@ class HostProc:
                 self.popen.wait(10)
 
 
-def wait_up(p: HostProc, *, timeout_s: float) -> None:
-    """Until the host's supervisor logged that all its processes are up (bounded; fails if it exited)."""
+def wait_up(p: HostProc, *, timeout_s: float, since: int = 0) -> None:
+    """Until the host's supervisor logged that all its processes are up (bounded; fails if it exited); only the
+    log from character ``since`` on counts (a restarted host appends to its log)."""
     deadline = time.monotonic() + timeout_s
-    while f"host {p.name} is up" not in p.log.read_text(errors="replace"):
+    while f"host {p.name} is up" not in p.log.read_text(errors="replace")[since:]:
         if p.popen.poll() is not None or time.monotonic() > deadline:
             raise AssertionError(f"host {p.name} did not come up:\n{p.log.read_text(errors='replace')[-4000:]}")
         time.sleep(0.2)
@@ -178,6 +192,36 @@ def probe(net: Netns, host: str, plan: Path, secure: Path, *args: str, timeout_s
     return out
 
 
+def probe_start(net: Netns, host: str, plan: Path, secure: Path, *args: str, log: Path) -> tuple[
+        subprocess.Popen[str], Path]:
+    """``probe`` in the background (its output in ``log``), once it watches; ``probe_finish`` waits for it."""
+    with log.open("w") as f:
+        p = subprocess.Popen(in_ns(net, host, sys.executable, "-m", "tests.multiprocess.test_netns", "probe", str(plan),
+                                   "--host", host, "--secure", str(secure), *args),
+                             cwd=REPO, stdout=f, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 120
+    while "watching" not in log.read_text(errors="replace"):
+        if p.poll() is not None or time.monotonic() > deadline:
+            raise AssertionError(f"probe {args} did not start:\n{log.read_text(errors='replace')[-3000:]}")
+        time.sleep(0.2)
+    return p, log
+
+
+def probe_finish(started: tuple[subprocess.Popen[str], Path], *, timeout_s: float) -> dict[str, object]:
+    p, log = started
+    try:
+        p.wait(timeout_s + 30)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait(10)
+    text = log.read_text(errors="replace")
+    lines = [ln for ln in text.splitlines() if ln.startswith("{")]
+    if p.returncode != 0 or not lines:
+        raise AssertionError(f"probe failed ({p.returncode}):\n{text[-4000:]}")
+    out: dict[str, object] = json.loads(lines[-1])
+    return out
+
+
 SCENARIOS = [
     pytest.param("paper.toml", RUN_BOUND_S, id="paper"),
     # 6 robots, 6 machines, 8 orders: many minutes on 2 loaded cores, a soak test.
@@ -203,35 +247,53 @@ def test_secure_cell_across_four_namespaces(tmp_path: Path, scenario_file: str, 
         write_site_plan(plan_path, net, REPO / "scenarios" / scenario_file)
         plan, scenario = load_plan(plan_path)
         secure = tmp_path / "secure"
-        init_secure(scenario, secure, hosts=host_addresses(plan), blackboards=("bb",))
+        init_secure(scenario, secure, hosts=host_addresses(plan), blackboards=("bb-a", "bb-b"))
         procs: list[HostProc] = []
         try:
             for host in HOSTS:  # in order: a host's router links to the routers already up
                 procs.append(start_host(net, host, plan_path, secure, tmp_path))
                 wait_up(procs[-1], timeout_s=150)
+            # The probe that watches the run from the orders' host (every task record on the bus, then the final
+            # ones), started before the faults.
+            watcher = probe_start(net, "orders", plan_path, secure, "done", "--timeout-s", str(run_bound_s),
+                                  log=tmp_path / "probe-done.log")
             # Every agent alive as seen from the orders' host: tokens crossed the router links.
             alive = probe(net, "orders", plan_path, secure, "alive", "--timeout-s", "180", timeout_s=180)
             assert alive["missing"] == [], alive
+            # The probe's liveliness view is the proof the routers are linked; the scenario the infra host
+            # published is readable from the orders' host.
+            assert alive["scenario"] == scenario.name, alive
+            # Every process of the infra host (supervisor, router, replica bb-a) killed mid-run, the host started
+            # again.
+            orders_log = next(p.log for p in procs if p.name == "orders")
+            assert " done at t=" not in orders_log.read_text(errors="replace"), "the run ended before the faults"
+            killed = net.kill_all("infra")
+            assert killed, "no process in the infra namespace"
+            procs[0].popen.wait(30)  # the killed supervisor, reaped
+            since = len(procs[0].log.read_text(errors="replace"))
+            procs[0] = start_host(net, "infra", plan_path, secure, tmp_path)
+            wait_up(procs[0], timeout_s=150, since=since)
+            # bb-a pulled bb-b's entries before it served (its log line names the source).
+            restarted = procs[0].log.read_text(errors="replace")[since:]
+            assert "from bb-b" in restarted, restarted[-3000:]
             # An attack from the robots' namespace with R1's credentials: refused and logged by that host's
             # router (the supervisor forwards its children's lines, prefixed).
             attack = probe(net, "robots", plan_path, secure, "attack", "--timeout-s", "5", timeout_s=30)
             assert attack["forged_seen"] is False, attack
-            # The probe's liveliness view is the proof the routers are linked; the scenario the infra host
-            # published is readable from the orders' host.
-            assert alive["scenario"] == scenario.name, alive
             deadline = time.monotonic() + 30
             robots_log = next(p.log for p in procs if p.name == "robots")
             denial = f"ACL denied robot-R1: Put (ingress) on fab/{scenario.site}/robot/R2/cmd"
             while denial not in robots_log.read_text():
                 assert time.monotonic() < deadline, robots_log.read_text()[-3000:]
                 time.sleep(0.2)
-            # The robots' link down for 3 s mid-run.
+            # The robots' link down for 3 s.
             net.link("robots", up=False)
             time.sleep(3.0)
             net.link("robots", up=True)
-            done = probe(net, "orders", plan_path, secure, "done", "--timeout-s", str(run_bound_s),
-                         timeout_s=run_bound_s)
+            done = probe_finish(watcher, timeout_s=run_bound_s)
             assert done["not_done"] == [], done
+            assert done["lost"] == [], done  # nothing acknowledged lost
+            assert done["seen_records"] > 0, done
             for p in procs:
                 assert p.popen.poll() is None, f"host {p.name} exited:\n{p.log.read_text()[-3000:]}"
         finally:
@@ -243,9 +305,10 @@ def test_secure_cell_across_four_namespaces(tmp_path: Path, scenario_file: str, 
 async def _probe(args: argparse.Namespace) -> dict[str, object]:
     from blackboard.client import Blackboard
     from bus.bridge import Bus
-    from bus.messages import OrderState, RobotCmd
+    from bus.messages import OrderState, RobotCmd, TaskRecord
     from bus.session import BusSettings, load_secure
     from deploy.site import assign, load_plan
+    from fabcore.errors import BusError
 
     plan, scenario = load_plan(args.site_plan)
     mine = plan.host(args.host).router
@@ -286,15 +349,38 @@ async def _probe(args: argparse.Namespace) -> dict[str, object]:
                     except TimeoutError:
                         pass
             return {"forged_seen": False}
-        bb = Blackboard(bus)
+        bb = Blackboard(bus, get_timeout_s=5.0)
+        # Every task record the bus carries (a replica re-publishes an acknowledged write once it is committed):
+        # each must be an ancestor of the final record at the end — nothing acknowledged lost.
+        records = bus.subscribe(k.all_tasks(), mode="fifo")
+        print("watching", flush=True)  # probe_start waits for this line
+        seen: dict[str, list[list[object]]] = {}
+
+        async def drain() -> None:
+            while records.pending():
+                r = await records.next(timeout_s=1.0)
+                hist = [list(h) for h in json.loads(r.v.model_dump_json())["history"]]
+                if hist not in seen.setdefault(r.v.task_id, []):
+                    seen[r.v.task_id].append(hist)
+
         states: dict[str, str] = {}
         while time.monotonic() < deadline:
-            got = await bb.get_many(k.all_states("order"), OrderState)
+            await drain()
+            try:
+                got = await bb.get_many(k.all_states("order"), OrderState)
+            except BusError:
+                got = {}  # a replica's host is down: the next round
             states = {r.v.order_id: r.v.status for r in got.values()}
             if states and len(states) == len(scenario.orders) and all(s == "done" for s in states.values()):
                 break
             await asyncio.sleep(2.0)
-        return {"not_done": sorted(o.id for o in scenario.orders if states.get(o.id) != "done"), "states": states}
+        await drain()
+        final = {r.v.task_id: [list(h) for h in json.loads(r.v.model_dump_json())["history"]]
+                 for r in (await bb.get_many(k.all_tasks(), TaskRecord)).values()}
+        lost = [f"{tid}: {h} not a prefix of {final.get(tid)}" for tid, hs in sorted(seen.items()) for h in hs
+                if final.get(tid, [])[:len(h)] != h]
+        return {"not_done": sorted(o.id for o in scenario.orders if states.get(o.id) != "done"), "states": states,
+                "lost": lost, "seen_records": sum(len(h) for h in seen.values())}
 
 
 def _main() -> int:
