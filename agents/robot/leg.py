@@ -146,11 +146,12 @@ async def drive(leg: Leg, *, drivetrain: Drivetrain, world: World, publish: Publ
             if leg.aborted:
                 return LegOutcome.ABORTED
             t_tick = loop.time()
-            missing = await _await_higher(world, p, leg.priority, params.prediction_wait_s)
+            k_needed = p.k - 1 if params.predictions == "previous_tick" else p.k
+            missing = await _await_higher(world, p, k_needed, leg.priority, params.prediction_wait_s)
             if missing:
                 last = {rid: (world.predictions[rid].k if rid in world.predictions else None) for rid in missing}
-                log.warning("%s: waited %.2f s at k=%d; no Q* of this tick from %s (their last: %s); going on "
-                            "with what I have", leg.robot_id, loop.time() - t_tick, p.k, missing, last)
+                log.warning("%s: waited %.2f s at k=%d; no Q* of tick %d from %s (their last: %s); going on "
+                            "with what I have", leg.robot_id, loop.time() - t_tick, p.k, k_needed, missing, last)
             nbs = world.neighbours(p.k, leg.priority, (p.x_m, p.y_m))
             if params.solve_off_loop:
                 res = await asyncio.to_thread(leg.solve, p, nbs)  # (B, C/E)
@@ -174,13 +175,14 @@ async def drive(leg: Leg, *, drivetrain: Drivetrain, world: World, publish: Publ
         drivetrain.leave(p.k, pallet=then)
 
 
-async def _await_higher(world: World, p: Posture, me: Priority, bound_s: float) -> list[str]:
-    """Steps C-E: wait (at most ``bound_s`` of wall time) for this tick's Q* of the higher-priority robots
-    nearby; returns those still missing (empty when all arrived)."""
+async def _await_higher(world: World, p: Posture, k: int, me: Priority, bound_s: float) -> list[str]:
+    """Steps C-E: wait (at most ``bound_s`` of wall time) for a Q* of tick ``k`` or later of the higher-priority
+    robots nearby (``k`` is this tick, or the one before: ``RobotParams.predictions``); returns those still
+    missing (empty when all arrived)."""
     deadline = asyncio.get_running_loop().time() + bound_s
     xy = (p.x_m, p.y_m)
     while True:
-        missing = world.missing_predictions(p.k, me, xy)
+        missing = world.missing_predictions(k, me, xy)
         if not missing or asyncio.get_running_loop().time() >= deadline:
             return missing
         await world.wait_changed(deadline)

@@ -45,7 +45,14 @@ class RobotParams:
       ``nmpc_mode`` — ``"rti"`` (one QP per tick, solved in full when that QP fails or its result breaks a limit or
       δ; it holds both in the Figure-5 tests, tests/integration/test_fig5.py) or ``"full"`` (the NLP solved to
       convergence every tick); ``nmpc.NmpcParams.mode``;
-      ``prediction_wait_s`` — wall-clock bound on waiting for this tick's higher-priority Q*.
+      ``predictions`` — which Q* of a higher-priority robot the NMPC avoids: ``"same_tick"`` (default) the paper's
+      strict sequence (wait for its Q* of tick k: solves chain along the priorities); ``"previous_tick"`` its Q*
+      of tick k-1, shifted by one step, so every robot solves tick k at once. The first step of a one-tick-stale
+      Q* is off by at most 2·a_x·Δτ² = 1 cm (the neighbour's next input differs from the predicted one by at most
+      2·a_x·Δτ), well within ``motion.safety_margin_m``; but the later steps are not bounded that way, and in a
+      six-robot crossing (tests/integration/test_crossing.py, kinematic plant) the previous-tick mode let two
+      robots come to 0.393 m (δ 0.4 m) where the same-tick sequence kept 0.445 m — hence the default;
+      ``prediction_wait_s`` — wall-clock bound on waiting for that Q*.
     Where the solve runs:
       ``solve_off_loop`` — in a worker thread (the loop keeps serving bids and the bus meanwhile). CasADi 3.8
       gives the GIL back and takes it again many times during one fatrop solve, so with other Python threads
@@ -73,6 +80,7 @@ class RobotParams:
     obstacle_clearance_m: float = 0.04
     max_neighbours: int = 3
     nmpc_mode: Literal["full", "rti"] = "full"
+    predictions: Literal["same_tick", "previous_tick"] = "same_tick"
     prediction_wait_s: float = 1.0
     slow_tick_warn_s: float = 1.0
     solve_off_loop: bool = True
@@ -90,5 +98,6 @@ class RobotParams:
 
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> RobotParams:
-        """The defaults, with what the scenario states (its ``motion.neighbour_radius_m``)."""
-        return cls(neighbour_radius_m=scenario.motion.neighbour_radius_m)
+        """The defaults, with what the scenario states (its ``motion.neighbour_radius_m`` and
+        ``motion.predictions``)."""
+        return cls(neighbour_radius_m=scenario.motion.neighbour_radius_m, predictions=scenario.motion.predictions)

@@ -6,7 +6,9 @@ obstacles) on an in-process lock-step floor: the kinematic unicycle (the NMPC's 
 Euler sub-steps as a model mismatch) and the MuJoCo plant (``plant.sim.PlantSim``, differential drive
 with castor). Each runs with both NMPC modes (``RobotParams.nmpc_mode``): the full solve and the
 real-time iteration (one QP per tick, full-solve fallback) must give the same result: limits, δ, robot 1
-gives way and returns to its path.
+gives way and returns to its path. And with both ways of reading the higher-priority robot's prediction
+(``RobotParams.predictions``): its Q* of the previous tick shifted by one step (the default: robots solve in
+parallel) and the paper's strict same-tick sequence.
 """
 
 from __future__ import annotations
@@ -70,10 +72,13 @@ def fig5_scenario(scenario: Scenario) -> Scenario:
 
 Mode = Literal["full", "rti"]
 MODES: tuple[Mode, ...] = ("full", "rti")
+Predictions = Literal["previous_tick", "same_tick"]
+PREDICTIONS: tuple[Predictions, ...] = ("previous_tick", "same_tick")
 
 
-def run_fig5(scenario: Scenario, bodies: Bodies, routes: dict[str, np.ndarray], mode: Mode = "full") -> LegRunLog:
-    params = dataclasses.replace(RobotParams.from_scenario(scenario), nmpc_mode=mode)
+def run_fig5(scenario: Scenario, bodies: Bodies, routes: dict[str, np.ndarray], mode: Mode = "full",
+             predictions: Predictions = "previous_tick") -> LegRunLog:
+    params = dataclasses.replace(RobotParams.from_scenario(scenario), nmpc_mode=mode, predictions=predictions)
     model = UnicycleModel()
     floor = SimFloor(bodies, list(FIG5_STARTS), period_s=scenario.motion.dtau_s)
     legs = []
@@ -131,20 +136,22 @@ def check_paper_result(log: LegRunLog, scenario: Scenario) -> None:
     assert arrive["R2"] < arrive["R1"]
 
 
+@pytest.mark.parametrize("predictions", PREDICTIONS)
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("substeps", [1, 10])
-def test_fig5_on_the_kinematic_plant(scenario: Scenario, substeps: int, mode: Mode) -> None:
-    log = run_fig5(scenario, kinematic(substeps), straight_paths(scenario), mode)
+def test_fig5_on_the_kinematic_plant(scenario: Scenario, substeps: int, mode: Mode, predictions: Predictions) -> None:
+    log = run_fig5(scenario, kinematic(substeps), straight_paths(scenario), mode, predictions)
     check_paper_result(log, scenario)
     check_mode(log, mode)
 
 
+@pytest.mark.parametrize("predictions", PREDICTIONS)
 @pytest.mark.parametrize("mode", MODES)
-def test_fig5_on_the_mujoco_plant(scenario: Scenario, mode: Mode) -> None:
+def test_fig5_on_the_mujoco_plant(scenario: Scenario, mode: Mode, predictions: Predictions) -> None:
     from plant.sim import PlantSim
 
     bodies = SimBodies(PlantSim(fig5_scenario(scenario)))
-    log = run_fig5(scenario, bodies, straight_paths(scenario), mode)
+    log = run_fig5(scenario, bodies, straight_paths(scenario), mode, predictions)
     check_paper_result(log, scenario)
     check_mode(log, mode)
     assert bodies.contacts == []

@@ -41,6 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.robot.navigation.nmpc_ocp import NSTAGE_P, NU, NX, Buffered, Layout, Ocp, RtiOut, build_ocp
+from agents.robot.navigation.symbolic import BUILD_LOCK
 from agents.robot.navigation.unicycle import UnicycleModel
 from fabcore.errors import ControlError
 
@@ -315,7 +316,8 @@ class Nmpc:
         self.params = params
         self._n = params.horizon_steps
         self._m = params.max_neighbours
-        self._ocp: Ocp = build_ocp(model, params)
+        with BUILD_LOCK:
+            self._ocp: Ocp = build_ocp(model, params)
         self._lay: Layout = self._ocp.layout
         # Every solver and function is evaluated on preallocated numpy buffers (``Buffered``).
         self._solvers: dict[str, Buffered] = {}
@@ -340,6 +342,10 @@ class Nmpc:
 
     # ------------------------------------------------------------------ build
     def _make_solver(self, name: str) -> ca.Function:
+        with BUILD_LOCK:
+            return self._make_solver_locked(name)
+
+    def _make_solver_locked(self, name: str) -> ca.Function:
         p, ocp = self.params, self._ocp
         if name in ("fatrop", "fatrop_warm"):
             mu, push = (p.mu_init, p.bound_push) if name == "fatrop_warm" else (1e-1, 1e-2)
@@ -387,7 +393,8 @@ class Nmpc:
             tol = 1e-5
             qp_opts["hpipm"] = {"mode": "speed_abs", "res_g_max": tol, "res_b_max": tol, "res_d_max": tol,
                                 "res_m_max": tol}
-        return self._ocp.make_rti(p.rti_qp_solver, qp_options=qp_opts)
+        with BUILD_LOCK:
+            return self._ocp.make_rti(p.rti_qp_solver, qp_options=qp_opts)
 
     # ------------------------------------------------------------------ path and state
     def set_path(self, waypoints_xy_m: FloatArray | Sequence[Sequence[float]]) -> None:
@@ -621,7 +628,7 @@ class Nmpc:
         x_init = par[lay.x_init_offset :]
         x_init[:] = (x_m, y_m, th0, u_prev[0], u_prev[1])
         nb = par[lay.nb_offset : lay.x_init_offset].reshape(self._m, n, 2)
-        used = self._neighbour_params(xy0, neighbours, nb)
+        used = self._neighbour_params(xy0, neighbours, nb, est)
         return Prepared(par=par, x_init=x_init, stage=stage, nb_xy=nb, neighbours_used=used, s_m=s0, d_m=d0,
                         xy_m=xy0)
 
@@ -697,10 +704,14 @@ class Nmpc:
         return lay.pack(xs, us)
 
     def _neighbour_params(
-        self, xy0: FloatArray, neighbours: Sequence[NeighbourPrediction], out: FloatArray
+        self, xy0: FloatArray, neighbours: Sequence[NeighbourPrediction], out: FloatArray,
+        est: FloatArray | None = None,
     ) -> tuple[str, ...]:
-        """Fill ``out`` (max_neighbours, N, 2) with the nearest neighbours' positions for k = 1..N (unused slots
-        parked far away); returns the ids used."""
+        """Fill ``out`` (max_neighbours, N, 2) with the neighbours' positions for k = 1..N (unused slots parked
+        far away); returns the ids used. Of the neighbours within ``neighbour_radius_m`` the slots go to the
+        nearest by *predicted* distance: the closest approach over the horizon between the neighbour's positions
+        and ``est`` (this robot's own estimate per stage, the shifted previous prediction), not by where they are
+        now — a robot that is farther now but heads for where I will be comes before one beside me that leaves."""
         n, m = self._n, self._m
         cand = []
         radius = self.params.neighbour_radius_m
@@ -712,17 +723,17 @@ class Nmpc:
             xy = xy[min(max(int(nb.shift_steps), 0), len(xy) - 1) :, :2]
             dist = math.hypot(float(xy[0, 0]) - x0, float(xy[0, 1]) - y0)
             if dist <= radius and math.isfinite(float(xy.sum())):
-                cand.append((dist, nb.robot_id, xy))
-        cand.sort(key=lambda c: c[0])
+                stages = xy[1 : n + 1] if len(xy) > n else xy[np.minimum(self._k1, len(xy) - 1)]
+                closest = dist
+                if est is not None:
+                    closest = min(dist, float(np.min(np.hypot(stages[:, 0] - est[1:, 0], stages[:, 1] - est[1:, 1]))))
+                cand.append((closest, dist, nb.robot_id, stages))
+        cand.sort(key=lambda c: (c[0], c[1]))
         used = []
         for j in range(m):
             if j < len(cand):
-                xy = cand[j][2]
-                if len(xy) > n:
-                    out[j] = xy[1 : n + 1]
-                else:
-                    out[j] = xy[np.minimum(self._k1, len(xy) - 1)]
-                used.append(cand[j][1])
+                out[j] = cand[j][3]
+                used.append(cand[j][2])
             else:
                 out[j] = (x0 + FAR_M, y0 + FAR_M)
         return tuple(used)

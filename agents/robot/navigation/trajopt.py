@@ -29,6 +29,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.robot.navigation.symbolic import BUILD_LOCK
 from agents.robot.navigation.unicycle import UnicycleModel
 from fabcore.errors import ControlError, SolverFailed
 
@@ -206,6 +207,11 @@ class TrajectoryOptimizer:
         key = (steps, slots)
         if key in self._solvers:
             return self._solvers[key]
+        with BUILD_LOCK:  # CasADi's symbolic layer is not thread-safe (navigation/symbolic.py)
+            return self._build(key)
+
+    def _build(self, key: tuple[int, int]) -> tuple[ca.Function, FloatArray, FloatArray]:
+        steps, slots = key
         p = self.params
         n = steps
         r = ca.SX.sym("r", 2, n + 1)
