@@ -1,9 +1,9 @@
 """Six robots cross the middle of an open floor at once (each to the antipode of its start on a circle), steps
 A-F with the cell's parameters, on the kinematic unicycle and on the MuJoCo plant: δ holds between every pair
 although six robots meet where the NMPC has three neighbour slots (given to the nearest by predicted distance),
-every leg ends arrived or stuck (never braking on a solver failure), and the limits hold — with the cell's default (``RobotParams.predictions`` = the paper's
-same-tick sequence). The previous-tick mode is measured here too, as a known shortfall: it comes 7 mm inside δ
-(0.393 m) on the kinematic plant, which is why it is not the default."""
+every leg ends arrived or stuck (never braking on a solver failure), and the limits hold — with the cell's
+default (``RobotParams.predictions``: the paper's same-tick sequence). The previous-tick mode is measured here
+too, as a known shortfall: it comes 7 mm inside δ (0.393 m) on the kinematic plant, hence not the default."""
 
 from __future__ import annotations
 
