@@ -143,12 +143,15 @@ class Fault:
     "blackboard") is killed (``kill``: its task cancelled and its bus closed, as kill -9 does; it stays dead),
     killed and started again with the same id after ``duration_s`` of wall time (``restart``), or cut off the
     network for ``duration_s`` of wall time and joined again (``cut``: its liveliness tokens vanish and
-    come back; nothing passes either way meanwhile — a paused process or a lost link)."""
+    come back; nothing passes either way meanwhile — a paused process or a lost link). ``on_dock`` (robots): not
+    at ``at_sim_s`` but at the first tick from then on where the robot stands on a dock (within the dock radius,
+    slower than 5 cm/s) — loading or unloading there."""
 
     at_sim_s: float
     target: str
     action: FaultAction
     duration_s: float = 3.0
+    on_dock: bool = False
 
 
 @dataclass
@@ -295,10 +298,19 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
                                                                for o in orders.values()):
                     return
 
+        def due(f: Fault, t_s: float) -> bool:
+            if t_s < f.at_sim_s:
+                return False
+            if not f.on_dock:
+                return True
+            p = sim.postures().get(f.target.removeprefix("robot-"))
+            return p is not None and abs(p.v_mps) < 0.05 and any(
+                math.hypot(p.x_m - x, p.y_m - y) < sim.dock_radius_m for x, y in docks.values())
+
         async def inject(tg: asyncio.TaskGroup) -> None:
             pending = sorted(faults, key=lambda f: f.at_sim_s)
             async for r in clock_sub:
-                while pending and r.v.t_s >= pending[0].at_sim_s:
+                while pending and due(pending[0], r.v.t_s):
                     f = pending.pop(0)
                     rec = FaultRecord(fault=f, applied_sim_s=r.v.t_s, applied_wall_s=time.perf_counter())
                     records.append(rec)

@@ -111,3 +111,26 @@ def test_a_part_at_a_dead_machine_goes_to_another_capable_machine(paper: Scenari
              and t.order_id == proc.order_id]
     assert {(t.source, t.target) for t in moves} >= {("M2", "M3")}, moves
     assert_cell_ok(res)
+
+
+@pytest.mark.timeout(660)
+@pytest.mark.parametrize("action", ["restart", "kill"])
+def test_a_robot_killed_while_standing_on_a_dock(paper: Scenario, action: FaultAction) -> None:
+    """R1 killed while it loads or unloads at a dock (its body then blocks that dock). Restarted after 3 s: it
+    clears the dock first and the run ends ok. Killed for good: the run still ends — no agent dies, the
+    invariants hold, and every order is done or failed with its reason (the dock stays blocked by a dead robot:
+    an explicit failure, never a silent stall)."""
+    res = run_cell(paper, faults=[Fault(at_sim_s=5.0, target="robot-R1", action=action, on_dock=True)])
+    assert [f.fault.target for f in res.faults] == ["robot-R1"], "R1 never stood on a dock"
+    at = res.faults[0].applied_sim_s
+    summary = (f"killed at t={at:.1f} s; orders { {k: (v.status, v.reason) for k, v in res.orders.items()} }, "
+               f"failed agents {res.failed_agents}")
+    print(summary)
+    if action == "restart":
+        assert_cell_ok(res)
+        return
+    assert not res.timed_out, summary
+    assert res.failed_agents == {}, summary
+    assert res.orders and all(o.status == "done" or (o.status == "failed" and o.reason)
+                              for o in res.orders.values()), summary
+    assert res.robot_contacts == [], summary
