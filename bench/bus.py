@@ -238,7 +238,7 @@ async def secure_variants(variants: dict[str, dict[str, BusSettings]], n: int, *
                     if b_i > 0:
                         out.setdefault(name, []).append(lat)
         scen = load_scenario(REPO / "scenarios" / "paper.toml").model_copy(update={"site": "bench"})
-        bbs = {name: Blackboard(b["launcher"]) for name, b in buses.items()}
+        bbs = {name: Blackboard(b["launcher"], writer="launcher") for name, b in buses.items()}
         for b_i in range(max(n // 10, 2 * block) // block + 1):
             for j in range(len(names)):
                 name = names[(b_i + j) % len(names)]

@@ -42,10 +42,14 @@ M = TypeVar("M", bound=BaseModel)
 
 
 class Blackboard:
-    def __init__(self, bus: MessageBus, *, get_timeout_s: float = 2.0) -> None:
+    def __init__(self, bus: MessageBus, *, get_timeout_s: float = 2.0, writer: str | None = None) -> None:
+        """``writer``: this process's principal (its username, ``robot-R1``): acknowledged puts go to
+        ``@blackboard/put/<writer>``, the key its ACL grants it, and the blackboard checks them against its
+        rights (bus/authz.py); None: the bare key (insecure cells only — no role may query it under the ACL)."""
         self.bus = bus
         self.keys = bus.keys
         self.get_timeout_s = get_timeout_s
+        self.writer = writer
 
     @overload
     async def get(self, key: Key[M], model: None = None) -> Received[M] | None: ...
@@ -118,7 +122,7 @@ class Blackboard:
         attempt = 0
         while True:
             attempt += 1
-            replies = await self.bus.query(self.keys.blackboard_put(), BlackboardAck, payload=body,
+            replies = await self.bus.query(self.keys.blackboard_put(self.writer), BlackboardAck, payload=body,
                                            timeout_s=attempt_timeout_s)
             for r in replies:
                 ack = r.v

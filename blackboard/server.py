@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import itertools
 import logging
 from collections.abc import Iterable
@@ -66,8 +67,8 @@ from blackboard.replica import (
     primary,
     refuses_replicate,
 )
-from blackboard.store import Store
-from bus.authz import RateLimitedLog, payload_matches_key
+from blackboard.store import Entry, Store
+from bus.authz import Principal, RateLimitedLog, may_write_acked, payload_matches_key
 from bus.bridge import Bus
 from bus.keyexpr import is_wildcard
 from bus.messages import BlackboardAck, BlackboardPut, BlackboardStats, decode, encode
@@ -219,19 +220,54 @@ class BlackboardServer:
             return
         put = req.decode(BlackboardPut)
         value = put.value.encode()
-        ack_key = self.keys.blackboard_put()
+        ack_key = req.key_expr  # the writer's own key (or the bare one): replies must intersect the query
         refusal = self._check(put.key, value)
+        writer: Principal | None = None
+        if refusal is None:
+            try:
+                writer = self._writer(req.key_expr)
+            except KeyExprError as err:
+                refusal = str(err)
         if refusal is not None:
             reason = "key is not stored by the blackboard" if refusal == "not_stored" else refusal
             req.reply(ack_key, BlackboardAck(key=put.key, timestamp=put.timestamp, committed=False,
                                              outcome="refused", reason=reason))
             return
         async with self._key_locks[put.key]:  # compare-and-set, replication and commit of one key in turn
-            await self._decide(req, put, value)
+            await self._decide(req, put, value, writer)
 
-    async def _decide(self, req: Request, put: BlackboardPut, value: bytes) -> None:
-        ack_key = self.keys.blackboard_put()
+    def _writer(self, query_key: str) -> Principal | None:
+        """The principal an acknowledged put comes from: the last chunk of ``@blackboard/put/<writer>`` (the
+        ACL lets only that principal query its key); None for the bare key (no role may query it under the
+        ACL: an insecure cell)."""
+        parsed = self.keys.parse(query_key)
+        if parsed.kind != "blackboard" or parsed.leaf != "put":
+            raise KeyExprError(f"{query_key!r} is not an acknowledged-put key")
+        return None if parsed.entity is None else Principal.parse(parsed.entity)
+
+    def _may_write(self, writer: Principal, key: str, value: bytes, cur: Entry | None) -> str | None:
+        """None if ``writer``'s rights allow this write over the stored ``cur`` (bus/authz.py), else why not."""
+        model = self.keys.spec(key).model
+        if model is None:
+            return f"no model for {key!r}"
+        stored = None
+        if cur is not None and cur.value is not None:
+            with contextlib.suppress(PayloadError):
+                stored = decode(key, cur.value, model)
+        return may_write_acked(writer, self.keys, key, decode(key, value, model), stored)
+
+    async def _decide(self, req: Request, put: BlackboardPut, value: bytes, writer: Principal | None = None) -> None:
+        ack_key = req.key_expr
         cur = self.store.get(put.key)
+        if writer is not None:
+            denied = self._may_write(writer, put.key, value, cur)
+            if denied is not None:
+                self.counts["refused"] += 1
+                self._log_invalid.log(f"{writer.username} {put.key}", "refused %s's acknowledged put of %r: %s",
+                                      writer.username, put.key, denied)
+                req.reply(ack_key, BlackboardAck(key=put.key, timestamp=put.timestamp, committed=False,
+                                                 outcome="refused", reason=denied))
+                return
         expected = put.expect
         matches = (expected == "any" or (expected == "absent" and cur is None)
                    or (cur is not None and cur.ts == expected))
@@ -399,7 +435,7 @@ class BlackboardServer:
                 tg.create_task(self._watch_peers(watch, tg))
                 await self._pull(self.keys.all_blackboard_replicas())
                 self.bus.serve(self.keys.everything(), self.on_get, complete=True)
-                self.bus.serve(self.keys.blackboard_put(), self.on_acked_put)
+                self.bus.serve(self.keys.all_blackboard_puts(), self.on_acked_put)
                 self.bus.serve(self.keys.blackboard_stats(), self.on_stats)
                 self.serving = True
                 token = self.bus.declare_token(self.keys.alive("blackboard", self.settings.server_id))

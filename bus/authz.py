@@ -117,7 +117,7 @@ def rights_for(p: Principal, k: Keys) -> Rights:
     reads = (k.everything(), f"{k.prefix}/@blackboard/**")
     stored = stored_selectors(k)
     read_queries = (*stored, str(k.blackboard_stats()))
-    acked = (str(k.blackboard_put()),)
+    acked = (str(k.blackboard_put(p.username)),)  # its own acknowledged-put key: the blackboard knows who writes
     if p.role == "robot":
         return Rights(
             put=(*(k.robot(p.id, leaf) for leaf in ROBOT_OWN_PUT_LEAVES), k.events(f"robot-{p.id}")),
@@ -151,7 +151,7 @@ def rights_for(p: Principal, k: Keys) -> Rights:
         # may write that way (not postures: only the plant puts those).
         republished = (str(k.scenario()), str(k.all_states("order")), str(k.all_tasks()))
         # Its own replica queryable, and queries of the others' (only replicas query replicas).
-        served = (k.everything(), str(k.blackboard_put()), str(k.blackboard_stats()), k.blackboard_replica(p.id))
+        served = (k.everything(), k.all_blackboard_puts(), str(k.blackboard_stats()), k.blackboard_replica(p.id))
         return Rights(put=republished, declare_queryable=served, reply=(*reads,), serves=reads,
                       query=(k.all_blackboard_replicas(),), liveliness_token=(k.alive("blackboard", p.id),),
                       read_keys=reads, read_queries=read_queries)

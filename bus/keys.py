@@ -26,6 +26,7 @@ Layout::
     fab/<site>/<kind>/<id>/{bid,award}           queryable negotiation
     fab/<site>/events/<source>                   stream   events (contacts, failures)
     fab/<site>/alive/<kind>/<id>                 liveliness token
+    fab/<site>/@blackboard/put/<writer>          a principal's acknowledged puts (``blackboard_put``)
     fab/<site>/@blackboard/{put,stats}           queryable of the blackboard (``@`` chunks are
                                                  verbatim: ``fab/<site>/**`` never matches them)
     fab/<site>/@blackboard/replica/<id>          a blackboard replica's own queryable (replication, sync)
@@ -218,9 +219,17 @@ class Keys:
             raise KeyExprError(f"unknown agent kind {kind!r}; expected one of {AGENT_KINDS}")
         return f"{self.prefix}/alive/{kind}/{check_id(f'{kind} id', entity_id)}"
 
-    def blackboard_put(self) -> Key[BlackboardAck]:
-        """The blackboard's acknowledged put (query payload ``BlackboardPut``, reply ``BlackboardAck``)."""
-        return Key(f"{self.prefix}/@blackboard/put", BlackboardAck)
+    def blackboard_put(self, writer: str | None = None) -> Key[BlackboardAck]:
+        """The blackboard's acknowledged put (query payload ``BlackboardPut``, reply ``BlackboardAck``).
+        ``writer``: the writing principal's username (``robot-R1``, bus/authz.py ``Principal``) —
+        ``@blackboard/put/<writer>``, the one key the ACL lets that principal query, so the blackboard knows
+        who writes and checks the write against the writer's rights (``may_write_acked``)."""
+        tail = "" if writer is None else "/" + check_id("writer", writer)
+        return Key(f"{self.prefix}/@blackboard/put{tail}", BlackboardAck)
+
+    def all_blackboard_puts(self) -> str:
+        """The blackboard's queryable of acknowledged puts: the bare key and every writer's."""
+        return f"{self.prefix}/@blackboard/put/**"
 
     def blackboard_stats(self) -> Key[BlackboardStats]:
         return Key(f"{self.prefix}/@blackboard/stats", BlackboardStats)
@@ -330,6 +339,8 @@ class Keys:
             return ParsedKey("hold", parts[2], parts[3])
         if head == "@blackboard" and len(parts) == 2 and parts[1] in ("put", "stats"):
             return ParsedKey("blackboard", None, parts[1])
+        if head == "@blackboard" and len(parts) == 3 and parts[1] == "put":
+            return ParsedKey("blackboard", check_id("writer", parts[2]), "put")
         raise KeyExprError(f"unknown key {key!r}")
 
     def spec(self, key: str) -> KeySpec:

@@ -271,7 +271,7 @@ async def put_scenario(bus: MessageBus, scenario: Scenario, *, deadline_s: float
     """Store ``scenario`` on the blackboard under ``fab/<site>/scenario`` of ``bus``'s site, acknowledged (the
     blackboard committed it); returns the stored version. ``BusTimeout`` if no blackboard answered within
     ``deadline_s``."""
-    return await Blackboard(bus).put_acked(bus.keys.scenario(), scenario, deadline_s=deadline_s)
+    return await Blackboard(bus, writer="launcher").put_acked(bus.keys.scenario(), scenario, deadline_s=deadline_s)
 
 
 def _scenario_put(args: argparse.Namespace) -> int:

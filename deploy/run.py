@@ -180,7 +180,7 @@ async def run_cell(settings: RunSettings) -> int:
                 name="blackboard", ready_key=k.alive("blackboard", "bb"), infrastructure=True, max_restarts=RESTARTS,
                 restart_delay_s=settings.restart_delay_s,
                 argv=python_module_argv("blackboard", *common, "--db", str(run_dir.blackboard_db))))
-            bb = Blackboard(bus)
+            bb = Blackboard(bus, writer="launcher")
             await bb.put_acked(k.scenario(), scenario)
             if settings.view_port is not None:
                 from deploy.view import LiveView, ViewSettings

@@ -238,7 +238,7 @@ async def serve_host(st: HostSettings, *, poll_s: float = 0.5) -> int:
             for spec in host_specs(st, bus.keys):
                 await launcher.start(spec)
                 if spec.name == "blackboard":
-                    await publish_scenario(Blackboard(bus), st.scenario)
+                    await publish_scenario(Blackboard(bus, writer="launcher"), st.scenario)
             log.info("host %s is up: %d processes", st.name, len(launcher.running))
             while True:
                 await launcher.revive()

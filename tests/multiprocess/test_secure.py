@@ -24,11 +24,13 @@ from bus.messages import (
     Posture,
     RobotCmd,
     RobotState,
+    TaskRecord,
     encode,
 )
 from bus.samples import Received
 from bus.session import BusSettings, load_secure
 from deploy.secure import init_secure
+from fabcore.errors import BlackboardError, BusTimeout
 from fabcore.scenario import load_scenario
 from tests.conftest import REPO, Cell, Proc, free_port, run
 
@@ -273,6 +275,31 @@ def test_machine_cannot_award_and_viewer_cannot_put(secure_cell: SecureCell) -> 
     run(main(), timeout_s=60)
 
 
+def test_acknowledged_puts_are_the_writers_own(secure_cell: SecureCell) -> None:
+    """R1 may query only its own ``@blackboard/put/robot-R1``: through another writer's key (R2's, or the bare
+    one) the router denies the query and nothing is written; through its own, the blackboard checks the write
+    against R1's rights and refuses another order's task record and an order's state, naming why."""
+    async def main() -> None:
+        async with Bus.open(secure_cell.as_("robot-R1")) as r1:
+            k = r1.keys
+            forged = TaskRecord(task_id="T9", kind="transport", order_id="O1", part=0, status="failed",
+                                assignee="R1")
+            for writer in ("robot-R2", None):  # denied by the router: no answer, a timeout
+                with pytest.raises(BusTimeout):
+                    await Blackboard(r1, writer=writer).put_acked(k.task("T9"), forged, deadline_s=2.0)
+            own = Blackboard(r1, writer="robot-R1")
+            with pytest.raises(BlackboardError, match="awards to it"):  # no stored award of T9 to R1
+                await own.put_acked(k.task("T9"), forged, deadline_s=20.0)
+            with pytest.raises(BlackboardError, match="may not write"):
+                await own.put_acked(k.state("order", "O1"), OrderState(
+                    order_id="O1", status="failed", quantity=1, budget=0.0, t_s=0.0), deadline_s=20.0)
+            assert await own.get(k.task("T9")) is None
+            await wait_denied(secure_cell, "robot-R1", "Query", k.blackboard_put("robot-R2"))
+            await wait_denied(secure_cell, "robot-R1", "Query", k.blackboard_put())
+
+    run(main(), timeout_s=90)
+
+
 def test_allowed_operations_work_through_the_blackboard(secure_cell: SecureCell) -> None:
     scenario = load_scenario(REPO / "scenarios" / "paper.toml")
 
@@ -280,7 +307,7 @@ def test_allowed_operations_work_through_the_blackboard(secure_cell: SecureCell)
         async with Bus.open(secure_cell.as_("launcher")) as launcher, \
                 Bus.open(secure_cell.as_("robot-R1")) as r1, Bus.open(secure_cell.as_("viewer")) as viewer:
             k = launcher.keys
-            version = await Blackboard(launcher).put_acked(k.scenario(), scenario, deadline_s=20)
+            version = await Blackboard(launcher, writer="launcher").put_acked(k.scenario(), scenario, deadline_s=20)
             assert version
             got = await Blackboard(viewer).get(k.scenario())
             assert got is not None and got.v.name == scenario.name

@@ -121,7 +121,11 @@ def test_robots_put_only_their_own_keys_and_only_the_plant_puts_postures() -> No
     # Nobody but the blackboard declares its storage queryables; bidders only their own.
     assert rights_for(r1, K).declare_queryable == (K.bid("robot", "R1"), K.award("robot", "R1"))
     bb = rights_for(Principal("blackboard", "bb"), K)
-    assert K.everything() in bb.declare_queryable and K.blackboard_put() in bb.declare_queryable
+    assert K.everything() in bb.declare_queryable and K.all_blackboard_puts() in bb.declare_queryable
+    # Acknowledged puts: each principal queries its own writer key only (the blackboard then knows who writes).
+    assert K.blackboard_put("robot-R1") in rights_for(r1, K).query
+    assert not any(includes(q, K.blackboard_put("robot-R2")) or includes(q, K.blackboard_put())
+                   for q in rights_for(r1, K).query)
     # Its own liveliness token and its own holds of the lock-step clock (agents/base.py Hold), nobody else's.
     assert rights_for(r1, K).liveliness_token == (K.alive("robot", "R1"), "fab/demo/hold/robot/R1/*")
 

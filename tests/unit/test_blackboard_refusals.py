@@ -43,3 +43,35 @@ def test_a_posture_naming_another_robot_is_refused_and_logged_once(caplog: pytes
         run(main(), 30)
     lines = [r for r in caplog.records if "dropped write" in r.getMessage()]
     assert len(lines) == 1, [r.getMessage() for r in lines]
+
+
+def test_an_acknowledged_put_is_checked_against_its_writers_rights() -> None:
+    """Each principal writes through its own ``@blackboard/put/<writer>`` key (the ACL lets only it query that
+    key), so the blackboard knows who writes: an order only its own task records and state, a robot only the
+    transport tasks the stored record awards to it; refusals name the reason and store nothing."""
+    from bus.messages import OrderState
+    from tests.unit.test_authz import task
+
+    async def main() -> None:
+        net = MemoryNetwork()
+        async with memory_blackboard(net, "t") as server, net.bus("t") as bus:
+            k = bus.keys
+            o1, o2 = Blackboard(bus, writer="order-O1"), Blackboard(bus, writer="order-O2")
+            r1, r2 = Blackboard(bus, writer="robot-R1"), Blackboard(bus, writer="robot-R2")
+            await o1.put_acked(k.task("T1"), task("T1", order_id="O1", assignee="R1", status="awarded"))
+            with pytest.raises(BlackboardError, match="order O2"):  # another order's record
+                await o2.put_acked(k.task("T1"), task("T1", order_id="O2", assignee="R2", status="awarded"))
+            with pytest.raises(BlackboardError, match="awards to it"):  # a task awarded to R1, moved on by R2
+                await r2.put_acked(k.task("T1"), task("T1", assignee="R2", status="picked_up"))
+            with pytest.raises(BlackboardError, match="may not write"):  # a robot writing an order's state
+                forged = OrderState(order_id="O1", status="failed", quantity=1, t_s=0.0, budget=1.0)
+                await r1.put_acked(k.state("order", "O1"), forged)
+            await r1.put_acked(k.task("T1"), task("T1", assignee="R1", status="picked_up"))  # its own: stored
+            got = await o1.get(k.task("T1"))
+            assert got is not None and (got.v.assignee, got.v.status) == ("R1", "picked_up")
+            assert await o1.get(k.state("order", "O1")) is None
+            with pytest.raises(BlackboardError, match="names no role"):  # a writer chunk that names no principal
+                await Blackboard(bus, writer="nobody-X").put_acked(k.task("T1"), task("T1"))
+            assert server.counts["refused"] >= 3
+
+    run(main(), 30)

@@ -37,6 +37,8 @@ def test_keys_are_built_under_the_site() -> None:
     assert k.alive("robot", "R1") == "fab/demo/alive/robot/R1"
     assert k.all_robots("prediction") == "fab/demo/robot/*/prediction"
     assert k.blackboard_put() == "fab/demo/@blackboard/put"
+    assert k.blackboard_put("robot-R1") == "fab/demo/@blackboard/put/robot-R1"
+    assert k.parse(k.blackboard_put("robot-R1")).entity == "robot-R1"
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "x*", "R 1", "a" * 65, "é"])
