@@ -5,7 +5,8 @@ is back), a random 0-2 s after the victim is found (seeded: ``MICROFAB_FAULT_SEE
 per fault:
 
 - ``kill``: kill -9; the launcher restarts it after 1 s (deploy/run.py's restart policy);
-- ``kill-restart-3s``: kill -9; restarted after 3 s (``--restart-delay-s 3``);
+- ``kill-restart-3s``: kill -9; restarted after 3 s (``--restart-delay-s 3``); here the robot is killed the
+  moment one is seen loading or unloading, standing on a dock;
 - ``stop-5s``: SIGSTOP, 5 s, SIGCONT (a paused process: its lease may lapse, its work must not be lost).
 
 And ``scenarios/cell.toml`` (6 robots) with a robot carrying a part and then the blackboard killed.
@@ -33,7 +34,7 @@ from typing import Any
 import pytest
 
 from bus.bridge import Bus
-from bus.messages import OrderState, TaskRecord
+from bus.messages import OrderState, RobotState, TaskRecord
 from bus.session import BusSettings
 from deploy.invariants import check_run
 from fabcore.scenario import load_scenario
@@ -90,11 +91,16 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
     async with Bus.open(settings) as bus:
         k = bus.keys
         records: dict[str, TaskRecord] = {}
+        robot_status: dict[str, str] = {}
         clock_t = [0.0]
 
         async def follow_tasks() -> None:
             async for r in bus.subscribe(k.all_tasks(), TaskRecord, mode="fifo"):
                 records[r.v.task_id] = r.v
+
+        async def follow_robots() -> None:
+            async for r in bus.subscribe(k.all_states("robot"), RobotState, mode="fifo"):
+                robot_status[r.v.robot_id] = r.v.status
 
         async def follow_clock() -> None:
             async for r in bus.subscribe(k.clock(), mode="latest"):
@@ -117,10 +123,17 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
             return next((r.assignee for r in records.values() if r.kind == "process" and r.status == "processing"
                          and r.assignee), None)
 
-        followers = [asyncio.create_task(follow_tasks()), asyncio.create_task(follow_clock())]
+        def robot_on_a_dock() -> str | None:
+            return next((rid for rid, st in sorted(robot_status.items()) if st in ("loading", "unloading")), None)
+
+        followers = [asyncio.create_task(follow_tasks()), asyncio.create_task(follow_clock()),
+                     asyncio.create_task(follow_robots())]
         try:
             for kind in kinds:
-                if kind == "robot":
+                on_dock = kind == "robot" and mode == "kill-restart-3s"
+                if on_dock:  # killed at once while it loads or unloads: its body stands on the dock
+                    victim = f"robot {await until(robot_on_a_dock, 'robot loading or unloading at a dock')}"
+                elif kind == "robot":
                     victim = f"robot {await until(carrying_robot, 'robot carrying a part')}"
                 elif kind == "machine":
                     victim = f"machine {await until(processing_machine, 'machine processing a part')}"
@@ -129,7 +142,8 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
                 else:
                     victim = kind
                 pid = (await until(lambda v=victim: children(proc.pid).get(v), f"process {victim}", 60.0))
-                await asyncio.sleep(rng.uniform(0.0, 2.0))
+                if not on_dock:
+                    await asyncio.sleep(rng.uniform(0.0, 2.0))
                 alive_key = (k.alive("router", "router") if kind == "router" else
                              k.alive("blackboard", "bb") if kind == "blackboard" else
                              k.alive("plant", "plant") if kind == "plant" else
