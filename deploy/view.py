@@ -172,6 +172,11 @@ class ViewState:
         self.tasks: dict[str, dict[str, Any]] = {}
         self.separation: collections.deque[tuple[float, float, str]] = collections.deque(maxlen=separation_points)
         self._separation = SeparationTracker()
+        # |v|, |ω|, |a_x| (dv/dt between a robot's postures), |a_y| (v·ω) over their limits, the most of any robot
+        # per simulated time: [t_s, v, ω, a_x, a_y] (1.0 is the limit)
+        self.limits: collections.deque[list[float]] = collections.deque(maxlen=separation_points)
+        self._limits_of: dict[str, tuple[float, float, float, float]] = {}
+        self._prev_v: dict[str, tuple[float, float]] = {}
 
     def _robot(self, rid: str) -> dict[str, Any]:
         return self.robots.setdefault(rid, {"id": rid})
@@ -181,6 +186,8 @@ class ViewState:
             self.scenario = sc.model_dump(mode="json")
             for r in sc.robots:
                 self._robot(r.id)
+                lim = r.limits
+                self._limits_of[r.id] = (lim.v_max_mps, lim.omega_max_radps, lim.a_x_max_mps2, lim.a_y_max_mps2)
             self._version += 1
 
     def set_clock(self, c: Clock) -> None:
@@ -194,7 +201,24 @@ class ViewState:
             sample = self._separation.update(p)
             if sample is not None:
                 self.separation.append((round(sample.t_s, 3), round(sample.r_m, 4), sample.pair))
+            self._note_limits(p)
             self._version += 1
+
+    def _note_limits(self, p: Posture) -> None:
+        lim = self._limits_of.get(p.robot_id)
+        prev = self._prev_v.get(p.robot_id)
+        self._prev_v[p.robot_id] = (p.t_s, p.v_mps)
+        if lim is None or prev is None or p.t_s <= prev[0]:
+            return
+        a_x = (p.v_mps - prev[1]) / (p.t_s - prev[0])
+        ratios = [abs(p.v_mps) / lim[0], abs(p.omega_radps) / lim[1], abs(a_x) / lim[2],
+                  abs(p.v_mps * p.omega_radps) / lim[3]]
+        t_s = round(p.t_s, 3)
+        if self.limits and self.limits[-1][0] == t_s:
+            last = self.limits[-1]
+            last[1:] = [round(max(a, b), 3) for a, b in zip(last[1:], ratios, strict=True)]
+        else:
+            self.limits.append([t_s, *(round(r, 3) for r in ratios)])
 
     def set_path(self, m: PathMsg) -> None:
         with self._lock:
@@ -249,7 +273,7 @@ class ViewState:
                 self._json = json.dumps({
                     "version": self._version, "scenario": self.scenario, "clock": self.clock,
                     "robots": self.robots, "machines": self.machines, "orders": self.orders, "tasks": self.tasks,
-                    "separation": list(self.separation),
+                    "separation": list(self.separation), "limits": list(self.limits),
                 }, separators=(",", ":")).encode()
                 self._json_version = self._version
             return self._json

@@ -95,6 +95,12 @@ def test_the_page_reads_the_bus_state() -> None:
     assert state["tasks"]["O1-0-t1"]["status"] == "delivered"
     assert state["orders"]["O1"]["status"] == "done"
     assert len(state["separation"]) == 30 and state["separation"][-1][2] == "R1-R2"
+    # v, ω, a_x, a_y over their limits, per simulated time after each robot's first posture: v 0.3 of 0.5 m/s,
+    # ω 0.05 of 1.5 rad/s, no acceleration, a_y 0.015 of 0.5 m/s².
+    lim = scenario.robot("R1").limits
+    assert len(state["limits"]) == 29
+    assert state["limits"][-1][1:] == pytest.approx([0.3 / lim.v_max_mps, 0.05 / lim.omega_max_radps, 0.0,
+                                                     0.015 / lim.a_y_max_mps2], abs=1e-3)
 
 
 @pytest.mark.slow
