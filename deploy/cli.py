@@ -23,29 +23,43 @@ Exit codes: 0 ok, 1 failed (or no router), 2 bad usage or invalid input, 130 int
 
 from __future__ import annotations
 
-import argparse
-import logging
 import os
-import re
-import socket
+import signal
 import sys
-import time
-from collections.abc import Callable, Iterable, Sequence
-from pathlib import Path
 
-from blackboard.client import Blackboard
-from bus.bridge import Bus
-from bus.protocol import MessageBus
-from bus.runtime import EXIT_FAILED, EXIT_USAGE, run_process, setup_logging
-from bus.session import BusSettings, add_bus_arguments, bus_settings_from_args
-from fabcore.errors import BusError, BusTimeout, LaunchError, MicrofabError
-from fabcore.scenario import Scenario
+
+def _interrupted_while_starting(signum: int, frame: object) -> None:
+    """Ctrl-C while this module's imports run (seconds on a loaded machine): the same one line and exit code as
+    later (``main``), no stack."""
+    print("microfab: interrupted", file=sys.stderr)
+    os._exit(130)
+
+
+if __name__ == "__main__" or os.path.basename(sys.argv[0]) == "microfab":
+    signal.signal(signal.SIGINT, _interrupted_while_starting)
+
+import argparse  # noqa: E402
+import logging  # noqa: E402
+import re  # noqa: E402
+import socket  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable, Iterable, Sequence  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from blackboard.client import Blackboard  # noqa: E402
+from bus.bridge import Bus  # noqa: E402
+from bus.protocol import MessageBus  # noqa: E402
+from bus.runtime import EXIT_FAILED, EXIT_USAGE, run_process, setup_logging  # noqa: E402
+from bus.session import BusSettings, add_bus_arguments, bus_settings_from_args  # noqa: E402
+from fabcore.errors import BusError, BusTimeout, LaunchError, MicrofabError  # noqa: E402
+from fabcore.scenario import Scenario  # noqa: E402
 
 log = logging.getLogger("microfab.cli")
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: How long a client waits for a router to answer on its endpoints before it exits (``--router-wait-s``).
 ROUTER_WAIT_S = 5.0
+
 EXIT_INTERRUPTED = 130
 #: Commands that start their own router (their ``--connect`` names peers, not a router to wait for).
 _STARTS_ROUTER = frozenset({"router", "up", "run"})
@@ -537,6 +551,8 @@ def _main(argv: list[str]) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The ``microfab`` command (see the module docstring); returns the exit code."""
+    if signal.getsignal(signal.SIGINT) is _interrupted_while_starting:
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # from here on Ctrl-C is KeyboardInterrupt
     try:
         return _main(list(sys.argv[1:] if argv is None else argv))
     except KeyboardInterrupt:  # Ctrl-C before a process's own signal handling started (e.g. the router probe)

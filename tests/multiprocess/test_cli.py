@@ -51,6 +51,20 @@ def test_ctrl_c_while_waiting_for_a_router_dumps_no_stack() -> None:
 
 
 @pytest.mark.timeout(120)
+@pytest.mark.parametrize("after_s", [0.3, 1.0, 2.0])
+def test_ctrl_c_during_start_up_dumps_no_stack(after_s: float) -> None:
+    """Ctrl-C while the interpreter still imports the project (seconds on a loaded machine) gives the same one
+    line and exit code as later."""
+    proc = subprocess.Popen([*_no_router_argv(free_port()), "--router-wait-s", "60"], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(after_s)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=30)
+    assert proc.returncode == 130, stderr
+    assert stderr.strip() == "microfab: interrupted", stderr
+
+
+@pytest.mark.timeout(120)
 def test_a_router_started_within_the_wait_is_joined() -> None:
     """The probe only waits: a router that comes up meanwhile is used (here: `microfab scenario put` then fails
     on the missing blackboard, which is the next thing it needs)."""
