@@ -38,13 +38,24 @@ def test_no_router_exits_1_in_one_line_within_the_stated_time() -> None:
     assert out.stdout == ""
 
 
+def _communicate(proc: subprocess.Popen[str], timeout_s: float) -> str:
+    """The process's stderr once it exited; killed (and its pipes closed) if it does not exit within
+    ``timeout_s``, so that a failure here leaves nothing running into the next test."""
+    try:
+        return proc.communicate(timeout=timeout_s)[1]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, stderr = proc.communicate(timeout=30)
+        raise AssertionError(f"still running {timeout_s} s after SIGINT; stderr: {stderr[-2000:]}") from None
+
+
 @pytest.mark.timeout(120)
 def test_ctrl_c_while_waiting_for_a_router_dumps_no_stack() -> None:
     proc = subprocess.Popen([*_no_router_argv(free_port()), "--router-wait-s", "60"], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(6.0)  # past the imports: in the probe
     proc.send_signal(signal.SIGINT)
-    _, stderr = proc.communicate(timeout=15)
+    stderr = _communicate(proc, 15.0)
     assert proc.returncode == 130, stderr
     assert stderr.strip() == "microfab: interrupted", stderr
     assert "Traceback" not in stderr and "Thread 0x" not in stderr
@@ -59,7 +70,7 @@ def test_ctrl_c_during_start_up_dumps_no_stack(after_s: float) -> None:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(after_s)
     proc.send_signal(signal.SIGINT)
-    _, stderr = proc.communicate(timeout=30)
+    stderr = _communicate(proc, 30.0)
     assert proc.returncode == 130, stderr
     assert stderr.strip() == "microfab: interrupted", stderr
 
