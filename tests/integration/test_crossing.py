@@ -23,8 +23,8 @@ from agents.robot.params import RobotParams
 from agents.robot.simrun import LegRunLog, run_legs
 from bus.messages import Priority
 from fabcore.scenario import Scenario, parse_scenario
+from tests.integration.test_fig5 import check_commanded_limits
 
-EPS = 1e-6
 N_ROBOTS = 6
 RADIUS_M = 1.6
 CENTRE = (4.0, 4.0)
@@ -85,13 +85,6 @@ def test_six_robots_cross_the_middle_keeping_delta(bodies_of: str, predictions: 
     # middle (each leg then ends STUCK, and the agent replans its grid path — tests/cell/test_robots.py).
     outcomes = {rid: o.value for rid, o in log.outcomes.items()}
     assert len(outcomes) == N_ROBOTS and set(outcomes.values()) <= {"arrived", "stuck"}, outcomes
-    for rid in log.ids:
-        lim = scenario.robot(rid).limits
-        cmd = log.commands(rid)
-        a_x, a_y = log.accelerations(rid)
-        assert np.max(np.abs(cmd[:, 0])) <= lim.v_max_mps + EPS
-        assert np.max(np.abs(cmd[:, 1])) <= lim.omega_max_radps + EPS
-        assert np.max(np.abs(a_x)) <= lim.a_x_max_mps2 + EPS
-        assert np.max(np.abs(a_y)) <= lim.a_y_max_mps2 + EPS
+    check_commanded_limits(log, scenario)
     if isinstance(bodies, SimBodies):
         assert bodies.contacts == []

@@ -98,6 +98,12 @@ def kinematic(substeps: int) -> KinematicBodies:
 def check_limits(log: LegRunLog, scenario: Scenario) -> None:
     assert log.min_separation_m() >= scenario.delta_m, f"R12 fell to {log.min_separation_m():.3f} m"
     assert log.reached == {"R2": True, "R1": True}
+    check_commanded_limits(log, scenario)
+    assert all(r.status is not NmpcStatus.FAILED_BRAKING for rid in log.ids for r in log.results[rid])
+
+
+def check_commanded_limits(log: LegRunLog, scenario: Scenario) -> None:
+    """Every robot's commands within v, ω and their a_x, a_y within the limits."""
     for rid in log.ids:
         lim = scenario.robot(rid).limits
         cmd = log.commands(rid)
@@ -106,7 +112,6 @@ def check_limits(log: LegRunLog, scenario: Scenario) -> None:
         assert np.max(np.abs(cmd[:, 1])) <= lim.omega_max_radps + EPS
         assert np.max(np.abs(a_x)) <= lim.a_x_max_mps2 + EPS
         assert np.max(np.abs(a_y)) <= lim.a_y_max_mps2 + EPS
-        assert all(r.status is not NmpcStatus.FAILED_BRAKING for r in log.results[rid])
 
 
 def check_mode(log: LegRunLog, mode: Mode) -> None:
