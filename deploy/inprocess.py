@@ -307,6 +307,8 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
             return p is not None and abs(p.v_mps) < 0.05 and any(
                 math.hypot(p.x_m - x, p.y_m - y) < sim.dock_radius_m for x, y in docks.values())
 
+        appliers: set[asyncio.Task[None]] = set()
+
         async def inject(tg: asyncio.TaskGroup) -> None:
             pending = sorted(faults, key=lambda f: f.at_sim_s)
             async for r in clock_sub:
@@ -314,7 +316,7 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
                     f = pending.pop(0)
                     rec = FaultRecord(fault=f, applied_sim_s=r.v.t_s, applied_wall_s=time.perf_counter())
                     records.append(rec)
-                    tg.create_task(cell.apply(f, tg, rec))
+                    appliers.add(tg.create_task(cell.apply(f, tg, rec)))
                 if not pending:
                     return
 
@@ -341,6 +343,8 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
             plant_task.cancel()
             waiter.cancel()
             collector.cancel()
+            for applier in appliers:  # a restart still waiting out its down time must not start the agent again
+                applier.cancel()
             if cell.slots["blackboard"].task is None:  # the blackboard is down: bring it back to read it out
                 cell.slots["blackboard"].start(tg)
                 await observer.wait_alive([observer.keys.alive("blackboard", "bb")], timeout_s=10)

@@ -88,6 +88,18 @@ def test_faults_at_random_moments(paper: Scenario, tmp_path: Path) -> None:
         assert_cell_ok(res)
 
 
+@pytest.mark.timeout(360)
+def test_a_restart_still_pending_when_the_orders_end_does_not_hold_the_run_open(paper: Scenario) -> None:
+    """R1 killed near the end with a restart due long after the last order is done: the run ends when the
+    orders do (CI caught the harness starting R1 again while it shut the cell down, and waiting for it for good:
+    seed 961423, run 5)."""
+    res = run_cell(paper, timeout_s=300.0,
+                   faults=[Fault(at_sim_s=70.0, target="robot-R1", action="restart", duration_s=3600.0)])
+    assert [f.fault.target for f in res.faults] == ["robot-R1"], "the fault was not applied"
+    assert res.faults[0].ended_wall_s is None, "the restart was not pending when the run ended"
+    assert_cell_ok(res)
+
+
 @pytest.mark.timeout(660)
 def test_a_part_at_a_dead_machine_goes_to_another_capable_machine(paper: Scenario) -> None:
     """M2 killed for good before it finishes its part: after the order's grace (MACHINE_LOST_GRACE_S) the step is
