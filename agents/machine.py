@@ -26,7 +26,7 @@ from agents.taskview import TaskView
 from bus.messages import Announce, AwardMsg, AwardReply, BidReply, MachineState, MachineStatus, TaskRecord
 from bus.periodic import poll_until
 from bus.samples import Received
-from fabcore.errors import StaleWrite
+from fabcore.errors import BlackboardError, BusTimeout, StaleWrite
 from fabcore.scenario import Machine
 
 log = logging.getLogger("microfab.machine")
@@ -45,6 +45,7 @@ class MachineAgent:
     current: str | None = None
     busy_until_s: float = 0.0
     view: TaskView = field(init=False)
+    _refused: set[str] = field(init=False, default_factory=set)  # jobs the blackboard would not let me move on
 
     def __post_init__(self) -> None:
         me = self.spec.id
@@ -59,7 +60,7 @@ class MachineAgent:
     def _jobs(self) -> list[TaskRecord]:
         """My unfinished process records."""
         return [t for t in self.view.values() if t.kind == "process" and t.assignee == self.machine_id
-                and t.status in ("awarded", "processing")]
+                and t.status in ("awarded", "processing") and t.task_id not in self._refused]
 
     def _delivered_at(self, job: TaskRecord) -> float | None:
         """When the part of ``job`` was delivered to my dock (None: not yet)."""
@@ -153,6 +154,15 @@ class MachineAgent:
                               step=rec.step)
             except StaleWrite as err:
                 log.warning("%s: %s changed under me (%s); re-reading it", self.machine_id, rec.task_id, err)
+                await self.view.resync()
+            except BusTimeout as err:  # no blackboard answered (not a refusal): the job stays mine; try again
+                log.warning("%s: %s: %s; trying again", self.machine_id, rec.task_id, err)
+                await asyncio.sleep(RECHECK_S)  # the blackboard's absence is a wall-clock matter
+                await self.view.resync()
+            except BlackboardError as err:  # refused (not mine to move on): a domain failure, never a crash
+                log.error("%s: the blackboard refused my record of %s (%s); I leave that job", self.machine_id,
+                          rec.task_id, err)
+                self._refused.add(rec.task_id)
                 await self.view.resync()
             finally:
                 self.current = None

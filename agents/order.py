@@ -149,9 +149,10 @@ class OrderAgent:
 
     async def wait_record(self, task_id: str, statuses: set[TaskStatus], *,
                           lost_robot_check: bool = False, lost_machine_check: bool = False) -> TaskRecord:
-        """Until the task reaches one of ``statuses``; OrderFailed if it failed, _RobotLost if its robot
-        vanished, _MachineLost if its machine stayed out of sight ``MACHINE_LOST_GRACE_S`` (simulated). Woken by
-        every task record and liveliness change, and every ``RECHECK_S``."""
+        """Until the task reaches one of ``statuses``; OrderFailed if it failed, _RobotLost if its robot stayed
+        out of sight ``auction.robot_lost_grace_s``, _MachineLost if its machine stayed out of sight
+        ``MACHINE_LOST_GRACE_S`` (both simulated time). Woken by every task record and liveliness change, and
+        every ``RECHECK_S``."""
         machine_gone_since: list[float | None] = [None]
 
         def machine_gone(rec: TaskRecord) -> bool:
@@ -173,18 +174,28 @@ class OrderAgent:
                 raise OrderFailed(f"task {task_id} failed: {rec.reason}")
             return None
 
+        robot_gone_since: list[float | None] = [None]
+
         def robot_gone(rec: TaskRecord) -> bool:
-            return lost_robot_check and rec.assignee is not None and rec.assignee not in self._alive_robots
+            # Suspicion before death: a robot out of sight is taken over only after the grace, in simulated
+            # time (a router restart or a short cut is not a loss — and while this order is cut off, its clock
+            # does not advance; fencing makes a late return harmless either way).
+            if not lost_robot_check or rec.assignee is None or rec.assignee in self._alive_robots:
+                robot_gone_since[0] = None
+                return False
+            grace_s = self.ctx.scenario.auction.robot_lost_grace_s
+            now = self.ctx.clock.now_s
+            since = robot_gone_since[0]
+            if since is None:
+                robot_gone_since[0] = since = now
+                log.warning("%s: robot %s carrying out %s is out of sight; giving it %g s", self.order_id,
+                            rec.assignee, task_id, grace_s)
+            return now - since >= grace_s
 
         async def reached() -> TaskRecord | None:
             rec = self.newest(task_id)
             if settled(rec) is None and robot_gone(rec):
-                # Suspicion before death: a robot out of sight is taken over only after the grace (a router
-                # restart or a short cut is not a loss; fencing makes a late return harmless either way).
-                await asyncio.sleep(self.ctx.scenario.auction.robot_lost_grace_s)  # wall time: a network matter
-                rec = self.newest(task_id)
-                if settled(rec) is None and robot_gone(rec):
-                    raise _RobotLost(rec)
+                raise _RobotLost(rec)
             if settled(rec) is None and machine_gone(rec):
                 raise _MachineLost(rec)
             return settled(rec)

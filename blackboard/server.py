@@ -259,15 +259,9 @@ class BlackboardServer:
     async def _decide(self, req: Request, put: BlackboardPut, value: bytes, writer: Principal | None = None) -> None:
         ack_key = req.key_expr
         cur = self.store.get(put.key)
-        if writer is not None:
-            denied = self._may_write(writer, put.key, value, cur)
-            if denied is not None:
-                self.counts["refused"] += 1
-                self._log_invalid.log(f"{writer.username} {put.key}", "refused %s's acknowledged put of %r: %s",
-                                      writer.username, put.key, denied)
-                req.reply(ack_key, BlackboardAck(key=put.key, timestamp=put.timestamp, committed=False,
-                                                 outcome="refused", reason=denied))
-                return
+        # Compare-and-set first: a writer whose version is stale learns that it was fenced off (a typed
+        # StaleWrite it can act on), even when the record has since been awarded to someone else and the
+        # authorisation below would refuse it; only a write on the current version is checked for rights.
         expected = put.expect
         matches = (expected == "any" or (expected == "absent" and cur is None)
                    or (cur is not None and cur.ts == expected))
@@ -281,6 +275,15 @@ class BlackboardServer:
                                              outcome="conflict", current=cur.ts if cur is not None else "",
                                              reason=f"expected {expected}"))
             return
+        if writer is not None:
+            denied = self._may_write(writer, put.key, value, cur)
+            if denied is not None:
+                self.counts["refused"] += 1
+                self._log_invalid.log(f"{writer.username} {put.key}", "refused %s's acknowledged put of %r: %s",
+                                      writer.username, put.key, denied)
+                req.reply(ack_key, BlackboardAck(key=put.key, timestamp=put.timestamp, committed=False,
+                                                 outcome="refused", reason=denied))
+                return
         ts = self._next_ts(cur.ts if cur is not None else None)
         if not await self._replicate([ReplicaEntry(key=put.key, value=put.value, ts=ts)]):
             return  # fenced off by a replica with a smaller id: the client's retry reaches it

@@ -63,7 +63,7 @@ from bus.messages import (
     TrajectoryMsg,
 )
 from bus.samples import Received
-from fabcore.errors import BlackboardUnavailable, GoalBlocked, PlanningError, StaleWrite
+from fabcore.errors import BlackboardError, BlackboardUnavailable, BusTimeout, GoalBlocked, PlanningError
 from fabcore.scenario import Machine, Robot, Station
 
 log = logging.getLogger("microfab.robot")
@@ -267,13 +267,12 @@ class RobotAgent:
                                  prio: Priority, hold: Hold) -> LegPlan | None:
         """A plan for the leg, retried while the goal is busy or no path exists yet; None: given up (the
         reason in ``self.failure``). A goal blocked by a robot that is not alive (a dead robot's body) is given
-        up after ``dead_block_wall_s`` of wall time — long enough for a restarted robot to come back.
+        up after ``dead_block_s`` of simulated time — long enough for a restarted robot to come back.
 
         Each attempt holds the lock-step clock (``hold``: planning takes no simulated time); a plan is returned
         with the hold still held (the caller releases it once the robot has joined the lock-step), a failed
         attempt releases it before waiting."""
         dead_since: float | None = None
-        loop = asyncio.get_running_loop()
         for attempt in range(1, self.params.max_plan_attempts + 1):
             hold.acquire()
             self._award_hold.release()
@@ -297,10 +296,10 @@ class RobotAgent:
                 if dead is None:
                     dead_since = None
                 elif dead_since is None:
-                    dead_since = loop.time()
-                elif loop.time() - dead_since >= self.params.dead_block_wall_s:
+                    dead_since = self.ctx.clock.now_s
+                elif self.ctx.clock.now_s - dead_since >= self.params.dead_block_s:
                     self.failure = (f"goal {self._place_at(goal_xy)} is blocked by robot {dead}, which stands there "
-                                    f"without liveliness for {self.params.dead_block_wall_s:.0f} s")
+                                    f"without liveliness for {self.params.dead_block_s:.0f} s")
                     break
                 if (isinstance(err, GoalBlocked) and attempt == self.params.give_way_after and purpose != "parking"
                         and (self._on_a_dock() or self._near(goal_xy, self.params.wait_away_m))):
@@ -494,11 +493,16 @@ class RobotAgent:
         """Move the record on, only if it is still the version this robot read (fencing): ``StaleWrite`` if
         someone — the order, re-awarding it — wrote it since."""
         rec = held.v.transition(status, t_s=self.ctx.clock.now_s, assignee=self.rid, reason=reason)
-        with self.ctx.hold("record"):  # the cell waits for this write: it takes no simulated time
-            version = await self.ctx.bb.put_acked(self.keys.task(rec.task_id), rec, expect=held.timestamp or "any")
-        return Received(held.key, rec, version)
+        while True:
+            try:
+                with self.ctx.hold("record"):  # the cell waits for this write: it takes no simulated time
+                    version = await self.ctx.bb.put_acked(self.keys.task(rec.task_id), rec,
+                                                          expect=held.timestamp or "any")
+                return Received(held.key, rec, version)
+            except BusTimeout as err:  # no blackboard answered for the put's whole deadline: keep trying
+                log.warning("%s: recording %s %s: %s; trying again", self.rid, rec.task_id, status, err)
 
-    def _fenced(self, task_id: str, err: StaleWrite, *, carrying: bool) -> None:
+    def _fenced(self, task_id: str, err: BlackboardError, *, carrying: bool) -> None:
         p = self.drivetrain.posture
         where = (round(p.x_m, 3), round(p.y_m, 3)) if p is not None else None
         log.warning("%s: fenced off %s (%s); I stop working on it%s", self.rid, task_id, err,
@@ -560,7 +564,9 @@ class RobotAgent:
             self.publish_state()
             await self._hold("detach")
             await self._record(held, "delivered")
-        except StaleWrite as err:
+        except BlackboardUnavailable:  # no answer (not a refusal): the caller's retry
+            raise
+        except BlackboardError as err:  # StaleWrite (fenced off by a newer version) or refused: never a crash
             p = self.drivetrain.posture
             self._fenced(task.task_id, err, carrying=bool(p is not None and p.carrying))
 

@@ -24,7 +24,7 @@ class RobotParams:
       ``handling_s`` — simulated seconds to load or unload a pallet at a dock;
       ``replan_pause_s`` — simulated seconds between planning attempts (a busy dock, no path yet);
       ``max_plan_attempts`` — attempts before the leg is given up (the task goes back with a reason);
-      ``dead_block_wall_s`` — a goal blocked by a robot without liveliness is given up after this much wall
+      ``dead_block_s`` — a goal blocked by a robot without liveliness is given up after this much simulated
       time (a restarted robot comes back within it; a dead one does not).
     Bidding:
       ``max_queue`` — tasks a robot holds at most (the current one included);
@@ -64,7 +64,9 @@ class RobotParams:
     handling_s: float = 1.0
     replan_pause_s: float = 1.0
     max_plan_attempts: int = 600
-    dead_block_wall_s: float = 30.0  # a killed robot restarted by the launcher took 14 s to come back on 2 loaded cores
+    # A killed robot restarted by the launcher took 14 s of wall time to come back on 2 loaded cores: 35-40 s of
+    # simulated time at the lock-step's 2.5-3x; the clock runs on without it meanwhile.
+    dead_block_s: float = 60.0
     max_queue: int = 2
     queue_price_per_s: float = 0.1
     back_out_m: float = 0.35

@@ -75,3 +75,31 @@ def test_an_acknowledged_put_is_checked_against_its_writers_rights() -> None:
             assert server.counts["refused"] >= 3
 
     run(main(), 30)
+
+
+def test_a_fenced_off_holder_is_told_its_version_is_stale_not_refused() -> None:
+    """R1 read the record that awards T1 to it; the order then re-awarded T1 to R2. R1's late write on the
+    version it read is a ``StaleWrite`` (fenced off, a typed answer it acts on), not an authorisation refusal —
+    even though the stored record no longer awards T1 to R1 (CI saw a cut-off machine die of the refusal)."""
+    from fabcore.errors import StaleWrite
+    from tests.unit.test_authz import task
+
+    async def main() -> None:
+        net = MemoryNetwork()
+        async with memory_blackboard(net, "t") as server, net.bus("t") as bus:
+            k = bus.keys
+            order, r1 = Blackboard(bus, writer="order-O1"), Blackboard(bus, writer="robot-R1")
+            v1 = await order.put_acked(k.task("T1"), task("T1", order_id="O1", assignee="R1", status="awarded"))
+            v2 = await order.put_acked(k.task("T1"), task("T1", order_id="O1", assignee="R2", status="awarded"),
+                                       expect=v1)
+            refused = server.counts["refused"]
+            with pytest.raises(StaleWrite) as err:
+                await r1.put_acked(k.task("T1"), task("T1", assignee="R1", status="picked_up"), expect=v1)
+            assert (err.value.expected_ts, err.value.current_ts) == (v1, v2)
+            assert server.counts["refused"] == refused
+            with pytest.raises(BlackboardError, match="awards to it"):  # on the current version: refused
+                await r1.put_acked(k.task("T1"), task("T1", assignee="R1", status="picked_up"), expect=v2)
+            got = await order.get(k.task("T1"))
+            assert got is not None and (got.v.assignee, got.v.status) == ("R2", "awarded")
+
+    run(main(), 30)
