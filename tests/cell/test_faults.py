@@ -40,52 +40,42 @@ def paper() -> Scenario:
     return load_scenario(ROOT / "scenarios" / "paper.toml")
 
 
-def fault_time(seed: int) -> float:
-    return random.Random(seed).uniform(5.0, 60.0)
-
-
-@pytest.mark.timeout(1320)  # two runs of run_cell's own 600-s bound
-@pytest.mark.parametrize(("target", "action", "duration_s"), MATRIX, ids=[f"{t}-{a}" for t, a, _ in MATRIX])
-def test_one_fault_on_the_paper_scenario(paper: Scenario, tmp_path: Path, target: str, action: FaultAction,
-                                         duration_s: float) -> None:
-    seed = 11
-    at = fault_time(seed)
-    print(f"fault {action} {target} at t={at:.1f} s (seed {seed})")
-    # NOTE: a run's timing still depends on the machine (auction deadlines and grace periods are wall time:
-    # the scale issue's determinism item), and about one run in ten of this matrix has failed on a loaded
-    # 2-core machine. One retry, with the first attempt's failure printed, keeps CI meaningful: a recovery
-    # that does not work fails twice.
-    for attempt in (1, 2):
-        res = run_cell(paper, faults=[Fault(at_sim_s=at, target=target, action=action, duration_s=duration_s)],
-                       db_path=tmp_path / f"bb{attempt}.sqlite3")
-        assert [f.fault.target for f in res.faults] == [target], "the fault was not applied"
-        try:
-            assert_cell_ok(res)
-            return
-        except AssertionError as err:
-            if attempt == 2:
-                raise
-            print(f"attempt 1 failed (retrying once): {err}")
-
-
 RANDOM_RUNS = int(os.environ.get("MICROFAB_FAULT_RUNS", "10"))
+_env_seed = os.environ.get("MICROFAB_FAULT_SEED")
+FAULT_SEED = int(_env_seed) if _env_seed else random.SystemRandom().randrange(1_000_000)
+
+
+def random_runs(seed: int, n: int) -> list[tuple[str, FaultAction, float, float]]:
+    """``n`` runs (target, action, duration, moment): every entry of the matrix once in a seeded order (the
+    first ``len(MATRIX)`` runs), then entries drawn at random; each at a random simulated time in 5-70 s (the
+    fault-free run ends near 78 s)."""
+    rng = random.Random(seed)
+    entries = rng.sample(MATRIX, len(MATRIX)) + [rng.choice(MATRIX) for _ in range(max(0, n - len(MATRIX)))]
+    return [(t, a, d, round(rng.uniform(5.0, 70.0), 1)) for t, a, d in entries[:n]]
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(660 * RANDOM_RUNS)
-def test_faults_at_random_moments(paper: Scenario, tmp_path: Path) -> None:
-    """Ten runs (``MICROFAB_FAULT_RUNS``), each one fault of the matrix at a random simulated time; the seed is
-    printed to replay (``MICROFAB_FAULT_SEED``)."""
-    seed = int(os.environ.get("MICROFAB_FAULT_SEED", random.SystemRandom().randrange(1_000_000)))
-    print(f"MICROFAB_FAULT_SEED={seed}")
-    rng = random.Random(seed)
-    for i in range(RANDOM_RUNS):
-        target, action, duration_s = rng.choice(MATRIX)
-        at = rng.uniform(5.0, 80.0)
-        print(f"run {i}: {action} {target} at t={at:.1f} s (MICROFAB_FAULT_SEED={seed})")
-        res = run_cell(paper, faults=[Fault(at_sim_s=at, target=target, action=action, duration_s=duration_s)],
-                       db_path=tmp_path / f"bb{i}.sqlite3")
-        assert_cell_ok(res)
+@pytest.mark.timeout(660)  # run_cell's own bound is 600 s
+@pytest.mark.parametrize(("target", "action", "duration_s", "at_s"), random_runs(FAULT_SEED, RANDOM_RUNS),
+                         ids=[f"run{i}-{t}-{a}-t{at}-seed{FAULT_SEED}"
+                              for i, (t, a, _, at) in enumerate(random_runs(FAULT_SEED, RANDOM_RUNS))])
+def test_one_fault_at_a_random_moment(paper: Scenario, tmp_path: Path, target: str, action: FaultAction,
+                                      duration_s: float, at_s: float) -> None:
+    """The matrix on the in-process tier: each run one fault at a seeded random simulated time (the seed in
+    the test id; replay with ``MICROFAB_FAULT_SEED``). Ten runs (``MICROFAB_FAULT_RUNS``) cover every entry
+    of the matrix once and one more at random. No retry: a run that fails is a finding."""
+    print(f"{action} {target} at t={at_s:.1f} s (MICROFAB_FAULT_SEED={FAULT_SEED})")
+    res = run_cell(paper, faults=[Fault(at_sim_s=at_s, target=target, action=action, duration_s=duration_s)],
+                   db_path=tmp_path / "bb.sqlite3")
+    assert [f.fault.target for f in res.faults] == [target], "the fault was not applied"
+    assert_cell_ok(res)
+
+
+def test_the_random_runs_cover_the_matrix() -> None:
+    runs = random_runs(FAULT_SEED, len(MATRIX) + 1)
+    assert {(t, a, d) for t, a, d, _ in runs} == set(MATRIX) and len(runs) == len(MATRIX) + 1
+    assert all(5.0 <= at <= 70.0 for *_, at in runs)
+    assert random_runs(FAULT_SEED, 10) == random_runs(FAULT_SEED, 10)
 
 
 @pytest.mark.timeout(360)

@@ -83,9 +83,10 @@ def children(pid: int) -> dict[str, int]:
 
 async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, log: Log,
                            kinds: tuple[str, ...] = KINDS, rng: random.Random | None = None,
-                           site: str = "demo") -> None:
+                           site: str = "demo", not_before_sim_s: float = 0.0) -> None:
     """Fault each of ``kinds`` in turn (``mode``), each once the previous victim is back; with ``rng``, each
-    fault comes a random 0-2 s of wall time after its victim was found (a robot carrying, a machine processing)."""
+    fault comes a random 0-2 s of wall time after its victim was found (a robot carrying, a machine processing),
+    and not before simulated time ``not_before_sim_s``."""
     rng = rng or random.Random(0)
     settings = BusSettings(site=site, mode="client", connect=(f"tcp/127.0.0.1:{port}",))
     async with Bus.open(settings) as bus:
@@ -129,6 +130,7 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
         followers = [asyncio.create_task(follow_tasks()), asyncio.create_task(follow_clock()),
                      asyncio.create_task(follow_robots())]
         try:
+            await until(lambda: clock_t[0] >= not_before_sim_s, f"simulated time {not_before_sim_s} s")
             for kind in kinds:
                 on_dock = kind == "robot" and mode == "kill-restart-3s"
                 if on_dock:  # killed at once while it loads or unloads: its body stands on the dock
@@ -169,7 +171,7 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
 
 
 def faulted_run(scen_path: Path, out: Path, mode: str, kinds: tuple[str, ...], *extra: str,
-                bound_s: float = 900.0) -> None:
+                bound_s: float = 900.0, not_before_sim_s: float = 0.0) -> None:
     """``microfab run`` of ``scen_path`` with ``kinds`` faulted one after another (``mode``); then every check of
     the module docstring."""
     port = free_port()
@@ -183,7 +185,7 @@ def faulted_run(scen_path: Path, out: Path, mode: str, kinds: tuple[str, ...], *
     try:
         try:
             run(fault_every_kind(proc, port, mode, log, kinds, random.Random(seed),
-                                 site=load_scenario(scen_path).site), bound_s)
+                                 site=load_scenario(scen_path).site, not_before_sim_s=not_before_sim_s), bound_s)
         finally:
             _, err = proc.communicate(timeout=bound_s)
     finally:
@@ -227,6 +229,30 @@ def test_cell_scenario_survives_a_robot_carrying_a_part_and_the_blackboard_kille
     intact, nothing acknowledged lost. (This is also the multiprocess tier's cell.toml run.)"""
     faulted_run(REPO / "scenarios" / "cell.toml", tmp_path / "cell", "kill", ("robot", "blackboard"),
                 bound_s=1500.0)
+
+
+MP_RANDOM_RUNS = int(os.environ.get("MICROFAB_MP_FAULT_RUNS", "2"))
+_env_seed = os.environ.get("MICROFAB_FAULT_SEED")
+MP_FAULT_SEED = int(_env_seed) if _env_seed else random.SystemRandom().randrange(1_000_000)
+
+
+def mp_random_runs(seed: int, n: int) -> list[tuple[str, str, float]]:
+    """``n`` runs (kind, mode, moment): distinct (process kind, fault) pairs in a seeded order while they last,
+    each not before a random simulated time in 5-40 s (a machine still processes, a robot still carries)."""
+    rng = random.Random(seed)
+    pairs = rng.sample([(k, m) for k in KINDS for m in RESTART_DELAY_S], len(KINDS) * len(RESTART_DELAY_S))
+    return [(*pairs[i % len(pairs)], round(rng.uniform(5.0, 40.0), 1)) for i in range(n)]
+
+
+@pytest.mark.timeout(1100)  # faulted_run's bound (900 s) plus the report
+@pytest.mark.parametrize(("kind", "mode", "at_s"), mp_random_runs(MP_FAULT_SEED, MP_RANDOM_RUNS),
+                         ids=[f"run{i}-{k}-{m}-t{at}-seed{MP_FAULT_SEED}"
+                              for i, (k, m, at) in enumerate(mp_random_runs(MP_FAULT_SEED, MP_RANDOM_RUNS))])
+def test_one_fault_at_a_random_moment_on_real_processes(kind: str, mode: str, at_s: float, tmp_path: Path) -> None:
+    """One process kind, one fault, at a seeded random moment of the paper run (the seed in the test id; replay
+    with ``MICROFAB_FAULT_SEED``). CI runs two; ``MICROFAB_MP_FAULT_RUNS=10`` is the slow loop (~1 min each)."""
+    print(f"{mode} of the {kind} not before t={at_s} s (MICROFAB_FAULT_SEED={MP_FAULT_SEED})")
+    faulted_run(REPO / "scenarios" / "paper.toml", tmp_path / "run", mode, (kind,), not_before_sim_s=at_s)
 
 
 def acknowledged_task_records(path: Path) -> dict[str, list[list[list[Any]]]]:
