@@ -25,7 +25,7 @@ def key_expr(expr: str) -> zenoh.KeyExpr:
 
 def is_wildcard(expr: str) -> bool:
     """True if ``expr`` may match more than one key (it has a ``*`` or ``$*`` chunk)."""
-    return any(c in expr for c in _WILDCARD_CHARS)
+    return "*" in expr or "$" in expr  # _WILDCARD_CHARS, spelled out: this runs for every sample
 
 
 def intersects(a: str, b: str) -> bool:
@@ -56,6 +56,7 @@ class KeyExprCache:
     def __init__(self, max_entries: int = 4096) -> None:
         self.max_entries = max_entries
         self._parsed: dict[str, zenoh.KeyExpr] = {}
+        self._pairs: dict[tuple[str, str], bool] = {}  # intersects() answers (a few subscriptions, many keys)
 
     def get(self, expr: str) -> zenoh.KeyExpr:
         ke = self._parsed.get(expr)
@@ -69,7 +70,14 @@ class KeyExprCache:
     def intersects(self, a: str, b: str) -> bool:
         if not is_wildcard(a) and not is_wildcard(b):
             return a == b
-        return self.get(a).intersects(self.get(b))
+        pair = (a, b)
+        hit = self._pairs.get(pair)
+        if hit is None:
+            hit = self.get(a).intersects(self.get(b))
+            if len(self._pairs) >= 4 * self.max_entries:
+                self._pairs.clear()
+            self._pairs[pair] = hit
+        return hit
 
 
 __all__ = ["KeyExprCache", "includes", "intersects", "is_wildcard", "key_expr"]

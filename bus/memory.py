@@ -143,6 +143,7 @@ class MemoryNetwork:
     ) -> None:
         """Hand a sample to every subscription it reaches."""
         intersects = self.key_exprs.intersects
+        decoded: dict[type[BaseModel], BaseModel | PayloadError] = {}  # one decode per model per sample
         for bus in self._buses:
             if bus is sender and remote_only:
                 continue
@@ -150,7 +151,7 @@ class MemoryNetwork:
                 continue
             for sub in bus.streams:
                 if intersects(sub.key_expr, key):
-                    sub.feed(key, payload, timestamp, deleted)
+                    sub.feed(key, payload, timestamp, deleted, decoded)
 
     def queryables_for(self, querier: MemoryBus, key_expr: str) -> list[tuple[MemoryBus, _Queryable]]:
         intersects = self.key_exprs.intersects
@@ -196,9 +197,10 @@ class MemorySubscription(DecodedStream[M]):
                          call_soon=bus.loop.call_soon, count_invalid=bus.count_invalid)
         self._bus = bus
 
-    def feed(self, key: str, payload: bytes, timestamp: str, deleted: bool) -> None:
+    def feed(self, key: str, payload: bytes, timestamp: str, deleted: bool,
+             decoded: dict[type[BaseModel], BaseModel | PayloadError]) -> None:
         if not self._closed:
-            self.offer(self.prepare(key, payload, timestamp, deleted))
+            self.offer(self.prepare_shared(key, payload, timestamp, deleted, decoded))
 
     def _release(self) -> None:
         self._bus.forget_stream(self)
@@ -211,7 +213,8 @@ class MemoryRawSubscription(RawStream):
         super().__init__(bus.loop, key_expr, mode=mode, call_soon=bus.loop.call_soon)
         self._bus = bus
 
-    def feed(self, key: str, payload: bytes, timestamp: str, deleted: bool) -> None:
+    def feed(self, key: str, payload: bytes, timestamp: str, deleted: bool,
+             decoded: dict[type[BaseModel], BaseModel | PayloadError]) -> None:
         if not self._closed:
             self.offer(RawSample(key, payload, timestamp, deleted))
 

@@ -204,6 +204,23 @@ class DecodedStream(Stream["Received[M] | PayloadError"], Generic[M]):
             return err
         return Received(key, value, timestamp, False, zenoh_ts=native_ts)
 
+    def prepare_shared(self, key: str, payload: bytes | None, timestamp: str | None, deleted: bool,
+                       decoded: dict[type[BaseModel], BaseModel | PayloadError]) -> Received[M] | PayloadError:
+        """``prepare``, decoding the payload once per model for every stream that receives the same sample
+        (``decoded``: the sample's values so far, by model; the models are frozen, so sharing one is safe)."""
+        if deleted:
+            return Received(key, None, timestamp, True)
+        value = decoded.get(self._model)
+        if value is None:
+            try:
+                value = decode_checked(key, payload or b"", self._model)
+            except PayloadError as err:
+                value = err
+            decoded[self._model] = value
+        if isinstance(value, PayloadError):
+            return value
+        return Received(key, value, timestamp, False)  # type: ignore[arg-type]
+
     def __aiter__(self) -> AsyncIterator[Received[M]]:
         return self
 
