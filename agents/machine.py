@@ -45,7 +45,8 @@ class MachineAgent:
     current: str | None = None
     busy_until_s: float = 0.0
     view: TaskView = field(init=False)
-    _refused: set[str] = field(init=False, default_factory=set)  # jobs the blackboard would not let me move on
+    # Jobs the blackboard would not let me move on: task id -> the version refused (a newer one is looked at again).
+    _refused: dict[str, str | None] = field(init=False, default_factory=dict)
 
     def __post_init__(self) -> None:
         me = self.spec.id
@@ -60,7 +61,11 @@ class MachineAgent:
     def _jobs(self) -> list[TaskRecord]:
         """My unfinished process records."""
         return [t for t in self.view.values() if t.kind == "process" and t.assignee == self.machine_id
-                and t.status in ("awarded", "processing") and t.task_id not in self._refused]
+                and t.status in ("awarded", "processing") and not self._is_refused(t.task_id)]
+
+    def _is_refused(self, task_id: str) -> bool:
+        got = self.view.get(task_id)
+        return task_id in self._refused and got is not None and got.timestamp == self._refused[task_id]
 
     def _delivered_at(self, job: TaskRecord) -> float | None:
         """When the part of ``job`` was delivered to my dock (None: not yet)."""
@@ -162,7 +167,7 @@ class MachineAgent:
             except BlackboardError as err:  # refused (not mine to move on): a domain failure, never a crash
                 log.error("%s: the blackboard refused my record of %s (%s); I leave that job", self.machine_id,
                           rec.task_id, err)
-                self._refused.add(rec.task_id)
+                self._refused[rec.task_id] = held.timestamp
                 await self.view.resync()
             finally:
                 self.current = None

@@ -68,7 +68,7 @@ from blackboard.replica import (
     refuses_replicate,
 )
 from blackboard.store import Entry, Store
-from bus.authz import Principal, RateLimitedLog, may_write_acked, payload_matches_key
+from bus.authz import Principal, RateLimitedLog, may_put_acked_under, may_write_acked, payload_matches_key
 from bus.bridge import Bus
 from bus.keyexpr import is_wildcard
 from bus.messages import BlackboardAck, BlackboardPut, BlackboardStats, decode, encode
@@ -266,6 +266,12 @@ class BlackboardServer:
         matches = (expected == "any" or (expected == "absent" and cur is None)
                    or (cur is not None and cur.ts == expected))
         if not matches:
+            denied = None if writer is None else may_put_acked_under(writer, self.keys, put.key)
+            if denied is not None:  # no right to the key at all: refused, whatever the version
+                self.counts["refused"] += 1
+                req.reply(ack_key, BlackboardAck(key=put.key, timestamp=put.timestamp, committed=False,
+                                                 outcome="refused", reason=denied))
+                return
             if cur is not None and cur.value == value:
                 # A retry of a write that was committed (its reply was lost): the same bytes are stored.
                 req.reply(ack_key, BlackboardAck(key=put.key, timestamp=cur.ts, committed=True))

@@ -168,13 +168,21 @@ def _allowed(exprs: tuple[str, ...], key: str) -> bool:
     return any(includes(e, key) for e in exprs)
 
 
+def may_put_acked_under(p: Principal, k: Keys, key: str) -> str | None:
+    """None if ``p``'s rights cover an acknowledged put under ``key`` at all (whatever the value); else why not."""
+    if not _allowed(rights_for(p, k).acked_put, key):
+        return f"{p.username} may not write {key} through the acknowledged put"
+    return None
+
+
 def may_write_acked(p: Principal, k: Keys, key: str, new: BaseModel, stored: BaseModel | None) -> str | None:
     """None if ``p`` may write ``new`` under ``key`` through the blackboard's acknowledged put, where
     ``stored`` is the value the blackboard holds now; else the reason. For a task record: an order writes
     only its own orders' records; a robot only transport tasks, a machine only process tasks, and only
     those the stored record has awarded to it (an order awards, a holder moves its task on)."""
-    if not _allowed(rights_for(p, k).acked_put, key):
-        return f"{p.username} may not write {key} through the acknowledged put"
+    denied = may_put_acked_under(p, k, key)
+    if denied is not None:
+        return denied
     mismatch = payload_matches_key(key, new)
     if mismatch is not None:
         return mismatch

@@ -145,13 +145,16 @@ class Fault:
     network for ``duration_s`` of wall time and joined again (``cut``: its liveliness tokens vanish and
     come back; nothing passes either way meanwhile — a paused process or a lost link). ``on_dock`` (robots): not
     at ``at_sim_s`` but at the first tick from then on where the robot stands on a dock (within the dock radius,
-    slower than 5 cm/s) — loading or unloading there."""
+    slower than 5 cm/s) — loading or unloading there. ``off_dock`` (robots): the first tick from ``at_sim_s`` on
+    where the robot does *not* stand on a dock (a robot killed for good on a dock blocks it: an order that needs
+    that dock fails, with its reason — a separate test)."""
 
     at_sim_s: float
     target: str
     action: FaultAction
     duration_s: float = 3.0
     on_dock: bool = False
+    off_dock: bool = False
 
 
 @dataclass
@@ -246,9 +249,11 @@ class _Cell:
             assert slot.bus is not None
             bus = slot.bus
             bus.disconnect()
-            await asyncio.sleep(fault.duration_s)
-            if not bus.closed:
-                bus.reconnect()
+            try:
+                await asyncio.sleep(fault.duration_s)
+            finally:  # also when the run ends meanwhile: the blackboard is read out after
+                if not bus.closed:
+                    bus.reconnect()
         else:
             await slot.kill()
             if fault.action == "restart":
@@ -301,11 +306,13 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
         def due(f: Fault, t_s: float) -> bool:
             if t_s < f.at_sim_s:
                 return False
-            if not f.on_dock:
+            if not (f.on_dock or f.off_dock):
                 return True
             p = sim.postures().get(f.target.removeprefix("robot-"))
-            return p is not None and abs(p.v_mps) < 0.05 and any(
+            on_dock = p is not None and abs(p.v_mps) < 0.05 and any(
                 math.hypot(p.x_m - x, p.y_m - y) < sim.dock_radius_m for x, y in docks.values())
+            return on_dock if f.on_dock else p is not None and not any(
+                math.hypot(p.x_m - x, p.y_m - y) < 2 * sim.dock_radius_m for x, y in docks.values())
 
         appliers: set[asyncio.Task[None]] = set()
 

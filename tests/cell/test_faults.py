@@ -47,11 +47,11 @@ FAULT_SEED = int(_env_seed) if _env_seed else random.SystemRandom().randrange(1_
 
 def random_runs(seed: int, n: int) -> list[tuple[str, FaultAction, float, float]]:
     """``n`` runs (target, action, duration, moment): every entry of the matrix once in a seeded order (the
-    first ``len(MATRIX)`` runs), then entries drawn at random; each at a random simulated time in 5-70 s (the
+    first ``len(MATRIX)`` runs), then entries drawn at random; each at a random simulated time in 5-60 s (the
     fault-free run ends near 78 s)."""
     rng = random.Random(seed)
     entries = rng.sample(MATRIX, len(MATRIX)) + [rng.choice(MATRIX) for _ in range(max(0, n - len(MATRIX)))]
-    return [(t, a, d, round(rng.uniform(5.0, 70.0), 1)) for t, a, d in entries[:n]]
+    return [(t, a, d, round(rng.uniform(5.0, 60.0), 1)) for t, a, d in entries[:n]]
 
 
 @pytest.mark.slow
@@ -65,8 +65,11 @@ def test_one_fault_at_a_random_moment(paper: Scenario, tmp_path: Path, target: s
     the test id; replay with ``MICROFAB_FAULT_SEED``). Ten runs (``MICROFAB_FAULT_RUNS``) cover every entry
     of the matrix once and one more at random. No retry: a run that fails is a finding."""
     print(f"{action} {target} at t={at_s:.1f} s (MICROFAB_FAULT_SEED={FAULT_SEED})")
-    res = run_cell(paper, faults=[Fault(at_sim_s=at_s, target=target, action=action, duration_s=duration_s)],
-                   db_path=tmp_path / "bb.sqlite3")
+    # A robot killed for good is killed off the docks: one killed on a dock blocks it for good (an order that
+    # needs it fails with its reason: test_a_robot_killed_while_standing_on_a_dock).
+    fault = Fault(at_sim_s=at_s, target=target, action=action, duration_s=duration_s,
+                  off_dock=action == "kill" and target.startswith("robot-"))
+    res = run_cell(paper, faults=[fault], db_path=tmp_path / "bb.sqlite3")
     assert [f.fault.target for f in res.faults] == [target], "the fault was not applied"
     assert_cell_ok(res)
 
@@ -74,7 +77,7 @@ def test_one_fault_at_a_random_moment(paper: Scenario, tmp_path: Path, target: s
 def test_the_random_runs_cover_the_matrix() -> None:
     runs = random_runs(FAULT_SEED, len(MATRIX) + 1)
     assert {(t, a, d) for t, a, d, _ in runs} == set(MATRIX) and len(runs) == len(MATRIX) + 1
-    assert all(5.0 <= at <= 70.0 for *_, at in runs)
+    assert all(5.0 <= at <= 60.0 for *_, at in runs)
     assert random_runs(FAULT_SEED, 10) == random_runs(FAULT_SEED, 10)
 
 

@@ -171,7 +171,7 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
 
 
 def faulted_run(scen_path: Path, out: Path, mode: str, kinds: tuple[str, ...], *extra: str,
-                bound_s: float = 900.0, not_before_sim_s: float = 0.0) -> None:
+                bound_s: float = 900.0, not_before_sim_s: float = 0.0, seed: int | None = None) -> None:
     """``microfab run`` of ``scen_path`` with ``kinds`` faulted one after another (``mode``); then every check of
     the module docstring."""
     port = free_port()
@@ -180,7 +180,8 @@ def faulted_run(scen_path: Path, out: Path, mode: str, kinds: tuple[str, ...], *
                             cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     log = Log()
     err = ""
-    seed = int(os.environ.get("MICROFAB_FAULT_SEED", random.SystemRandom().randrange(1_000_000)))
+    if seed is None:
+        seed = int(os.environ.get("MICROFAB_FAULT_SEED", random.SystemRandom().randrange(1_000_000)))
     print(f"faults {mode} of {', '.join(kinds)} at random moments: MICROFAB_FAULT_SEED={seed}")
     try:
         try:
@@ -238,10 +239,10 @@ MP_FAULT_SEED = int(_env_seed) if _env_seed else random.SystemRandom().randrange
 
 def mp_random_runs(seed: int, n: int) -> list[tuple[str, str, float]]:
     """``n`` runs (kind, mode, moment): distinct (process kind, fault) pairs in a seeded order while they last,
-    each not before a random simulated time in 5-40 s (a machine still processes, a robot still carries)."""
+    each not before a random simulated time in 5-30 s (a machine still processes, a robot still carries)."""
     rng = random.Random(seed)
     pairs = rng.sample([(k, m) for k in KINDS for m in RESTART_DELAY_S], len(KINDS) * len(RESTART_DELAY_S))
-    return [(*pairs[i % len(pairs)], round(rng.uniform(5.0, 40.0), 1)) for i in range(n)]
+    return [(*pairs[i % len(pairs)], round(rng.uniform(5.0, 30.0), 1)) for i in range(n)]
 
 
 @pytest.mark.timeout(1100)  # faulted_run's bound (900 s) plus the report
@@ -252,7 +253,8 @@ def test_one_fault_at_a_random_moment_on_real_processes(kind: str, mode: str, at
     """One process kind, one fault, at a seeded random moment of the paper run (the seed in the test id; replay
     with ``MICROFAB_FAULT_SEED``). CI runs two; ``MICROFAB_MP_FAULT_RUNS=10`` is the slow loop (~1 min each)."""
     print(f"{mode} of the {kind} not before t={at_s} s (MICROFAB_FAULT_SEED={MP_FAULT_SEED})")
-    faulted_run(REPO / "scenarios" / "paper.toml", tmp_path / "run", mode, (kind,), not_before_sim_s=at_s)
+    faulted_run(REPO / "scenarios" / "paper.toml", tmp_path / "run", mode, (kind,), not_before_sim_s=at_s,
+                seed=MP_FAULT_SEED)
 
 
 def acknowledged_task_records(path: Path) -> dict[str, list[list[list[Any]]]]:

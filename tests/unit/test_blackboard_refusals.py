@@ -101,5 +101,15 @@ def test_a_fenced_off_holder_is_told_its_version_is_stale_not_refused() -> None:
                 await r1.put_acked(k.task("T1"), task("T1", assignee="R1", status="picked_up"), expect=v2)
             got = await order.get(k.task("T1"))
             assert got is not None and (got.v.assignee, got.v.status) == ("R2", "awarded")
+            # A writer without any right to the key is refused whatever the version — even resending the exact
+            # bytes stored (no false "committed").
+            from bus.messages import OrderState
+            state = OrderState(order_id="O1", status="running", quantity=1, t_s=0.0, budget=1.0)
+            vs = await order.put_acked(k.state("order", "O1"), state)
+            with pytest.raises(BlackboardError, match="may not write") as refused_err:
+                await r1.put_acked(k.state("order", "O1"), state, expect=v1)
+            assert not isinstance(refused_err.value, StaleWrite)
+            stored = await order.get(k.state("order", "O1"))
+            assert stored is not None and stored.timestamp == vs
 
     run(main(), 30)
