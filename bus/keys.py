@@ -23,6 +23,7 @@ Layout::
     fab/<site>/robot/<id>/{path,trajectory,prediction,state}   stored
     fab/<site>/machine/<id>/state, order/<id>/state            stored
     fab/<site>/task/<id>                         stored   transport task record (acknowledged writes)
+    fab/<site>/dock/<place id>                   stored   a dock's reservation (acknowledged writes)
     fab/<site>/<kind>/<id>/{bid,award}           queryable negotiation
     fab/<site>/events/<source>                   stream   events (contacts, failures)
     fab/<site>/alive/<kind>/<id>                 liveliness token
@@ -46,6 +47,7 @@ from bus.messages import (
     BlackboardAck,
     BlackboardStats,
     Clock,
+    DockClaim,
     KeySpec,
     MachineState,
     OrderState,
@@ -210,6 +212,10 @@ class Keys:
     def task(self, task_id: str) -> Key[TaskRecord]:
         return Key(f"{self.prefix}/task/{check_id('task id', task_id)}", TaskRecord)
 
+    def dock(self, place_id: str) -> Key[DockClaim]:
+        """The reservation of the dock of machine or station ``place_id``."""
+        return Key(f"{self.prefix}/dock/{check_id('place id', place_id)}", DockClaim)
+
     def events(self, source: str) -> str:
         """Events of ``source`` (several models: decode with ``bus.messages.EVENT_ADAPTER``)."""
         return f"{self.prefix}/events/{check_id('event source', source)}"
@@ -288,6 +294,9 @@ class Keys:
     def all_tasks(self) -> Key[TaskRecord]:
         return Key(f"{self.prefix}/task/*", TaskRecord)
 
+    def all_docks(self) -> Key[DockClaim]:
+        return Key(f"{self.prefix}/dock/*", DockClaim)
+
     def all_events(self) -> str:
         return f"{self.prefix}/events/*"
 
@@ -327,7 +336,7 @@ class Keys:
             if parts[2] not in allowed:
                 raise KeyExprError(f"unknown {head} key leaf {parts[2]!r} in {key!r}")
             return ParsedKey(head, parts[1], parts[2])
-        if head in ("task", "events") and len(parts) == 2:
+        if head in ("task", "events", "dock") and len(parts) == 2:
             check_id(f"{head} id", parts[1])
             return ParsedKey(head, parts[1], None)
         if head == "alive" and len(parts) == 3 and parts[1] in AGENT_KINDS:

@@ -225,6 +225,18 @@ _STATUSES_OF_KIND: Mapping[TaskKind, frozenset[TaskStatus]] = {
 _HOLDER_STATUSES: frozenset[TaskStatus] = frozenset({"picked_up", "delivered", "processing", "done"})
 
 
+class DockClaim(Message):
+    """The reservation of a dock (``dock/<place id>``, stored): ``robot_id`` holds it (None: free) for
+    ``task_id`` since simulated time ``t_s``. Robots write it through the acknowledged put with compare-and-set,
+    so a dock has one holder at a time; a robot claims the dock of a leg before it plans the leg and releases it
+    when it leaves for the next one (agents/robot/docks.py)."""
+
+    place_id: Id
+    robot_id: Id | None = None
+    task_id: str | None = None
+    t_s: float = Field(ge=0.0)
+
+
 class TaskRecord(Message):
     """A transport or processing task and its lifecycle. Always written with acknowledged puts.
 
@@ -431,6 +443,7 @@ KEY_SPECS: Mapping[tuple[str, str | None], KeySpec] = {
     ("machine", "award"): KeySpec(AwardReply, False),
     ("order", "state"): KeySpec(OrderState, True),
     ("task", None): KeySpec(TaskRecord, True),
+    ("dock", None): KeySpec(DockClaim, True),
     ("blackboard", "put"): KeySpec(BlackboardAck, False),
     ("blackboard", "stats"): KeySpec(BlackboardStats, False),
 }

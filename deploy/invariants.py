@@ -13,15 +13,19 @@ record (empty: all hold):
 - each task record's history runs forward in simulated time;
 - each part's transports chain: a transport starts where the part was (its input station or the machine
   of the previous step) and the last one ends at the order's output station.
+
+``check_dock_claims`` checks the robots' dock reservations over a run's events (agents/robot/docks.py): a dock
+is claimed only while free or by its holder — a claim is taken from another robot only as a takeover (its
+holder out of sight) — and released only by its holder.
 """
 
 from __future__ import annotations
 
 import itertools
 from collections import defaultdict
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 
-from bus.messages import OrderState, TaskRecord
+from bus.messages import AgentEvent, OrderState, TaskRecord
 from fabcore.scenario import Scenario
 
 
@@ -79,4 +83,29 @@ def _one_holder_per_award(t: TaskRecord) -> list[str]:
                 picked_by = who
             elif picked_by != who:
                 bad.append(f"task {t.task_id}: delivered by {who} at t={t_s:.1f} s, picked up by {picked_by}")
+    return bad
+
+
+_DOCK_EVENT_ORDER = {"dock_released": 0, "dock_taken_over": 1, "dock_claimed": 1}
+
+
+def check_dock_claims(events: Iterable[AgentEvent]) -> list[str]:
+    """Violations of one holder per dock over the robots' ``dock_*`` events, in simulated time (at one instant
+    a release comes before a claim: the blackboard committed them in that order, whatever order the events
+    arrived in)."""
+    dock_events = [e for e in events if e.what in _DOCK_EVENT_ORDER]
+    ordered = sorted(enumerate(dock_events), key=lambda ie: (ie[1].t_s, _DOCK_EVENT_ORDER[ie[1].what], ie[0]))
+    holder: dict[str, str | None] = {}
+    bad: list[str] = []
+    for _, e in ordered:
+        place, robot = str(e.detail.get("place_id")), str(e.detail.get("robot_id"))
+        held = holder.get(place)
+        if e.what == "dock_claimed" and held not in (None, robot):
+            bad.append(f"{place}'s dock claimed by {robot} at t={e.t_s:.1f} s while {held} held it")
+        if e.what == "dock_released":
+            if held != robot:
+                bad.append(f"{place}'s dock released by {robot} at t={e.t_s:.1f} s, but {held} held it")
+            holder[place] = None
+        else:
+            holder[place] = robot
     return bad

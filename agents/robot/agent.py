@@ -28,6 +28,7 @@ import numpy as np
 from agents.base import AgentContext, Hold
 from agents.protocol import Bidder
 from agents.robot.bidding import Pricer
+from agents.robot.docks import DockClaims
 from agents.robot.drivetrain import BusDrivetrain, Drivetrain, Pallet
 from agents.robot.leg import Leg, LegOutcome, back_out_waypoints, drive
 from agents.robot.navigation.nmpc import Nmpc, NmpcParams, NmpcResult, NmpcStatus
@@ -46,7 +47,7 @@ from agents.robot.stall import (
     wait_for_graph,
     waiting_for_me,
 )
-from agents.robot.world import World
+from agents.robot.world import PlanInputs, World
 from bus.messages import (
     Announce,
     AwardMsg,
@@ -103,6 +104,8 @@ class RobotAgent:
                                         is_free=self.nav.is_free_xy, keep_away_m=self.params.dock_clear_m + 0.25,
                                         keep_away_xy=docks + list(self.spots.values())))
         self.stall = stall or StallParams()
+        self.docks = DockClaims(ctx, self.rid, alive=lambda r: r in self.world.alive,
+                                grace_s=ctx.scenario.auction.robot_lost_grace_s)
         self.waiting: Wait | None = None  # the robot standing at my goal, while I wait for it
         # Taken when an idle robot accepts an award (while the order's negotiation still holds the clock) and
         # given back once the leg's own hold is taken: from the award to driving, no simulated time passes.
@@ -253,12 +256,32 @@ class RobotAgent:
         here = self._here()
         return math.hypot(xy[0] - here[0], xy[1] - here[1]) < radius_m
 
-    async def _plan(self, goal_xy: XY, prio: Priority) -> LegPlan:
+    def _place_id_at(self, xy: XY) -> str | None:
+        """The machine or station whose dock is at ``xy``, if any."""
+        places: list[Machine | Station] = [*self.ctx.scenario.machines, *self.ctx.scenario.stations]
+        return next((pl.id for pl in places if math.hypot(pl.dock.x_m - xy[0], pl.dock.y_m - xy[1]) < 1e-6), None)
+
+    async def _plan(self, goal_xy: XY, prio: Priority, purpose: LegPurpose = "parking",
+                    task_id: str | None = None) -> LegPlan:
         busy = self.world.busy_goal(goal_xy)
         if busy is not None:
             raise GoalBlocked(f"goal {goal_xy} is busy: robot {busy} is within {self.params.dock_clear_m} m of it",
                               blocker=busy)
+        place = self._place_id_at(goal_xy) if purpose in ("to_pickup", "to_dropoff") else None
+        if place is not None:
+            holder = await self.docks.claim(place, task_id)
+            if holder is not None:
+                raise GoalBlocked(f"{place}'s dock is reserved by robot {holder or '(unknown: no blackboard answered)'}"
+                                  " on the blackboard", blocker=holder or None)
         inputs = self.world.plan_inputs(prio)
+        try:
+            return await self._plan_path(goal_xy, inputs)
+        except PlanningError:
+            if place is not None:  # not held while I cannot use it: whoever can may go first
+                await self.docks.release(place)
+            raise
+
+    async def _plan_path(self, goal_xy: XY, inputs: PlanInputs) -> LegPlan:
         return await asyncio.to_thread(self.nav.plan_leg, start_xy_m=self._here(), goal_xy_m=goal_xy,
                                        t0_s=self.ctx.clock.now_s, higher=inputs.higher,
                                        static_robots_xy_m=inputs.static_robots_xy_m)
@@ -277,7 +300,7 @@ class RobotAgent:
             hold.acquire()
             self._award_hold.release()
             try:
-                plan = await self._plan(goal_xy, prio)
+                plan = await self._plan(goal_xy, prio, purpose, task_id)
                 self._set_waiting(None)
                 return plan
             except PlanningError as err:
@@ -426,10 +449,18 @@ class RobotAgent:
         self.status = purpose
         self.publish_state()
         hold = self.ctx.holder("leg")  # from planning until the robot is in the lock-step: no simulated time
+        goal_place = self._place_id_at(goal_xy) if purpose in ("to_pickup", "to_dropoff") else None
+        outcome: LegOutcome | None = None
         try:
-            return await self._drive_to(goal_xy, purpose, task_id, then=then, prio=prio, hold=hold)
+            if set(self.docks.held) - {goal_place}:
+                with self.ctx.hold("docks"):  # leaving a dock gives its claim back (the body check guards it)
+                    await self.docks.release_all(keep=goal_place)
+            outcome = await self._drive_to(goal_xy, purpose, task_id, then=then, prio=prio, hold=hold)
+            return outcome
         finally:
             hold.release()
+            if goal_place is not None and outcome in (None, LegOutcome.ABORTED):
+                await self.docks.release(goal_place)  # given up or aborted: not mine to hold
 
     async def _drive_to(self, goal_xy: XY, purpose: LegPurpose, task_id: str | None, *, then: Pallet,
                         prio: Priority, hold: Hold) -> LegOutcome | None:
@@ -595,6 +626,7 @@ class RobotAgent:
         while self.drivetrain.posture is None:
             await self.ctx.clock.wait_tick()
         self._publish_idle_path()
+        await self.docks.adopt()
         await self._resume()
         # A robot (re)starting on a dock — e.g. restarted after a crash — clears it first.
         parked = not self._on_a_dock()

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from deploy.inprocess import Fault, InProcessResult, InProcessSettings, run_in_process
-from deploy.invariants import check_run
+from deploy.invariants import check_dock_claims, check_run
 from fabcore.scenario import Scenario
 
 
@@ -30,6 +30,8 @@ def assert_cell_ok(res: InProcessResult) -> None:
     assert not res.timed_out, summary
     assert res.failed_agents == {}, summary
     assert check_run(res.scenario, res.tasks, res.orders) == [], summary
+    assert check_dock_claims(res.events) == [], summary
+    assert res.agent_events("dock_claimed"), "no robot claimed a dock"
     assert res.robot_contacts == [], summary
     assert res.min_separation_m >= res.scenario.delta_m, (res.min_separation_m, res.min_separation_pair, summary)
 

@@ -79,3 +79,18 @@ def test_unfinished_tasks_time_travel_wrong_machines_and_broken_chains_are_named
     assert "task p1-out: picks part O1/1 up at M1" in text
     if wrong is not None:
         assert "task p1-proc: step drill given to M1" in text
+
+
+def test_dock_claims_one_holder_at_a_time() -> None:
+    from bus.messages import AgentEvent
+    from deploy.invariants import check_dock_claims
+
+    def ev(t: float, what: str, robot: str, place: str = "M1") -> AgentEvent:
+        return AgentEvent(source=f"robot-{robot}", t_s=t, what=what, detail={"robot_id": robot, "place_id": place})
+
+    ok = [ev(1.0, "dock_claimed", "R1"), ev(5.0, "dock_claimed", "R2"), ev(5.0, "dock_released", "R1"),
+          ev(9.0, "dock_taken_over", "R3"), ev(12.0, "dock_released", "R3")]
+    assert check_dock_claims(ok) == []  # the release and the claim at t=5 arrived out of order
+    bad = [ev(1.0, "dock_claimed", "R1"), ev(3.0, "dock_claimed", "R2"), ev(5.0, "dock_released", "R1")]
+    assert check_dock_claims(bad) == ["M1's dock claimed by R2 at t=3.0 s while R1 held it",
+                                      "M1's dock released by R1 at t=5.0 s, but R2 held it"]

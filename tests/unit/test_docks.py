@@ -1,0 +1,115 @@
+"""Dock reservations (agents/robot/docks.py) on the memory bus with the real blackboard server: one holder at a
+time under compare-and-set, released on leaving, a vanished holder's claim taken over only after the grace, a
+restarted robot adopts its claims, and the blackboard refuses a claim for someone else or a release of another
+robot's claim."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from agents.base import AgentContext, AgentSettings, SimClock
+from agents.robot.docks import DockClaims
+from blackboard.client import Blackboard
+from blackboard.memory import memory_blackboard
+from bus.memory import MemoryBus, MemoryNetwork
+from bus.messages import Clock, DockClaim
+from bus.session import BusSettings
+from fabcore.errors import BlackboardError
+from fabcore.scenario import Scenario, load_scenario
+from tests.conftest import run
+
+SCENARIO = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
+
+
+@pytest.fixture(scope="module")
+def paper() -> Scenario:
+    return load_scenario(SCENARIO)
+
+
+def _ctx(bus: MemoryBus, rid: str, scenario: Scenario) -> AgentContext:
+    return AgentContext(settings=AgentSettings(kind="robot", agent_id=rid, bus=BusSettings(site="t")), bus=bus,
+                        bb=Blackboard(bus, writer=f"robot-{rid}"), scenario=scenario, clock=SimClock(bus))
+
+
+async def _tick(bus: MemoryBus, ctxs: list[AgentContext], t_s: float) -> None:
+    bus.put(bus.keys.clock(), Clock(k=int(t_s * 10), t_s=t_s, mode="lockstep"))
+    for _ in range(50):
+        if all(c.clock.now_s >= t_s for c in ctxs):
+            return
+        await asyncio.sleep(0.01)
+    raise AssertionError(f"the clock did not reach {t_s}")
+
+
+def test_one_holder_at_a_time_released_on_leaving_and_taken_over_only_after_the_grace(paper: Scenario) -> None:
+    async def main() -> None:
+        net = MemoryNetwork()
+        async with memory_blackboard(net, "t"), net.bus("t") as b1, net.bus("t") as b2, net.bus("t") as plant:
+            c1, c2 = _ctx(b1, "R1", paper), _ctx(b2, "R2", paper)
+            alive = {"R1", "R2"}
+            is_alive: Callable[[str], bool] = alive.__contains__
+            d1 = DockClaims(c1, "R1", alive=is_alive, grace_s=15.0)
+            d2 = DockClaims(c2, "R2", alive=is_alive, grace_s=15.0)
+            clocks = [asyncio.create_task(c.clock.run()) for c in (c1, c2)]
+            try:
+                await _tick(plant, [c1, c2], 1.0)
+                # Both claim M2's dock at once: exactly one wins, the other is told who holds it.
+                got = await asyncio.gather(d1.claim("M2", "T1"), d2.claim("M2", "T2"))
+                assert sorted(got, key=str) == sorted([None, "R1" if got[1] == "R1" else "R2"], key=str)
+                winner, loser = (d1, d2) if got[0] is None else (d2, d1)
+                assert set(winner.held) == {"M2"} and loser.held == {}
+                assert await winner.claim("M2", "T1") is None  # mine already: still mine
+                # Released on leaving: the other may claim it now.
+                await winner.release_all()
+                assert winner.held == {}
+                assert await loser.claim("M2", "T2") is None
+                stored = await c1.bb.get(b1.keys.dock("M2"))
+                assert stored is not None and stored.v.robot_id == loser.rid
+                # The holder vanishes: its claim is not taken over before the grace (15 s simulated) ...
+                alive.discard(loser.rid)
+                assert await winner.claim("M2", "T3") == loser.rid
+                await _tick(plant, [c1, c2], 10.0)
+                assert await winner.claim("M2", "T3") == loser.rid
+                # ... and is after it.
+                await _tick(plant, [c1, c2], 16.5)
+                assert await winner.claim("M2", "T3") is None
+                # The old holder comes back: its release is fenced off (it learns the claim is gone).
+                alive.add(loser.rid)
+                await loser.release("M2")
+                stored = await c1.bb.get(b1.keys.dock("M2"))
+                assert stored is not None and stored.v.robot_id == winner.rid
+                # A restarted robot adopts the claims the blackboard says it holds.
+                again = DockClaims(winner.ctx, winner.rid, alive=is_alive, grace_s=15.0)
+                await again.adopt()
+                assert set(again.held) == {"M2"}
+            finally:
+                for t in clocks:
+                    t.cancel()
+
+    run(main(), 30)
+
+
+def test_the_blackboard_refuses_a_claim_for_another_robot_and_releasing_anothers_claim(paper: Scenario) -> None:
+    async def main() -> None:
+        net = MemoryNetwork()
+        async with memory_blackboard(net, "t"), net.bus("t") as bus:
+            k = bus.keys
+            r1, r2 = Blackboard(bus, writer="robot-R1"), Blackboard(bus, writer="robot-R2")
+            order = Blackboard(bus, writer="order-O1")
+            with pytest.raises(BlackboardError, match="only claim a dock for itself"):
+                await r2.put_acked(k.dock("M1"), DockClaim(place_id="M1", robot_id="R1", t_s=0.0), expect=None)
+            v = await r1.put_acked(k.dock("M1"), DockClaim(place_id="M1", robot_id="R1", t_s=0.0), expect=None)
+            with pytest.raises(BlackboardError, match="only release a dock it holds"):
+                await r2.put_acked(k.dock("M1"), DockClaim(place_id="M1", robot_id=None, t_s=1.0), expect=v)
+            with pytest.raises(BlackboardError, match="may not write"):  # only robots claim docks
+                await order.put_acked(k.dock("M1"), DockClaim(place_id="M1", robot_id=None, t_s=1.0), expect=v)
+            with pytest.raises(BlackboardError, match="id_mismatch"):  # a claim names the dock of its key
+                await r1.put_acked(k.dock("M2"), DockClaim(place_id="M1", robot_id="R1", t_s=1.0), expect=None)
+            await r1.put_acked(k.dock("M1"), DockClaim(place_id="M1", robot_id=None, t_s=1.0), expect=v)
+            got = await r2.get(k.dock("M1"))
+            assert got is not None and got.v.robot_id is None
+
+    run(main(), 30)
