@@ -50,11 +50,6 @@ Mode = Literal["lockstep", "realtime"]
 SCENARIO_TIMEOUT_S = 30.0
 GATE_POLL_S = 0.05  # lock-step: how often a tick still waiting looks for overdue robots
 HOLD_MAX_S = 15.0  # wall time a hold (an agent's negotiation) may stop the lock-step clock at most
-# Wall time a robot that lost its liveliness stops the lock-step clock at most: a robot process restarted by the
-# launcher is back within it (1-3 s delay and 5-14 s of start-up on 2 loaded cores), so a restart takes no
-# simulated time and the cell's simulated graces (an order's robot_lost_grace_s, a robot's dead_block_s) count
-# only the time a robot is really gone; one that stays away lets the clock go on after it.
-ABSENT_ROBOT_HOLD_S = 20.0
 PAUSE_S = 0.5  # the lock-step wait not polled for this long: the plant itself was paused, not the robots
 RESUME_WAIT_S = 5.0  # how long a starting plant waits for a blackboard to resume from
 
@@ -207,13 +202,12 @@ class PlantNode:
         now = time.monotonic()
         active = []
         for key, since in self.holds.items():
-            limit_s = ABSENT_ROBOT_HOLD_S if key.startswith(_ABSENT) else HOLD_MAX_S
-            if now - since < limit_s:
+            if now - since < HOLD_MAX_S:
                 active.append(key)
             elif key not in self._stale_holds:
                 self._stale_holds.add(key)
                 log.warning("tick %d: %s has held the clock for %.0f s; no longer waiting for it", self.k, key,
-                            limit_s)
+                            HOLD_MAX_S)
         return active
 
     async def _wait_for_holds(self) -> None:
@@ -230,15 +224,8 @@ class PlantNode:
     async def _watch_robots(self) -> None:
         async for key, alive in self.bus.watch_alive(self.keys.all_alive("robot")):
             rid = key.rsplit("/", 1)[-1]
-            absent = _ABSENT + rid
-            if alive:
-                self.holds.pop(absent, None)
-                self._stale_holds.discard(absent)
-            elif rid in self._robot_ids:  # gone (killed, paused, cut off): the clock waits for it a while
-                self.holds[absent] = time.monotonic()
             if not alive and rid in self.gate.participants:
                 self._drop(rid, "liveliness token lost")
-            self._wake.notify()
 
     def _drop(self, rid: str, reason: str) -> None:
         self.gate.drop(rid)
@@ -431,9 +418,6 @@ def agent_tokens(bus: MessageBus, scenario: Scenario) -> list[str]:
 def default_agent_wait_s(scenario: Scenario) -> float:
     """How long the plant waits for the agents by default: a minute plus 5 s per agent (they start on few cores)."""
     return 60.0 + 5.0 * (len(scenario.machines) + len(scenario.robots) + len(scenario.orders))
-
-
-_ABSENT = "absent robot "  # the key of a robot's absence among the holds
 
 
 class _Finished(Exception):

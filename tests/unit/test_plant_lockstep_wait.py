@@ -7,8 +7,6 @@ import asyncio
 import time
 from pathlib import Path
 
-import pytest
-
 from bus.memory import MemoryNetwork
 from bus.messages import EVENT_ADAPTER, RobotCmd, RobotDropped
 from bus.session import BusSettings
@@ -92,46 +90,3 @@ def test_a_hold_stops_simulated_time_until_it_is_released() -> None:
     k_held, k_after_wait, k_released = asyncio.run(go())
     assert k_after_wait == k_held, (k_held, k_after_wait)
     assert k_released > k_held + 5, (k_held, k_released)
-
-
-def test_a_robot_that_loses_its_liveliness_stops_the_clock_until_it_is_back_or_the_bound_passes(
-        monkeypatch: pytest.MonkeyPatch) -> None:
-    """A robot killed, paused or cut off stops simulated time (a restart takes none; the cell's simulated
-    graces count only the time it is really gone) — until it is back, or for ``ABSENT_ROBOT_HOLD_S`` of wall
-    time at most (one that stays away does not freeze the cell)."""
-    import plant.node
-
-    monkeypatch.setattr(plant.node, "ABSENT_ROBOT_HOLD_S", 0.5)
-    scen = scenario()
-
-    async def go() -> tuple[int, int, int, int, int]:
-        net = MemoryNetwork()
-        async with net.bus(scen.site) as plant_bus, net.bus(scen.site) as bus, net.bus(scen.site) as robot:
-            k = bus.keys
-            token = robot.declare_token(k.alive("robot", "R1"))
-            node = PlantNode(plant_bus, KinematicSim(scen), scen, settings=PlantNodeSettings(
-                bus=BusSettings(site=scen.site), max_rtf=None))
-            async with asyncio.TaskGroup() as tg:
-                plant = tg.create_task(node.run())
-                while node.k < 5:  # running freely: R1 is alive and idle
-                    await asyncio.sleep(0.01)
-                token.undeclare()  # R1 gone (kill -9: its token vanishes)
-                await asyncio.sleep(0.1)
-                k_gone = node.k
-                await asyncio.sleep(0.2)
-                k_waiting = node.k
-                token = robot.declare_token(k.alive("robot", "R1"))  # back (restarted)
-                await asyncio.sleep(0.2)
-                k_back = node.k
-                token.undeclare()  # gone again, for good
-                await asyncio.sleep(0.2)
-                k_gone_again = node.k
-                await asyncio.sleep(0.8)  # past the bound: the clock goes on without it
-                k_after_bound = node.k
-                plant.cancel()
-        return k_gone, k_waiting, k_back, k_gone_again, k_after_bound
-
-    k_gone, k_waiting, k_back, k_gone_again, k_after_bound = asyncio.run(go())
-    assert k_waiting == k_gone, (k_gone, k_waiting)
-    assert k_back > k_waiting + 5, (k_waiting, k_back)
-    assert k_after_bound > k_gone_again + 5, (k_gone_again, k_after_bound)
