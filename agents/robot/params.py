@@ -64,9 +64,10 @@ class RobotParams:
     handling_s: float = 1.0
     replan_pause_s: float = 1.0
     max_plan_attempts: int = 600
-    # A killed robot restarted by the launcher took 14 s of wall time to come back on 2 loaded cores: 35-40 s of
-    # simulated time at the lock-step's 2.5-3x; the clock runs on without it meanwhile.
-    dead_block_s: float = 60.0
+    # A killed robot restarted by the launcher took 14 s of wall time to come back on 2 loaded cores, and the
+    # clock runs on without it meanwhile — at up to `microfab run`'s default --max-rtf 20 while the others wait:
+    # 280 s of simulated time. Longer only delays the explicit failure when a dead robot blocks a dock for good.
+    dead_block_s: float = 300.0
     max_queue: int = 2
     queue_price_per_s: float = 0.1
     back_out_m: float = 0.35
