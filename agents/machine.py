@@ -130,6 +130,7 @@ class MachineAgent:
 
     async def process(self) -> None:
         keys = self.ctx.bus.keys
+        await self.ctx.clock.wait_started()  # a restarted machine stamps no transition before it sees the clock
         while True:
             held = await poll_until(self._next_job, interval_s=RECHECK_S, timeout_s=None,
                                     what=f"a part at {self.machine_id}", wake=self.view.changed)

@@ -150,9 +150,9 @@ class OrderAgent:
     async def wait_record(self, task_id: str, statuses: set[TaskStatus], *,
                           lost_robot_check: bool = False, lost_machine_check: bool = False) -> TaskRecord:
         """Until the task reaches one of ``statuses``; OrderFailed if it failed, _RobotLost if its robot stayed
-        out of sight ``auction.robot_lost_grace_s``, _MachineLost if its machine stayed out of sight
-        ``MACHINE_LOST_GRACE_S`` (both simulated time). Woken by every task record and liveliness change, and
-        every ``RECHECK_S``."""
+        out of sight ``auction.robot_lost_grace_s`` (wall time), _MachineLost if its machine stayed out of sight
+        ``MACHINE_LOST_GRACE_S`` (simulated). Woken by every task record and liveliness change, and every
+        ``RECHECK_S``."""
         machine_gone_since: list[float | None] = [None]
 
         def machine_gone(rec: TaskRecord) -> bool:
@@ -177,14 +177,15 @@ class OrderAgent:
         robot_gone_since: list[float | None] = [None]
 
         def robot_gone(rec: TaskRecord) -> bool:
-            # Suspicion before death: a robot out of sight is taken over only after the grace, in simulated
-            # time (a router restart or a short cut is not a loss — and while this order is cut off, its clock
-            # does not advance; fencing makes a late return harmless either way).
+            # Suspicion before death: a robot out of sight is taken over only after the grace — wall time, a
+            # network matter: at the lock-step's up-to-20x pace a 3-s link cut is a minute of simulated time, and
+            # a simulated grace took over robots that were merely cut off (CI: secure cell across namespaces).
+            # Fencing makes a late return harmless either way.
             if not lost_robot_check or rec.assignee is None or rec.assignee in self._alive_robots:
                 robot_gone_since[0] = None
                 return False
             grace_s = self.ctx.scenario.auction.robot_lost_grace_s
-            now = self.ctx.clock.now_s
+            now = asyncio.get_running_loop().time()
             since = robot_gone_since[0]
             if since is None:
                 robot_gone_since[0] = since = now

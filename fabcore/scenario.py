@@ -240,11 +240,11 @@ class AuctionParams(_Model):
     award_timeout_s: PosFloat = Field(default=3.0, description="wall time the winner has to accept an award")
     max_rounds: Annotated[int, Field(ge=1)] = Field(default=20, description="auction rounds before the order "
                                                     "gives the task up (fails)")
-    robot_lost_grace_s: NonNegFloat = Field(default=15.0, description="simulated time a robot may be out of "
-                                            "sight (liveliness lost: a pause, a router restart, a link cut) "
-                                            "before its transport is re-auctioned (15 s covers a 5-s pause at "
-                                            "3x real time; an order cut off sees no clock, so its own outage "
-                                            "does not count); fencing makes a late return "
+    robot_lost_grace_s: NonNegFloat = Field(default=8.0, description="wall time a robot may be out of sight "
+                                            "(liveliness lost: a pause, a router restart, a link cut) before "
+                                            "its transport is re-auctioned (a network matter: at the lock-step's "
+                                            "pace a short cut is a long simulated outage); fencing makes a late "
+                                            "return "
                                             "harmless, so this only trades recovery time against needless "
                                             "write-offs")
 

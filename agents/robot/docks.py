@@ -7,10 +7,11 @@ through the acknowledged put with compare-and-set, so two robots that claim the 
 win. A robot claims the dock of a leg (pick-up or drop-off) before it plans the leg, and gives the claim back
 when it leaves for its next leg (or gives the leg up). While another live robot holds the claim, the dock is
 busy: the robot waits (``GoalBlocked`` naming the holder, which is what the wait-for graph and the stall
-detector of agents/robot/stall.py see). A claim whose holder has been out of sight for ``grace_s`` of simulated
-time is taken over (a robot killed for good; the body check of ``World.busy_goal`` still keeps a robot off a
-dock a dead robot stands on). A robot restarted with the same id adopts the claims the blackboard says it
-holds (crash-only: its memory is a cache) and releases them as it leaves.
+detector of agents/robot/stall.py see). A claim whose holder has been out of sight for ``grace_s`` of wall time
+(a network matter, as the order's ``auction.robot_lost_grace_s``) is taken over (a robot killed for good; the
+body check of ``World.busy_goal`` still keeps a robot off a dock a dead robot stands on). A robot restarted with
+the same id adopts the claims the blackboard says it holds (crash-only: its memory is a cache) and releases them
+as it leaves.
 
 The physical checks stay: a robot standing within ``dock_clear_m`` of a dock makes it busy whoever holds the
 claim, so a released claim never lets a robot drive into one that is still backing out.
@@ -18,6 +19,7 @@ claim, so a released claim never lets a robot drive into one that is still backi
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections.abc import Callable
 
@@ -72,9 +74,9 @@ class DockClaims:
                 if self.alive(holder):
                     self._gone_since.pop(holder, None)
                     return holder
-                now = self.ctx.clock.now_s
-                since = self._gone_since.setdefault(holder, now)
-                if now - since < self.grace_s:
+                seen = asyncio.get_running_loop().time()  # wall time: being out of sight is a network matter
+                since = self._gone_since.setdefault(holder, seen)
+                if seen - since < self.grace_s:
                     return holder
             now = self.ctx.clock.now_s
             mine = DockClaim(place_id=place_id, robot_id=self.rid, task_id=task_id, t_s=now)
@@ -87,8 +89,9 @@ class DockClaims:
                 return UNKNOWN_HOLDER
             self.held[place_id] = version
             if taking_over:
-                log.warning("%s: took over the claim of %s's dock from %s (out of sight %.0f s)", self.rid,
-                            place_id, holder, now - self._gone_since.get(holder or "", now))
+                log.warning("%s: took over the claim of %s's dock from %s (out of sight %.1f s)", self.rid,
+                            place_id, holder,
+                            asyncio.get_running_loop().time() - self._gone_since.get(holder or "", 0.0))
             self.ctx.emit("dock_taken_over" if taking_over else "dock_claimed", robot_id=self.rid,
                           place_id=place_id, task_id=task_id or "", was=holder)
             return None

@@ -1,6 +1,6 @@
 """Dock reservations (agents/robot/docks.py) on the memory bus with the real blackboard server: one holder at a
-time under compare-and-set, released on leaving, a vanished holder's claim taken over only after the grace, a
-restarted robot adopts its claims, and the blackboard refuses a claim for someone else or a release of another
+time under compare-and-set, released on leaving, a vanished holder's claim taken over only after the grace (wall
+time), a restarted robot adopts its claims, and the blackboard refuses a claim for someone else or a release of another
 robot's claim."""
 
 from __future__ import annotations
@@ -51,8 +51,8 @@ def test_one_holder_at_a_time_released_on_leaving_and_taken_over_only_after_the_
             c1, c2 = _ctx(b1, "R1", paper), _ctx(b2, "R2", paper)
             alive = {"R1", "R2"}
             is_alive: Callable[[str], bool] = alive.__contains__
-            d1 = DockClaims(c1, "R1", alive=is_alive, grace_s=15.0)
-            d2 = DockClaims(c2, "R2", alive=is_alive, grace_s=15.0)
+            d1 = DockClaims(c1, "R1", alive=is_alive, grace_s=0.5)
+            d2 = DockClaims(c2, "R2", alive=is_alive, grace_s=0.5)
             clocks = [asyncio.create_task(c.clock.run()) for c in (c1, c2)]
             try:
                 await _tick(plant, [c1, c2], 1.0)
@@ -68,13 +68,13 @@ def test_one_holder_at_a_time_released_on_leaving_and_taken_over_only_after_the_
                 assert await loser.claim("M2", "T2") is None
                 stored = await c1.bb.get(b1.keys.dock("M2"))
                 assert stored is not None and stored.v.robot_id == loser.rid
-                # The holder vanishes: its claim is not taken over before the grace (15 s simulated) ...
+                # The holder vanishes: its claim is not taken over before the grace (0.5 s here, wall time) ...
                 alive.discard(loser.rid)
                 assert await winner.claim("M2", "T3") == loser.rid
-                await _tick(plant, [c1, c2], 10.0)
+                await _tick(plant, [c1, c2], 10.0)  # simulated time does not count
                 assert await winner.claim("M2", "T3") == loser.rid
                 # ... and is after it.
-                await _tick(plant, [c1, c2], 16.5)
+                await asyncio.sleep(0.6)
                 assert await winner.claim("M2", "T3") is None
                 # The old holder comes back: its release is fenced off (it learns the claim is gone).
                 alive.add(loser.rid)
@@ -82,7 +82,7 @@ def test_one_holder_at_a_time_released_on_leaving_and_taken_over_only_after_the_
                 stored = await c1.bb.get(b1.keys.dock("M2"))
                 assert stored is not None and stored.v.robot_id == winner.rid
                 # A restarted robot adopts the claims the blackboard says it holds.
-                again = DockClaims(winner.ctx, winner.rid, alive=is_alive, grace_s=15.0)
+                again = DockClaims(winner.ctx, winner.rid, alive=is_alive, grace_s=0.5)
                 await again.adopt()
                 assert set(again.held) == {"M2"}
             finally:
