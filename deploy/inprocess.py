@@ -147,7 +147,8 @@ class Fault:
     at ``at_sim_s`` but at the first tick from then on where the robot stands on a dock (within the dock radius,
     slower than 5 cm/s) — loading or unloading there. ``off_dock`` (robots): the first tick from ``at_sim_s`` on
     where the robot does *not* stand on a dock (a robot killed for good on a dock blocks it: an order that needs
-    that dock fails, with its reason — a separate test)."""
+    that dock fails, with its reason — a separate test). ``carrying`` (robots): the first tick from ``at_sim_s``
+    on where the robot carries a part away from every dock."""
 
     at_sim_s: float
     target: str
@@ -155,6 +156,7 @@ class Fault:
     duration_s: float = 3.0
     on_dock: bool = False
     off_dock: bool = False
+    carrying: bool = False
 
 
 @dataclass
@@ -306,13 +308,16 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
         def due(f: Fault, t_s: float) -> bool:
             if t_s < f.at_sim_s:
                 return False
-            if not (f.on_dock or f.off_dock):
+            if not (f.on_dock or f.off_dock or f.carrying):
                 return True
             p = sim.postures().get(f.target.removeprefix("robot-"))
             on_dock = p is not None and abs(p.v_mps) < 0.05 and any(
                 math.hypot(p.x_m - x, p.y_m - y) < sim.dock_radius_m for x, y in docks.values())
-            return on_dock if f.on_dock else p is not None and not any(
+            if f.on_dock:
+                return on_dock
+            off = p is not None and not any(
                 math.hypot(p.x_m - x, p.y_m - y) < 2 * sim.dock_radius_m for x, y in docks.values())
+            return off and (not f.carrying or (p is not None and p.carrying))
 
         appliers: set[asyncio.Task[None]] = set()
 

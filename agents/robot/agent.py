@@ -112,6 +112,11 @@ class RobotAgent:
         self._award_hold = ctx.holder("award")
         self.queue: list[TaskRecord] = []
         self.current: TaskRecord | None = None
+        # Crash-only caches of where a part physically is, for a task re-awarded to me after I was fenced off it
+        # (not known after a restart): the task whose part is on board; the one whose part I put down at its target.
+        self.on_board: str | None = None
+        self.put_down: str | None = None
+        self._fenced_off: set[str] = set()  # tasks this robot was fenced off (a re-award is taken up again)
         self.status: RobotStatus = "idle"
         self.leg: Leg | None = None
         self.solve_ms: list[float] = []
@@ -187,6 +192,8 @@ class RobotAgent:
                     # The record is the truth, the award message a hint (an order that died between storing
                     # the award and sending it): a task stored as mine is mine.
                     log.info("%s: %s is awarded to me on the blackboard; taking it", self.rid, rec.task_id)
+                    if rec.task_id in self._fenced_off:
+                        self.ctx.emit("taken_up_again", robot_id=self.rid, task_id=rec.task_id, status=rec.status)
                     self.queue.append(rec)
                     self._queue_changed.set()
                     self.publish_state()
@@ -534,6 +541,7 @@ class RobotAgent:
                 log.warning("%s: recording %s %s: %s; trying again", self.rid, rec.task_id, status, err)
 
     def _fenced(self, task_id: str, err: BlackboardError, *, carrying: bool) -> None:
+        self._fenced_off.add(task_id)
         p = self.drivetrain.posture
         where = (round(p.x_m, 3), round(p.y_m, 3)) if p is not None else None
         log.warning("%s: fenced off %s (%s); I stop working on it%s", self.rid, task_id, err,
@@ -571,6 +579,15 @@ class RobotAgent:
         src = self.ctx.scenario.dock(task.source or "")
         dst = self.ctx.scenario.dock(task.target or "")
         try:
+            if self.put_down == task.task_id:  # re-awarded to me after I had put its part down at the target
+                if held.v.status == "awarded":
+                    held = await self._record(held, "picked_up", reason="the part was already delivered")
+                await self._record(held, "delivered", reason="the part was already delivered")
+                self.put_down = None
+                return
+            if held.v.status == "awarded" and self.on_board == task.task_id:
+                # Re-awarded to me (after I was fenced off it) with its part still on me: no pick-up to drive to.
+                held = await self._record(held, "picked_up", reason="the part was already on board")
             if held.v.status == "awarded":
                 outcome = await self.drive_to((src.x_m, src.y_m), "to_pickup", task.task_id)
                 if outcome is None:
@@ -586,6 +603,7 @@ class RobotAgent:
                 self.status = "loading"
                 self.publish_state()
                 await self._hold("attach")
+                self.on_board = task.task_id
                 held = await self._record(held_now, "picked_up")
             outcome = await self.drive_to((dst.x_m, dst.y_m), "to_dropoff", task.task_id)
             if outcome is None:
@@ -594,12 +612,27 @@ class RobotAgent:
             self.status = "unloading"
             self.publish_state()
             await self._hold("detach")
+            self.on_board, self.put_down = None, task.task_id
             await self._record(held, "delivered")
+            self.put_down = None
         except BlackboardUnavailable:  # no answer (not a refusal): the caller's retry
             raise
         except BlackboardError as err:  # StaleWrite (fenced off by a newer version) or refused: never a crash
             p = self.drivetrain.posture
             self._fenced(task.task_id, err, carrying=bool(p is not None and p.carrying))
+            await self._take_up_again(task.task_id)
+
+    async def _take_up_again(self, task_id: str) -> None:
+        """After being fenced off a task: if the newer version awards it to me again (the order took it over
+        while I was out of its sight and re-auctioned it, and I won), it goes back to the head of my queue. A
+        re-award that lands later comes through ``_follow_tasks`` (by then the task is no longer current)."""
+        with self.ctx.hold("read"):
+            got = await self._mine(task_id)
+        if got is not None and task_id not in {t.task_id for t in self.queue}:
+            log.info("%s: %s is awarded to me again (%s); taking it up again", self.rid, task_id, got.v.status)
+            self.ctx.emit("taken_up_again", robot_id=self.rid, task_id=task_id, status=got.v.status)
+            self.queue.insert(0, got.v)
+            self._queue_changed.set()
 
     async def _resume(self) -> None:
         """Crash-only: the transport tasks the blackboard says this robot holds become its queue again (a

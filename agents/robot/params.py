@@ -38,7 +38,8 @@ class RobotParams:
       ``stuck_s`` — simulated seconds without ``progress_m`` of movement: the leg is replanned.
     NMPC neighbours:
       ``neighbour_radius_m`` — robots within this radius are considered at all;
-      ``safety_ring_m`` — a lower-priority robot closer than this is avoided where it stands;
+      ``safety_ring_m`` — a lower-priority robot closer than this is avoided along its latest Q* (where it stands
+      when that Q* is older than ``ring_prediction_max_age_ticks``);
       ``obstacle_radius_m`` — boxes (machines, stations, walls) within this are NMPC obstacles;
       ``obstacle_clearance_m`` — the chassis keeps this off a box's edge;
       ``max_neighbours`` — NMPC neighbour slots (nearest first);
@@ -49,9 +50,9 @@ class RobotParams:
       strict sequence (wait for its Q* of tick k: solves chain along the priorities); ``"previous_tick"`` its Q*
       of tick k-1, shifted by one step, so every robot solves tick k at once. The first step of a one-tick-stale
       Q* is off by at most 2·a_x·Δτ² = 1 cm (the neighbour's next input differs from the predicted one by at most
-      2·a_x·Δτ), well within ``motion.safety_margin_m``; but the later steps are not bounded that way, and in a
-      six-robot crossing (tests/integration/test_crossing.py, kinematic plant) the previous-tick mode let two
-      robots come to 0.393 m (δ 0.4 m) where the same-tick sequence kept 0.445 m — hence the default;
+      2·a_x·Δτ), well within ``motion.safety_margin_m``; the later steps are not bounded that way, but a robot
+      also avoids the lower-priority robots inside ``safety_ring_m`` along their latest Q*, and in a six-robot
+      crossing (tests/integration/test_crossing.py) both modes keep 0.444 m or more (δ 0.4 m);
       ``prediction_wait_s`` — wall-clock bound on waiting for that Q*.
     Where the solve runs:
       ``solve_off_loop`` — in a worker thread (the loop keeps serving bids and the bus meanwhile). CasADi 3.8
@@ -79,6 +80,7 @@ class RobotParams:
     stop_speed_mps: float = 0.05
     neighbour_radius_m: float = 3.0
     safety_ring_m: float = 0.8
+    ring_prediction_max_age_ticks: int = 2
     obstacle_radius_m: float = 0.6
     obstacle_clearance_m: float = 0.04
     max_neighbours: int = 3
@@ -96,6 +98,9 @@ class RobotParams:
         for name in ("max_plan_attempts", "max_queue", "give_way_after"):
             if getattr(self, name) < 1:
                 raise ScenarioError(f"RobotParams.{name} must be >= 1, got {getattr(self, name)}")
+        if self.ring_prediction_max_age_ticks < 0:
+            raise ScenarioError("RobotParams.ring_prediction_max_age_ticks must be >= 0, "
+                                f"got {self.ring_prediction_max_age_ticks}")
         if self.max_neighbours < 0:
             raise ScenarioError(f"RobotParams.max_neighbours must be >= 0, got {self.max_neighbours}")
 

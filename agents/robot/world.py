@@ -10,7 +10,7 @@ Requires: the robot's id, the scenario (its boxes) and ``RobotParams``; the owne
 - steps C-E of the paper: which higher-priority robots nearby have not yet published their Q* for
   tick ``k`` (``missing_predictions``), ``wait_changed`` to sleep until that may have changed, and
   the NMPC's neighbour list (their Q* aligned with tick ``k``; robots standing still; lower-priority
-  robots too close to get out of the way; the nearest point of each box nearby).
+  robots too close to get out of the way, along their own latest Q*; the nearest point of each box nearby).
 
 No bus here: the world is a cache the owner keeps current.
 """
@@ -160,9 +160,20 @@ class World:
                 if len(pts) == 0:
                     pts = np.asarray([[q.x_m, q.y_m]])
                 out.append(NeighbourPrediction(robot_id=rid, xy_m=pts))
-            elif not self.is_moving(rid) or dist < self.params.safety_ring_m:
-                # Standing still; or (beyond the paper) a lower-priority robot this close may not get out
-                # of my way within its acceleration limits, so I do not drive into where it stands either.
+            elif not self.is_moving(rid):
+                out.append(NeighbourPrediction(robot_id=rid, xy_m=np.asarray([[q.x_m, q.y_m]])))
+            elif dist < self.params.safety_ring_m:
+                # Beyond the paper: a lower-priority robot this close may not get out of my way within its
+                # acceleration limits, so I do not drive into where it is going either — along its own latest
+                # Q* (of tick k-1 at best: it solves after me), or where it stands when that Q* is missing or
+                # stale. (Avoiding only where it stands pinned a higher-priority robot beside a lower one that
+                # was fleeing its predicted turn: both ran side by side below δ, CI seed 183621.)
+                fresh = pred is not None and k - self.params.ring_prediction_max_age_ticks <= pred.k <= k
+                if pred is not None and fresh:
+                    pts = np.asarray([s[:2] for s in pred.states], dtype=float)[k - pred.k:]
+                    if len(pts):
+                        out.append(NeighbourPrediction(robot_id=rid, xy_m=pts))
+                        continue
                 out.append(NeighbourPrediction(robot_id=rid, xy_m=np.asarray([[q.x_m, q.y_m]])))
         out.extend(self.box_points(xy))
         return out

@@ -48,7 +48,7 @@ FAULT_SEED = int(_env_seed) if _env_seed else random.SystemRandom().randrange(1_
 def random_runs(seed: int, n: int) -> list[tuple[str, FaultAction, float, float]]:
     """``n`` runs (target, action, duration, moment): every entry of the matrix once in a seeded order (the
     first ``len(MATRIX)`` runs), then entries drawn at random; each at a random simulated time in 5-60 s (the
-    fault-free run ends near 78 s)."""
+    fault-free run ends near 70 s)."""
     rng = random.Random(seed)
     entries = rng.sample(MATRIX, len(MATRIX)) + [rng.choice(MATRIX) for _ in range(max(0, n - len(MATRIX)))]
     return [(t, a, d, round(rng.uniform(5.0, 60.0), 1)) for t, a, d in entries[:n]]
@@ -83,13 +83,33 @@ def test_the_random_runs_cover_the_matrix() -> None:
 
 @pytest.mark.timeout(360)
 def test_a_restart_still_pending_when_the_orders_end_does_not_hold_the_run_open(paper: Scenario) -> None:
-    """R1 killed near the end with a restart due long after the last order is done: the run ends when the
+    """R1 killed (off a dock) with a restart due long after the last order is done: the run ends when the
     orders do (CI caught the harness starting R1 again while it shut the cell down, and waiting for it for good:
-    seed 961423, run 5)."""
+    seed 961423, run 5). At t=40 s: the fault-free run ends near 70 s."""
     res = run_cell(paper, timeout_s=300.0,
-                   faults=[Fault(at_sim_s=70.0, target="robot-R1", action="restart", duration_s=3600.0)])
+                   faults=[Fault(at_sim_s=40.0, target="robot-R1", action="restart", duration_s=3600.0,
+                                 off_dock=True)])
     assert [f.fault.target for f in res.faults] == ["robot-R1"], "the fault was not applied"
     assert res.faults[0].ended_wall_s is None, "the restart was not pending when the run ended"
+    assert_cell_ok(res)
+
+
+@pytest.mark.timeout(660)
+def test_a_robot_re_awarded_the_transport_it_was_fenced_off_takes_it_up_again(paper: Scenario) -> None:
+    """One robot, cut off while it carries a part for longer than the order's grace: the order takes the
+    transport over and re-auctions it, the only robot wins it again, is fenced off its old version when it
+    writes — and takes the task up again on the new one, from where the part is (CI's secure four-namespace run
+    hung on this: the robot dropped the re-award)."""
+    one = paper.model_copy(update={"robots": paper.robots[:1],
+                                   "auction": paper.auction.model_copy(update={"robot_lost_grace_s": 1.0})})
+    res = run_cell(one, faults=[Fault(at_sim_s=5.0, target="robot-R1", action="cut", duration_s=4.0,
+                                      carrying=True)])
+    assert [f.fault.target for f in res.faults] == ["robot-R1"], "R1 never carried a part"
+    reauctioned = {e.detail["task_id"] for e in res.agent_events("task_reauctioned")}
+    fenced = {e.detail["task_id"] for e in res.agent_events("fenced")}
+    again = {e.detail["task_id"] for e in res.agent_events("taken_up_again")}
+    assert reauctioned & fenced, (reauctioned, fenced)  # the situation under test happened
+    assert reauctioned & fenced <= again, (reauctioned, fenced, again)
     assert_cell_ok(res)
 
 

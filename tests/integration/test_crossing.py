@@ -1,9 +1,11 @@
 """Six robots cross the middle of an open floor at once (each to the antipode of its start on a circle), steps
 A-F with the cell's parameters, on the kinematic unicycle and on the MuJoCo plant: δ holds between every pair
 although six robots meet where the NMPC has three neighbour slots (given to the nearest by predicted distance),
-every leg ends arrived or stuck (never braking on a solver failure), and the limits hold — with the cell's
-default (``RobotParams.predictions``: the paper's same-tick sequence). The previous-tick mode is measured here
-too, as a known shortfall: it comes 7 mm inside δ (0.393 m) on the kinematic plant, hence not the default."""
+every robot arrives (none braking on a solver failure, none locked up in the middle), and the limits hold — in
+both prediction modes (``RobotParams.predictions``: the paper's same-tick sequence, and the previous tick's Q*
+shifted one step). Both used to fall short here: the previous-tick mode came to 0.393 m, and in three of the four
+cases the six locked up in the middle (every leg stuck) while each higher-priority robot avoided a lower one only
+where it stood; avoiding it along its own latest Q* inside ``safety_ring_m`` fixed both."""
 
 from __future__ import annotations
 
@@ -72,19 +74,15 @@ def run_crossing(bodies_of: str, predictions: Predictions) -> tuple[Scenario, Le
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("bodies_of", "predictions"), [
-    ("kinematic", "same_tick"), ("mujoco", "same_tick"),
-    pytest.param("kinematic", "previous_tick", marks=pytest.mark.xfail(
-        strict=True, reason="one tick of staleness: R3-R4 at 0.393 m < δ (measured; RobotParams.predictions)")),
+    ("kinematic", "same_tick"), ("mujoco", "same_tick"), ("kinematic", "previous_tick"), ("mujoco", "previous_tick"),
 ])
 def test_six_robots_cross_the_middle_keeping_delta(bodies_of: str, predictions: Predictions) -> None:
     scenario, log, bodies = run_crossing(bodies_of, predictions)
     pairs = {f"{a}-{b}": float(np.min(log.distance_m(a, b))) for i, a in enumerate(log.ids) for b in log.ids[i + 1:]}
     worst = min(pairs, key=lambda p: pairs[p])
     assert pairs[worst] >= scenario.delta_m, f"{worst} came to {pairs[worst]:.3f} m (δ {scenario.delta_m} m)"
-    # Safety is the property here; progress is not: six robots on straight antipodal lines can lock up in the
-    # middle (each leg then ends STUCK, and the agent replans its grid path — tests/cell/test_robots.py).
     outcomes = {rid: o.value for rid, o in log.outcomes.items()}
-    assert len(outcomes) == N_ROBOTS and set(outcomes.values()) <= {"arrived", "stuck"}, outcomes
+    assert len(outcomes) == N_ROBOTS and set(outcomes.values()) == {"arrived"}, outcomes
     check_commanded_limits(log, scenario)
     if isinstance(bodies, SimBodies):
         assert bodies.contacts == []

@@ -71,6 +71,26 @@ def test_missing_predictions_and_neighbours_for_a_tick(scenario: Scenario) -> No
     assert [n.robot_id for n in robots] == ["R2"] and len(robots[0].xy_m) == 31
 
 
+def test_a_lower_priority_robot_in_the_ring_is_avoided_along_its_own_latest_prediction(scenario: Scenario) -> None:
+    w = world(scenario, neighbour_radius_m=2.0, safety_ring_m=0.8, ring_prediction_max_age_ticks=2)
+    me = prio("R1", 1.0)  # R1 ranks first: R2 and R3 are lower
+    for rid, x in (("R2", 1.5), ("R3", 2.5)):
+        w.note_alive(rid, True)
+        w.note_path(path(rid, prio(rid, 5.0)))
+        w.note_posture(posture(rid, x, 2.0, k=10))
+    here = (1.0, 2.0)
+
+    def robots(k: int) -> dict[str, int]:
+        return {n.robot_id: len(n.xy_m) for n in w.neighbours(k, me, here) if not n.robot_id.startswith("box:")}
+
+    assert robots(10) == {"R2": 1}  # inside the ring without a Q*: where it stands; R3 (1.5 m) is not avoided
+    w.note_prediction(PredictionMsg(robot_id="R2", priority=prio("R2", 5.0), k=9, t0_s=0.9, dtau_s=0.1,
+                                    states=[(1.5, 2.0 + 0.05 * i, 0.0) for i in range(31)]))
+    got = next(n for n in w.neighbours(10, me, here) if n.robot_id == "R2")
+    assert len(got.xy_m) == 30 and got.xy_m[0][1] == pytest.approx(2.05)  # its tick-9 Q*, from tick 10 on
+    assert robots(12) == {"R2": 1}  # three ticks old: stale, back to where it stands
+
+
 def test_wait_changed_wakes_on_a_prediction(scenario: Scenario) -> None:
     w = world(scenario)
 
