@@ -89,12 +89,21 @@ def _one_holder_per_award(t: TaskRecord) -> list[str]:
 _DOCK_EVENT_ORDER = {"dock_released": 0, "dock_taken_over": 1, "dock_claimed": 1}
 
 
+def _version_time(e: AgentEvent) -> int:
+    """The time part of the blackboard version an event's write got (``<ntp64>/<id>``), 0 if it names none."""
+    v = e.detail.get("version")
+    head = v.split("/", 1)[0] if isinstance(v, str) else ""
+    return int(head) if head.isdigit() else 0
+
+
 def check_dock_claims(events: Iterable[AgentEvent]) -> list[str]:
-    """Violations of one holder per dock over the robots' ``dock_*`` events, in simulated time (at one instant
-    a release comes before a claim: the blackboard committed them in that order, whatever order the events
-    arrived in)."""
+    """Violations of one holder per dock over the robots' ``dock_*`` events, in simulated time; at one instant
+    in the order the blackboard committed the writes (the versions the events name), else a release before a
+    claim — whatever order the events arrived in. (A robot claims and gives back a dock within one instant when
+    its plan then fails: the clock is held while it plans.)"""
     dock_events = [e for e in events if e.what in _DOCK_EVENT_ORDER]
-    ordered = sorted(enumerate(dock_events), key=lambda ie: (ie[1].t_s, _DOCK_EVENT_ORDER[ie[1].what], ie[0]))
+    ordered = sorted(enumerate(dock_events),
+                     key=lambda ie: (ie[1].t_s, _version_time(ie[1]), _DOCK_EVENT_ORDER[ie[1].what], ie[0]))
     holder: dict[str, str | None] = {}
     bad: list[str] = []
     for _, e in ordered:

@@ -11,9 +11,10 @@ on ``events/plant`` (safety violations) and robots dropped from the lock-step wa
 Time (DESIGN.md, "Time"):
 
 - **lock-step**: tick k → k+1 only after every *participating* robot sent its command for
-  k. A robot participates from its first active command until it sends ``active=False``,
-  its liveliness token vanishes, or it stays silent for ``lockstep_timeout_s`` (then it is
-  dropped, reported, braked, and rejoins with its next command). ``max_rtf`` caps the pace
+  k. A robot participates from its first active command until it sends ``active=False`` (then it is
+  braked to a stop within its a_x and ω̇ limits), its liveliness token vanishes, or it stays silent for
+  ``lockstep_timeout_s`` (then it is dropped, reported, braked the same way, and rejoins with its next
+  command). ``max_rtf`` caps the pace
   (simulated seconds per wall second) so that wall-clock work — auctions, a machine's
   bookkeeping — keeps a sensible share of simulated time when no robot holds the clock.
 - **real-time**: paced to the wall clock; a late command keeps the previous one.
@@ -269,7 +270,10 @@ class PlantNode:
             if cmd.active:
                 self.sim.set_command(rid, cmd.v_mps, cmd.omega_radps)
             else:
-                self.sim.set_command(rid, 0.0, 0.0)
+                # Leaving the wait set means "stand still": reached within the robot's limits, as for a dropped
+                # robot — a robot that leaves while moving (its leg cancelled, its process shutting down) must not
+                # stop dead in front of one following it at δ (CI seed 749999: a contact 0.6 s after a kill).
+                self._braking.add(rid)
         for rid in sorted(self._braking):
             self._brake(rid, self.scenario.plant.control_period_s)
         for rid, action in self._pallet_pending.items():

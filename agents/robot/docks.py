@@ -93,7 +93,7 @@ class DockClaims:
                             place_id, holder,
                             asyncio.get_running_loop().time() - self._gone_since.get(holder or "", 0.0))
             self.ctx.emit("dock_taken_over" if taking_over else "dock_claimed", robot_id=self.rid,
-                          place_id=place_id, task_id=task_id or "", was=holder)
+                          place_id=place_id, task_id=task_id or "", was=holder, version=version)
             return None
         return holder
 
@@ -104,7 +104,7 @@ class DockClaims:
             return
         free = DockClaim(place_id=place_id, robot_id=None, t_s=self.ctx.clock.now_s)
         try:
-            await self.ctx.bb.put_acked(self.ctx.bus.keys.dock(place_id), free, expect=version)
+            released = await self.ctx.bb.put_acked(self.ctx.bus.keys.dock(place_id), free, expect=version)
         except StaleWrite:
             log.info("%s: the claim of %s's dock was taken over meanwhile", self.rid, place_id)
             return
@@ -115,7 +115,7 @@ class DockClaims:
         except BlackboardError as err:
             log.error("%s: releasing %s's dock refused: %s", self.rid, place_id, err)
             return
-        self.ctx.emit("dock_released", robot_id=self.rid, place_id=place_id)
+        self.ctx.emit("dock_released", robot_id=self.rid, place_id=place_id, version=released)
 
     async def release_all(self, keep: str | None = None) -> None:
         """Release every claim but ``keep``'s."""
