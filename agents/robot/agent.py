@@ -274,11 +274,6 @@ class RobotAgent:
         if busy is not None:
             raise GoalBlocked(f"goal {goal_xy} is busy: robot {busy} is within {self.params.dock_clear_m} m of it",
                               blocker=busy)
-        dead = self.world.dead_near(goal_xy)
-        if dead is not None:  # no claim while a body stands there: the planner cannot get me in anyway, and a
-            # claim taken and given back on every retry kept out the robot itself once it came back (seed 749999)
-            raise GoalBlocked(f"goal {goal_xy} is blocked by robot {dead}, standing there out of sight",
-                              blocker=dead)
         place = self._place_id_at(goal_xy) if purpose in ("to_pickup", "to_dropoff") else None
         if place is not None:
             holder = await self.docks.claim(place, task_id)
