@@ -153,15 +153,11 @@ class World:
             if dist > self.params.neighbour_radius_m:
                 continue
             pred = self.predictions.get(rid)
+            here = np.asarray([[q.x_m, q.y_m]])
             if rid in higher and pred is not None:
-                # Aligned with this tick: skip what is already past; a prediction made for a later tick
-                # (this robot is catching up after joining) is used from its start.
-                pts = np.asarray([s[:2] for s in pred.states], dtype=float)[max(k - pred.k, 0):]
-                if len(pts) == 0:
-                    pts = np.asarray([[q.x_m, q.y_m]])
-                out.append(NeighbourPrediction(robot_id=rid, xy_m=pts))
+                out.append(NeighbourPrediction(robot_id=rid, xy_m=_from_tick(pred, k, here)))
             elif not self.is_moving(rid):
-                out.append(NeighbourPrediction(robot_id=rid, xy_m=np.asarray([[q.x_m, q.y_m]])))
+                out.append(NeighbourPrediction(robot_id=rid, xy_m=here))
             elif dist < self.params.safety_ring_m:
                 # Beyond the paper: a lower-priority robot this close may not get out of my way within its
                 # acceleration limits, so I do not drive into where it is going either — along its own latest
@@ -169,12 +165,8 @@ class World:
                 # stale. (Avoiding only where it stands pinned a higher-priority robot beside a lower one that
                 # was fleeing its predicted turn: both ran side by side below δ, CI seed 183621.)
                 fresh = pred is not None and k - self.params.ring_prediction_max_age_ticks <= pred.k <= k
-                if pred is not None and fresh:
-                    pts = np.asarray([s[:2] for s in pred.states], dtype=float)[k - pred.k:]
-                    if len(pts):
-                        out.append(NeighbourPrediction(robot_id=rid, xy_m=pts))
-                        continue
-                out.append(NeighbourPrediction(robot_id=rid, xy_m=np.asarray([[q.x_m, q.y_m]])))
+                out.append(NeighbourPrediction(robot_id=rid, xy_m=_from_tick(pred, k, here) if pred and fresh
+                                               else here))
         out.extend(self.box_points(xy))
         return out
 
@@ -196,3 +188,10 @@ class World:
             out.append(NeighbourPrediction(robot_id=f"box:{box_id}",
                                            xy_m=np.asarray([[px + inset * ux, py + inset * uy]])))
         return out
+
+
+def _from_tick(pred: PredictionMsg, k: int, here: np.ndarray) -> np.ndarray:
+    """``pred``'s positions aligned with tick ``k``: what is already past skipped; a prediction made for a later
+    tick (this robot catching up after joining) used from its start; ``here`` if nothing is left."""
+    pts = np.asarray([s[:2] for s in pred.states], dtype=float)[max(k - pred.k, 0):]
+    return pts if len(pts) else here
