@@ -232,7 +232,7 @@ def test_cell_scenario_survives_a_robot_carrying_a_part_and_the_blackboard_kille
                 bound_s=1500.0)
 
 
-MP_RANDOM_RUNS = int(os.environ.get("MICROFAB_MP_FAULT_RUNS", "2"))
+MP_RANDOM_RUNS = int(os.environ.get("MICROFAB_MP_FAULT_RUNS", "10"))
 _env_seed = os.environ.get("MICROFAB_FAULT_SEED")
 MP_FAULT_SEED = int(_env_seed) if _env_seed else random.SystemRandom().randrange(1_000_000)
 
@@ -251,7 +251,8 @@ def mp_random_runs(seed: int, n: int) -> list[tuple[str, str, float]]:
                               for i, (k, m, at) in enumerate(mp_random_runs(MP_FAULT_SEED, MP_RANDOM_RUNS))])
 def test_one_fault_at_a_random_moment_on_real_processes(kind: str, mode: str, at_s: float, tmp_path: Path) -> None:
     """One process kind, one fault, at a seeded random moment of the paper run (the seed in the test id; replay
-    with ``MICROFAB_FAULT_SEED``). CI runs two; ``MICROFAB_MP_FAULT_RUNS=10`` is the slow loop (~1 min each)."""
+    with ``MICROFAB_FAULT_SEED``). The slow tier (CI included) runs ten, ~40 s each; ``MICROFAB_MP_FAULT_RUNS``
+    sets how many."""
     print(f"{mode} of the {kind} not before t={at_s} s (MICROFAB_FAULT_SEED={MP_FAULT_SEED})")
     faulted_run(REPO / "scenarios" / "paper.toml", tmp_path / "run", mode, (kind,), not_before_sim_s=at_s,
                 seed=MP_FAULT_SEED)
