@@ -106,7 +106,7 @@ def stored_selectors(k: Keys) -> tuple[str, ...]:
     """Selectors of every stored key of a site (what the blackboard answers), one per collection."""
     robot = tuple(f"{k.prefix}/robot/*/{leaf}" for leaf in ("posture", "path", "trajectory", "prediction", "state"))
     return (str(k.scenario()), *robot, str(k.all_states("machine")), str(k.all_states("order")), str(k.all_tasks()),
-            str(k.all_docks()))
+            str(k.all_docks()), str(k.all_spots()))
 
 
 def _holds(k: Keys, kind: str, agent_id: str) -> str:
@@ -127,7 +127,7 @@ def rights_for(p: Principal, k: Keys) -> Rights:
             reply=(str(k.bid("robot", p.id)), str(k.award("robot", p.id))),
             serves=(str(k.all_bids("robot")), str(k.bid("robot", p.id)), str(k.award("robot", p.id))),
             query=acked, liveliness_token=(k.alive("robot", p.id), _holds(k, "robot", p.id)),
-            acked_put=(str(k.all_tasks()), str(k.all_docks())),
+            acked_put=(str(k.all_tasks()), str(k.all_docks()), str(k.all_spots())),
             read_keys=reads, read_queries=read_queries)
     if p.role == "machine":
         return Rights(
@@ -151,7 +151,8 @@ def rights_for(p: Principal, k: Keys) -> Rights:
     if p.role == "blackboard":
         # It re-publishes what it commits through the acknowledged put, and nothing else: the keys some role
         # may write that way (not postures: only the plant puts those).
-        republished = (str(k.scenario()), str(k.all_states("order")), str(k.all_tasks()), str(k.all_docks()))
+        republished = (str(k.scenario()), str(k.all_states("order")), str(k.all_tasks()), str(k.all_docks()),
+                       str(k.all_spots()))
         # Its own replica queryable, and queries of the others' (only replicas query replicas).
         served = (k.everything(), k.all_blackboard_puts(), str(k.blackboard_stats()), k.blackboard_replica(p.id))
         return Rights(put=republished, declare_queryable=served, reply=(*reads,), serves=reads,
@@ -182,7 +183,7 @@ def may_write_acked(p: Principal, k: Keys, key: str, new: BaseModel, stored: Bas
     ``stored`` is the value the blackboard holds now; else the reason. For a task record: an order writes
     only its own orders' records; a robot only transport tasks, a machine only process tasks, and only
     those the stored record has awarded to it (an order awards, a holder moves its task on). For a dock's
-    claim (robots only): a robot claims a dock for itself only, and releases only a claim it holds (taking
+    claim or a spot's (robots only): a robot claims one for itself only, and releases only a claim it holds (taking
     over a vanished holder's claim is a claim for itself, on the version it read)."""
     denied = may_put_acked_under(p, k, key)
     if denied is not None:
@@ -205,9 +206,9 @@ def may_write_acked(p: Principal, k: Keys, key: str, new: BaseModel, stored: Bas
     if isinstance(new, DockClaim):
         held = stored.robot_id if isinstance(stored, DockClaim) else None
         if new.robot_id is not None and new.robot_id != p.id:
-            return f"{p.username} may only claim a dock for itself"
+            return f"{p.username} may only claim a dock or a spot for itself"
         if new.robot_id is None and held != p.id:
-            return f"{p.username} may only release a dock it holds"
+            return f"{p.username} may only release a dock or a spot it holds"
     return None
 
 
@@ -248,7 +249,7 @@ def payload_matches_key(key: str, msg: BaseModel, *, strict: bool = True) -> str
         return differs("order_id", msg.order_id)
     if parsed.kind == "task" and isinstance(msg, TaskRecord):
         return differs("task_id", msg.task_id)
-    if parsed.kind == "dock" and isinstance(msg, DockClaim):
+    if parsed.kind in ("dock", "spot") and isinstance(msg, DockClaim):
         return differs("place_id", msg.place_id)
     if parsed.kind == "events":
         if isinstance(msg, AgentEvent):

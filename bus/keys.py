@@ -24,6 +24,7 @@ Layout::
     fab/<site>/machine/<id>/state, order/<id>/state            stored
     fab/<site>/task/<id>                         stored   transport task record (acknowledged writes)
     fab/<site>/dock/<place id>                   stored   a dock's reservation (acknowledged writes)
+    fab/<site>/spot/<spot id>                    stored   a parking or holding spot's reservation (same)
     fab/<site>/<kind>/<id>/{bid,award}           queryable negotiation
     fab/<site>/events/<source>                   stream   events (contacts, failures)
     fab/<site>/alive/<kind>/<id>                 liveliness token
@@ -35,6 +36,7 @@ Layout::
 
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 from typing import Any, Generic, Literal, TypeVar, overload
@@ -216,6 +218,10 @@ class Keys:
         """The reservation of the dock of machine or station ``place_id``."""
         return Key(f"{self.prefix}/dock/{check_id('place id', place_id)}", DockClaim)
 
+    def spot(self, spot_id: str) -> Key[DockClaim]:
+        """The reservation of the parking or holding spot ``spot_id`` (``park-<robot id>``, ``hold-<i>-<j>``)."""
+        return Key(f"{self.prefix}/spot/{check_id('spot id', spot_id)}", DockClaim)
+
     def events(self, source: str) -> str:
         """Events of ``source`` (several models: decode with ``bus.messages.EVENT_ADAPTER``)."""
         return f"{self.prefix}/events/{check_id('event source', source)}"
@@ -297,6 +303,9 @@ class Keys:
     def all_docks(self) -> Key[DockClaim]:
         return Key(f"{self.prefix}/dock/*", DockClaim)
 
+    def all_spots(self) -> Key[DockClaim]:
+        return Key(f"{self.prefix}/spot/*", DockClaim)
+
     def all_events(self) -> str:
         return f"{self.prefix}/events/*"
 
@@ -319,38 +328,9 @@ class Keys:
 
     # Parsing ----------------------------------------------------------------------
     def parse(self, key: str) -> ParsedKey:
-        """Split a concrete key of this site; raise KeyExprError for anything else."""
-        if any(c in key for c in "*$?#"):
-            raise KeyExprError(f"{key!r} is a wildcard expression, not a concrete key")
-        if not key.startswith(self.prefix + "/"):
-            raise KeyExprError(f"{key!r} is not under {self.prefix}/")
-        parts = key[len(self.prefix) + 1 :].split("/")
-        head = parts[0]
-        if head in ("scenario", "clock") and len(parts) == 1:
-            return ParsedKey(head, None, None)
-        if head in ("robot", "machine", "order") and len(parts) == 3:
-            check_id(f"{head} id", parts[1])
-            allowed: tuple[str, ...] = ROBOT_LEAVES if head == "robot" else ("state", "bid", "award")
-            if head == "order":
-                allowed = ("state",)
-            if parts[2] not in allowed:
-                raise KeyExprError(f"unknown {head} key leaf {parts[2]!r} in {key!r}")
-            return ParsedKey(head, parts[1], parts[2])
-        if head in ("task", "events", "dock") and len(parts) == 2:
-            check_id(f"{head} id", parts[1])
-            return ParsedKey(head, parts[1], None)
-        if head == "alive" and len(parts) == 3 and parts[1] in AGENT_KINDS:
-            check_id("agent id", parts[2])
-            return ParsedKey("alive", parts[2], parts[1])
-        if head == "hold" and len(parts) == 4 and parts[1] in AGENT_KINDS:
-            check_id("agent id", parts[2])
-            check_id("hold", parts[3])
-            return ParsedKey("hold", parts[2], parts[3])
-        if head == "@blackboard" and len(parts) == 2 and parts[1] in ("put", "stats"):
-            return ParsedKey("blackboard", None, parts[1])
-        if head == "@blackboard" and len(parts) == 3 and parts[1] == "put":
-            return ParsedKey("blackboard", check_id("writer", parts[2]), "put")
-        raise KeyExprError(f"unknown key {key!r}")
+        """Split a concrete key of this site; raise KeyExprError for anything else. (Answers are cached: the
+        same few keys are parsed for every sample.)"""
+        return _parse(self.prefix, key)
 
     def spec(self, key: str) -> KeySpec:
         """What a concrete key of this site holds (``bus.messages.KEY_SPECS``); KeyExprError for a key
@@ -365,3 +345,39 @@ class Keys:
     def is_stored(self, key: str) -> bool:
         """True for the keys the blackboard keeps (DESIGN.md's 'stored' column)."""
         return self.spec(key).stored
+
+
+@functools.lru_cache(maxsize=16384)
+def _parse(prefix: str, key: str) -> ParsedKey:
+    """``Keys(<site>).parse`` (errors are raised, not cached)."""
+    if any(c in key for c in "*$?#"):
+        raise KeyExprError(f"{key!r} is a wildcard expression, not a concrete key")
+    if not key.startswith(prefix + "/"):
+        raise KeyExprError(f"{key!r} is not under {prefix}/")
+    parts = key[len(prefix) + 1 :].split("/")
+    head = parts[0]
+    if head in ("scenario", "clock") and len(parts) == 1:
+        return ParsedKey(head, None, None)
+    if head in ("robot", "machine", "order") and len(parts) == 3:
+        check_id(f"{head} id", parts[1])
+        allowed: tuple[str, ...] = ROBOT_LEAVES if head == "robot" else ("state", "bid", "award")
+        if head == "order":
+            allowed = ("state",)
+        if parts[2] not in allowed:
+            raise KeyExprError(f"unknown {head} key leaf {parts[2]!r} in {key!r}")
+        return ParsedKey(head, parts[1], parts[2])
+    if head in ("task", "events", "dock", "spot") and len(parts) == 2:
+        check_id(f"{head} id", parts[1])
+        return ParsedKey(head, parts[1], None)
+    if head == "alive" and len(parts) == 3 and parts[1] in AGENT_KINDS:
+        check_id("agent id", parts[2])
+        return ParsedKey("alive", parts[2], parts[1])
+    if head == "hold" and len(parts) == 4 and parts[1] in AGENT_KINDS:
+        check_id("agent id", parts[2])
+        check_id("hold", parts[3])
+        return ParsedKey("hold", parts[2], parts[3])
+    if head == "@blackboard" and len(parts) == 2 and parts[1] in ("put", "stats"):
+        return ParsedKey("blackboard", None, parts[1])
+    if head == "@blackboard" and len(parts) == 3 and parts[1] == "put":
+        return ParsedKey("blackboard", check_id("writer", parts[2]), "put")
+    raise KeyExprError(f"unknown key {key!r}")

@@ -100,6 +100,9 @@ class MemoryNetwork:
         self._last_ntp = 0
         self._queries: set[_PendingQuery] = set()
         self.key_exprs = KeyExprCache()
+        # Who receives a sample, per (sender, key, remote_only): the same few keys are put every tick. Forgotten
+        # whenever a bus, a subscription or the connectivity changes (``routes_changed``).
+        self._routes: dict[tuple[int, str, bool], list[MemorySubscription[Any] | MemoryRawSubscription]] = {}
 
     @property
     def buses(self) -> tuple[MemoryBus, ...]:
@@ -115,6 +118,7 @@ class MemoryNetwork:
             raise BusError("every bus of a MemoryNetwork must run on the same event loop")
         bus = MemoryBus(self, site=site, loop=loop)
         self._buses.append(bus)
+        self.routes_changed()
         return bus
 
     @contextlib.asynccontextmanager
@@ -141,17 +145,23 @@ class MemoryNetwork:
     def deliver(
         self, sender: MemoryBus, key: str, payload: bytes, timestamp: str, *, deleted: bool, remote_only: bool
     ) -> None:
-        """Hand a sample to every subscription it reaches."""
-        intersects = self.key_exprs.intersects
+        """Hand a sample to every subscription it reaches (in the order of the buses, then of their streams)."""
+        route_key = (id(sender), key, remote_only)
+        route = self._routes.get(route_key)
+        if route is None:
+            intersects = self.key_exprs.intersects
+            route = [sub for bus in self._buses if not (bus is sender and remote_only) and self.reachable(sender, bus)
+                     for sub in bus.streams if intersects(sub.key_expr, key)]
+            if len(self._routes) >= 16384:
+                self._routes.clear()
+            self._routes[route_key] = route
         decoded: dict[type[BaseModel], BaseModel | PayloadError] = {}  # one decode per model per sample
-        for bus in self._buses:
-            if bus is sender and remote_only:
-                continue
-            if not self.reachable(sender, bus):
-                continue
-            for sub in bus.streams:
-                if intersects(sub.key_expr, key):
-                    sub.feed(key, payload, timestamp, deleted, decoded)
+        for sub in route:
+            sub.feed(key, payload, timestamp, deleted, decoded)
+
+    def routes_changed(self) -> None:
+        """Forget who receives what (a bus, a subscription or the connectivity changed)."""
+        self._routes.clear()
 
     def queryables_for(self, querier: MemoryBus, key_expr: str) -> list[tuple[MemoryBus, _Queryable]]:
         intersects = self.key_exprs.intersects
@@ -171,6 +181,7 @@ class MemoryNetwork:
                 w.refresh()
 
     def connectivity_changed(self) -> None:
+        self.routes_changed()
         for q in list(self._queries):
             q.drop_unreachable()
         self.liveliness_changed()
@@ -178,6 +189,7 @@ class MemoryNetwork:
     def bus_closed(self, bus: MemoryBus) -> None:
         with contextlib.suppress(ValueError):
             self._buses.remove(bus)
+        self.routes_changed()
         for q in list(self._queries):
             q.drop_bus(bus)
         self.liveliness_changed()
@@ -433,6 +445,7 @@ class MemoryBus:
     def forget_stream(self, stream: MemorySubscription[Any] | MemoryRawSubscription) -> None:
         with contextlib.suppress(ValueError):
             self.streams.remove(stream)
+        self.network.routes_changed()
 
     def forget_watch(self, watch: MemoryAliveWatch) -> None:
         with contextlib.suppress(ValueError):
@@ -496,12 +509,14 @@ class MemoryBus:
         resolved = resolve_model(key_expr, model)
         sub: MemorySubscription[M] = MemorySubscription(self, k, resolved, mode=mode, include_deletes=include_deletes)
         self.streams.append(sub)
+        self.network.routes_changed()
         return sub
 
     def subscribe_raw(self, key_expr: str, *, mode: Mode = "fifo") -> MemoryRawSubscription:
         k = self._key(key_expr, f"subscribe_raw {key_expr!r}")
         sub = MemoryRawSubscription(self, k, mode=mode)
         self.streams.append(sub)
+        self.network.routes_changed()
         return sub
 
     async def query_raw(

@@ -229,7 +229,8 @@ class DockClaim(Message):
     """The reservation of a dock (``dock/<place id>``, stored): ``robot_id`` holds it (None: free) for
     ``task_id`` since simulated time ``t_s``. Robots write it through the acknowledged put with compare-and-set,
     so a dock has one holder at a time; a robot claims the dock of a leg before it plans the leg and releases it
-    when it leaves for the next one (agents/robot/docks.py)."""
+    when it leaves for the next one (agents/robot/docks.py). The same record under ``spot/<spot id>`` reserves a
+    parking or holding spot (``place_id`` is then the spot's id)."""
 
     place_id: Id
     robot_id: Id | None = None
@@ -444,6 +445,7 @@ KEY_SPECS: Mapping[tuple[str, str | None], KeySpec] = {
     ("order", "state"): KeySpec(OrderState, True),
     ("task", None): KeySpec(TaskRecord, True),
     ("dock", None): KeySpec(DockClaim, True),
+    ("spot", None): KeySpec(DockClaim, True),
     ("blackboard", "put"): KeySpec(BlackboardAck, False),
     ("blackboard", "stats"): KeySpec(BlackboardStats, False),
 }

@@ -14,9 +14,9 @@ record (empty: all hold):
 - each part's transports chain: a transport starts where the part was (its input station or the machine
   of the previous step) and the last one ends at the order's output station.
 
-``check_dock_claims`` checks the robots' dock reservations over a run's events (agents/robot/docks.py): a dock
-is claimed only while free or by its holder — a claim is taken from another robot only as a takeover (its
-holder out of sight) — and released only by its holder.
+``check_dock_claims`` checks the robots' dock and spot reservations over a run's events (agents/robot/docks.py):
+a dock (a parking or holding spot) is claimed only while free or by its holder — a claim is taken from another
+robot only as a takeover (its holder out of sight) — and released only by its holder.
 """
 
 from __future__ import annotations
@@ -86,7 +86,8 @@ def _one_holder_per_award(t: TaskRecord) -> list[str]:
     return bad
 
 
-_DOCK_EVENT_ORDER = {"dock_released": 0, "dock_taken_over": 1, "dock_claimed": 1}
+_CLAIM_EVENT_ORDER = {f"{kind}_{what}": rank for kind in ("dock", "spot")
+                      for what, rank in (("released", 0), ("taken_over", 1), ("claimed", 1))}
 
 
 def _version_time(e: AgentEvent) -> int:
@@ -97,24 +98,26 @@ def _version_time(e: AgentEvent) -> int:
 
 
 def check_dock_claims(events: Iterable[AgentEvent]) -> list[str]:
-    """Violations of one holder per dock over the robots' ``dock_*`` events, in simulated time; at one instant
-    in the order the blackboard committed the writes (the versions the events name), else a release before a
-    claim — whatever order the events arrived in. (A robot claims and gives back a dock within one instant when
-    its plan then fails: the clock is held while it plans.)"""
-    dock_events = [e for e in events if e.what in _DOCK_EVENT_ORDER]
-    ordered = sorted(enumerate(dock_events),
-                     key=lambda ie: (ie[1].t_s, _version_time(ie[1]), _DOCK_EVENT_ORDER[ie[1].what], ie[0]))
-    holder: dict[str, str | None] = {}
+    """Violations of one holder per dock (and per parking or holding spot) over the robots' ``dock_*`` and
+    ``spot_*`` events, in simulated time; at one instant in the order the blackboard committed the writes (the
+    versions the events name), else a release before a claim — whatever order the events arrived in. (A robot
+    claims and gives back a dock within one instant when its plan then fails: the clock is held while it plans.)"""
+    claim_events = [e for e in events if e.what in _CLAIM_EVENT_ORDER]
+    ordered = sorted(enumerate(claim_events),
+                     key=lambda ie: (ie[1].t_s, _version_time(ie[1]), _CLAIM_EVENT_ORDER[ie[1].what], ie[0]))
+    holder: dict[tuple[str, str], str | None] = {}
     bad: list[str] = []
     for _, e in ordered:
+        kind, what = e.what.split("_", 1)
         place, robot = str(e.detail.get("place_id")), str(e.detail.get("robot_id"))
-        held = holder.get(place)
-        if e.what == "dock_claimed" and held not in (None, robot):
-            bad.append(f"{place}'s dock claimed by {robot} at t={e.t_s:.1f} s while {held} held it")
-        if e.what == "dock_released":
+        name = f"{place}'s dock" if kind == "dock" else f"spot {place}"
+        held = holder.get((kind, place))
+        if what == "claimed" and held not in (None, robot):
+            bad.append(f"{name} claimed by {robot} at t={e.t_s:.1f} s while {held} held it")
+        if what == "released":
             if held != robot:
-                bad.append(f"{place}'s dock released by {robot} at t={e.t_s:.1f} s, but {held} held it")
-            holder[place] = None
+                bad.append(f"{name} released by {robot} at t={e.t_s:.1f} s, but {held} held it")
+            holder[(kind, place)] = None
         else:
-            holder[place] = robot
+            holder[(kind, place)] = robot
     return bad

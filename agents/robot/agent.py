@@ -28,7 +28,7 @@ import numpy as np
 from agents.base import AgentContext, Hold
 from agents.protocol import Bidder
 from agents.robot.bidding import Pricer
-from agents.robot.docks import DockClaims
+from agents.robot.docks import UNKNOWN_HOLDER, DockClaims
 from agents.robot.drivetrain import BusDrivetrain, Drivetrain, Pallet
 from agents.robot.leg import Leg, LegOutcome, back_out_waypoints, drive
 from agents.robot.navigation.nmpc import Nmpc, NmpcParams, NmpcResult, NmpcStatus
@@ -41,8 +41,10 @@ from agents.robot.stall import (
     chain_from,
     cycle_through,
     describe,
-    free_spot,
+    free_spots,
     holding_spots,
+    parking_spot_id,
+    spot_name,
     vacating,
     wait_for_graph,
     waiting_for_me,
@@ -93,12 +95,12 @@ class RobotAgent:
         self.pricer = Pricer(ctx.scenario, spec, params=self.params, distance_m=self.nav.grid_distance_m)
         self.tiebreak = random.Random(f"{ctx.settings.seed}-{self.rid}").random()
         self.park_xy_m: XY = (spec.start.x_m, spec.start.y_m)
-        # Where a robot may stand out of the way: every robot's parking spot (its start), by name.
-        # Where a robot may stand out of the way: every robot's parking spot (its start), then holding spots on the
-        # free floor well away from the docks.
+        # Where a robot may stand out of the way, by spot id: every robot's parking spot (its start: park-<id>),
+        # then holding spots on the free floor well away from the docks (hold-<i>-<j>). Each is a reservation on
+        # the blackboard (spot/<id>), claimed before the robot drives there.
         places: list[Machine | Station] = [*ctx.scenario.machines, *ctx.scenario.stations]
         docks = [(pl.dock.x_m, pl.dock.y_m) for pl in places]
-        self.spots: dict[str, XY] = {f"{r.id}'s parking spot": (r.start.x_m, r.start.y_m)
+        self.spots: dict[str, XY] = {parking_spot_id(r.id): (r.start.x_m, r.start.y_m)
                                      for r in ctx.scenario.robots}
         self.spots.update(holding_spots(ctx.scenario.floor.width_m, ctx.scenario.floor.height_m,
                                         is_free=self.nav.is_free_xy, keep_away_m=self.params.dock_clear_m + 0.25,
@@ -106,6 +108,8 @@ class RobotAgent:
         self.stall = stall or StallParams()
         self.docks = DockClaims(ctx, self.rid, alive=lambda r: r in self.world.alive,
                                 grace_s=ctx.scenario.auction.robot_lost_grace_s)
+        self.spot_claims = DockClaims(ctx, self.rid, alive=lambda r: r in self.world.alive,
+                                      grace_s=ctx.scenario.auction.robot_lost_grace_s, kind="spot")
         self.waiting: Wait | None = None  # the robot standing at my goal, while I wait for it
         # Taken when an idle robot accepts an award (while the order's negotiation still holds the clock) and
         # given back once the leg's own hold is taken: from the award to driving, no simulated time passes.
@@ -268,24 +272,39 @@ class RobotAgent:
         places: list[Machine | Station] = [*self.ctx.scenario.machines, *self.ctx.scenario.stations]
         return next((pl.id for pl in places if math.hypot(pl.dock.x_m - xy[0], pl.dock.y_m - xy[1]) < 1e-6), None)
 
+    def _spot_id_at(self, xy: XY) -> str | None:
+        """The parking or holding spot at ``xy``, if any."""
+        return next((sid for sid, sxy in self.spots.items() if math.hypot(sxy[0] - xy[0], sxy[1] - xy[1]) < 1e-6),
+                    None)
+
+    def _claims_for(self, goal_xy: XY, purpose: LegPurpose) -> tuple[DockClaims, str] | None:
+        """The reservation a leg to ``goal_xy`` needs: its dock (pick-up, drop-off) or its spot (parking)."""
+        if purpose in ("to_pickup", "to_dropoff"):
+            place = self._place_id_at(goal_xy)
+            return (self.docks, place) if place is not None else None
+        spot = self._spot_id_at(goal_xy)
+        return (self.spot_claims, spot) if spot is not None else None
+
     async def _plan(self, goal_xy: XY, prio: Priority, purpose: LegPurpose = "parking",
                     task_id: str | None = None) -> LegPlan:
         busy = self.world.busy_goal(goal_xy)
         if busy is not None:
             raise GoalBlocked(f"goal {goal_xy} is busy: robot {busy} is within {self.params.dock_clear_m} m of it",
                               blocker=busy)
-        place = self._place_id_at(goal_xy) if purpose in ("to_pickup", "to_dropoff") else None
-        if place is not None:
-            holder = await self.docks.claim(place, task_id)
+        reservation = self._claims_for(goal_xy, purpose)
+        if reservation is not None:
+            claims, place = reservation
+            holder = await claims.claim(place, task_id)
             if holder is not None:
-                raise GoalBlocked(f"{place}'s dock is reserved by robot {holder or '(unknown: no blackboard answered)'}"
+                what = f"{place}'s dock" if claims.kind == "dock" else spot_name(place, goal_xy)
+                raise GoalBlocked(f"{what} is reserved by robot {holder or '(unknown: no blackboard answered)'}"
                                   " on the blackboard", blocker=holder or None)
         inputs = self.world.plan_inputs(prio)
         try:
             return await self._plan_path(goal_xy, inputs)
         except PlanningError:
-            if place is not None:  # not held while I cannot use it: whoever can may go first
-                await self.docks.release(place)
+            if reservation is not None:  # not held while I cannot use it: whoever can may go first
+                await reservation[0].release(reservation[1])
             raise
 
     async def _plan_path(self, goal_xy: XY, inputs: PlanInputs) -> LegPlan:
@@ -385,22 +404,38 @@ class RobotAgent:
         if cycle is None or now - wait.since_s < self.stall.stall_s or vacating(graph, cycle) != self.rid:
             return "wait"
         text = describe(graph, cycle)
-        spot = free_spot(self.spots, here_xy=self._here(), clear_m=self.params.dock_clear_m,
-                         occupied_xy=self._others_xy(), avoid_xy=[w.goal_xy_m for w in graph.values()
-                                                                  if w.goal_xy_m is not None])
+        spot, unknown = await self._claim_free_spot(graph, task_id)
+        if spot is None and unknown:
+            return "wait"  # no blackboard answered: no spot can be reserved now; try again later
         if spot is None:
             self.failure = f"deadlock and no free parking spot to give way to: {text}"
             log.error("%s: %s", self.rid, self.failure)
             self.ctx.emit("stall_unresolved", robot_id=self.rid, task_id=task_id or "", graph=text)
             self._set_waiting(None)
             return "given_up"
+        name = spot_name(*spot)
         log.warning("%s: stall for %.0f s: %s; I started waiting last: giving way to %s", self.rid,
-                    now - wait.since_s, text, spot[0])
-        self.ctx.emit("stall", robot_id=self.rid, task_id=task_id or "", graph=text, action=f"vacate to {spot[0]}")
+                    now - wait.since_s, text, name)
+        self.ctx.emit("stall", robot_id=self.rid, task_id=task_id or "", graph=text, action=f"vacate to {name}")
         self._set_waiting(None)
         await self.drive_to(spot[1], "parking", task_id)
         self.status = purpose
         return "vacated"
+
+    async def _claim_free_spot(self, graph: dict[str, Wait],
+                               task_id: str | None) -> tuple[tuple[str, XY] | None, bool]:
+        """Claim the nearest spot that is free to the eye (``free_spots``: no robot near it, away from the goals
+        the others wait for) and not reserved by another robot: (the spot or None if there is none, whether no
+        blackboard answered for some spot — nothing could be reserved now)."""
+        avoid = [w.goal_xy_m for w in graph.values() if w.goal_xy_m is not None]
+        unknown = False
+        for sid, xy in free_spots(self.spots, here_xy=self._here(), clear_m=self.params.dock_clear_m,
+                                  occupied_xy=self._others_xy(), avoid_xy=avoid):
+            holder = await self.spot_claims.claim(sid, task_id)
+            if holder is None:
+                return (sid, xy), False
+            unknown = unknown or holder == UNKNOWN_HOLDER
+        return None, unknown
 
     def _others_xy(self) -> list[XY]:
         return [(p.x_m, p.y_m) for r, p in self.world.postures.items() if r != self.rid and r in self.world.alive]
@@ -412,15 +447,15 @@ class RobotAgent:
         waiters = waiting_for_me(graph, self.rid, now_s=self.ctx.clock.now_s, for_s=self.stall.nudge_s)
         if not waiters:
             return False
-        avoid = [w.goal_xy_m for w in graph.values() if w.goal_xy_m is not None]
-        spot = free_spot(self.spots, here_xy=self._here(), clear_m=self.params.dock_clear_m,
-                         occupied_xy=self._others_xy(), avoid_xy=avoid)
+        spot, unknown = await self._claim_free_spot(graph, None)
         text = describe(graph, [w.robot_id for w in waiters])
         if spot is None:
-            log.warning("%s: %s, but no parking spot is free to move to", self.rid, text)
+            log.warning("%s: %s, but no parking spot is free to move to%s", self.rid, text,
+                        " (no blackboard answered)" if unknown else "")
             return False
-        log.info("%s: %s: moving off to %s", self.rid, text, spot[0])
-        self.ctx.emit("stall", robot_id=self.rid, task_id="", graph=text, action=f"idle, moved to {spot[0]}")
+        name = spot_name(*spot)
+        log.info("%s: %s: moving off to %s", self.rid, text, name)
+        self.ctx.emit("stall", robot_id=self.rid, task_id="", graph=text, action=f"idle, moved to {name}")
         await self.drive_to(spot[1], "parking", None)
         return True
 
@@ -456,18 +491,25 @@ class RobotAgent:
         self.status = purpose
         self.publish_state()
         hold = self.ctx.holder("leg")  # from planning until the robot is in the lock-step: no simulated time
-        goal_place = self._place_id_at(goal_xy) if purpose in ("to_pickup", "to_dropoff") else None
+        reservation = self._claims_for(goal_xy, purpose)
         outcome: LegOutcome | None = None
         try:
-            if set(self.docks.held) - {goal_place}:
-                with self.ctx.hold("docks"):  # leaving a dock gives its claim back (the body check guards it)
-                    await self.docks.release_all(keep=goal_place)
+            for claims in (self.docks, self.spot_claims):
+                keep = reservation[1] if reservation is not None and reservation[0] is claims else None
+                if set(claims.held) - {keep}:
+                    # Leaving a dock or a spot gives its claim back (the body check guards it while I back out).
+                    with self.ctx.hold("docks"):
+                        await claims.release_all(keep=keep)
             outcome = await self._drive_to(goal_xy, purpose, task_id, then=then, prio=prio, hold=hold)
             return outcome
         finally:
             hold.release()
-            if goal_place is not None and outcome in (None, LegOutcome.ABORTED):
-                await self.docks.release(goal_place)  # given up or aborted: not mine to hold
+            me = asyncio.current_task()
+            stopping = me is not None and me.cancelling() > 0
+            if reservation is not None and outcome in (None, LegOutcome.ABORTED) and not stopping:
+                # Given up or aborted: not mine to hold. (Not when the process stops: crash-only, the claim stays
+                # on the blackboard for a restart to adopt, or for the others to take over after the grace.)
+                await reservation[0].release(reservation[1])
 
     async def _drive_to(self, goal_xy: XY, purpose: LegPurpose, task_id: str | None, *, then: Pallet,
                         prio: Priority, hold: Hold) -> LegOutcome | None:
@@ -660,6 +702,7 @@ class RobotAgent:
             await self.ctx.clock.wait_tick()
         self._publish_idle_path()
         await self.docks.adopt()
+        await self.spot_claims.adopt()
         await self._resume()
         # A robot (re)starting on a dock — e.g. restarted after a crash — clears it first.
         parked = not self._on_a_dock()

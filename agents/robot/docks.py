@@ -1,6 +1,8 @@
-"""A robot's dock reservations on the blackboard: docks are explicit resources, one holder at a time.
+"""A robot's reservations on the blackboard: docks and parking spots are explicit resources, one holder at a time.
 
-Requires: the agent's ``AgentContext`` (its blackboard client, clock and events). Provides ``DockClaims``.
+Requires: the agent's ``AgentContext`` (its blackboard client, clock and events). Provides ``DockClaims`` (one per
+kind of resource: ``kind="dock"`` for the docks of machines and stations, ``kind="spot"`` for the parking and
+holding spots a robot waits on).
 
 The reservation of a dock is the stored ``DockClaim`` under ``dock/<place id>`` (bus/messages.py), written
 through the acknowledged put with compare-and-set, so two robots that claim the same dock at once cannot both
@@ -15,6 +17,12 @@ as it leaves.
 
 The physical checks stay: a robot standing within ``dock_clear_m`` of a dock makes it busy whoever holds the
 claim, so a released claim never lets a robot drive into one that is still backing out.
+
+Spots (``spot/<spot id>``: ``park-<robot id>``, a robot's own parking spot, and ``hold-<i>-<j>``, the holding
+spots of agents/robot/stall.py) work the same way: a robot claims the spot it drives to when idle or when it
+gives way, stands on it holding the claim, and gives the claim back when it leaves for its next leg; two robots
+that give way at the same moment never pick the same spot. The events are ``<kind>_claimed``,
+``<kind>_released`` and ``<kind>_taken_over`` (deploy/invariants.py checks one holder at a time for both).
 """
 
 from __future__ import annotations
@@ -22,8 +30,10 @@ from __future__ import annotations
 import asyncio
 import logging
 from collections.abc import Callable
+from typing import Literal
 
 from agents.base import AgentContext
+from bus.keys import Key
 from bus.messages import DockClaim
 from fabcore.errors import BlackboardError, BlackboardUnavailable, BusTimeout, StaleWrite
 
@@ -33,32 +43,45 @@ log = logging.getLogger("microfab.robot")
 UNKNOWN_HOLDER = ""
 
 
-class DockClaims:
-    """The claims robot ``rid`` holds (a cache of the blackboard's: place id -> version of my claim)."""
+ClaimKind = Literal["dock", "spot"]
 
-    def __init__(self, ctx: AgentContext, rid: str, *, alive: Callable[[str], bool], grace_s: float) -> None:
+
+class DockClaims:
+    """The claims of one ``kind`` robot ``rid`` holds (a cache of the blackboard's: id -> version of my claim)."""
+
+    def __init__(self, ctx: AgentContext, rid: str, *, alive: Callable[[str], bool], grace_s: float,
+                 kind: ClaimKind = "dock") -> None:
         self.ctx = ctx
         self.rid = rid
         self.alive = alive
         self.grace_s = grace_s
+        self.kind: ClaimKind = kind
         self.held: dict[str, str] = {}
         self._gone_since: dict[str, float] = {}  # holder out of sight -> simulated time first noticed
 
+    def _key(self, place_id: str) -> Key[DockClaim]:
+        keys = self.ctx.bus.keys
+        return keys.dock(place_id) if self.kind == "dock" else keys.spot(place_id)
+
+    def _what(self, place_id: str) -> str:
+        return f"{place_id}'s dock" if self.kind == "dock" else f"spot {place_id}"
+
     async def adopt(self) -> None:
         """After a (re)start: the claims the blackboard says are mine."""
+        keys = self.ctx.bus.keys
         try:
-            stored = await self.ctx.bb.get_many(self.ctx.bus.keys.all_docks())
+            stored = await self.ctx.bb.get_many(keys.all_docks() if self.kind == "dock" else keys.all_spots())
         except BlackboardUnavailable:
             return
         for r in stored.values():
             if r.v.robot_id == self.rid and r.timestamp is not None:
                 self.held[r.v.place_id] = r.timestamp
-                log.info("%s: I hold the claim of %s's dock (from the blackboard)", self.rid, r.v.place_id)
+                log.info("%s: I hold the claim of %s (from the blackboard)", self.rid, self._what(r.v.place_id))
 
     async def claim(self, place_id: str, task_id: str | None) -> str | None:
-        """Claim ``place_id``'s dock: None if it is mine now, else who holds it (``UNKNOWN_HOLDER`` when no
-        blackboard answered)."""
-        key = self.ctx.bus.keys.dock(place_id)
+        """Claim ``place_id`` (a dock's place, or a spot): None if it is mine now, else who holds it
+        (``UNKNOWN_HOLDER`` when no blackboard answered)."""
+        key = self._key(place_id)
         holder: str | None = UNKNOWN_HOLDER
         for _ in range(3):  # a lost compare-and-set race is read again
             try:
@@ -85,37 +108,37 @@ class DockClaims:
             except StaleWrite:
                 continue
             except (BusTimeout, BlackboardError) as err:
-                log.warning("%s: claiming %s's dock: %s", self.rid, place_id, err)
+                log.warning("%s: claiming %s: %s", self.rid, self._what(place_id), err)
                 return UNKNOWN_HOLDER
             self.held[place_id] = version
             if taking_over:
-                log.warning("%s: took over the claim of %s's dock from %s (out of sight %.1f s)", self.rid,
-                            place_id, holder,
+                log.warning("%s: took over the claim of %s from %s (out of sight %.1f s)", self.rid,
+                            self._what(place_id), holder,
                             asyncio.get_running_loop().time() - self._gone_since.get(holder or "", 0.0))
-            self.ctx.emit("dock_taken_over" if taking_over else "dock_claimed", robot_id=self.rid,
+            self.ctx.emit(f"{self.kind}_taken_over" if taking_over else f"{self.kind}_claimed", robot_id=self.rid,
                           place_id=place_id, task_id=task_id or "", was=holder, version=version)
             return None
         return holder
 
     async def release(self, place_id: str) -> None:
-        """Give the claim of ``place_id``'s dock back (if I hold it)."""
+        """Give the claim of ``place_id`` back (if I hold it)."""
         version = self.held.pop(place_id, None)
         if version is None:
             return
         free = DockClaim(place_id=place_id, robot_id=None, t_s=self.ctx.clock.now_s)
         try:
-            released = await self.ctx.bb.put_acked(self.ctx.bus.keys.dock(place_id), free, expect=version)
+            released = await self.ctx.bb.put_acked(self._key(place_id), free, expect=version)
         except StaleWrite:
-            log.info("%s: the claim of %s's dock was taken over meanwhile", self.rid, place_id)
+            log.info("%s: the claim of %s was taken over meanwhile", self.rid, self._what(place_id))
             return
         except BusTimeout as err:  # kept: released on the next leg (or taken over if I vanish)
-            log.warning("%s: releasing %s's dock: %s; trying again later", self.rid, place_id, err)
+            log.warning("%s: releasing %s: %s; trying again later", self.rid, self._what(place_id), err)
             self.held[place_id] = version
             return
         except BlackboardError as err:
-            log.error("%s: releasing %s's dock refused: %s", self.rid, place_id, err)
+            log.error("%s: releasing %s refused: %s", self.rid, self._what(place_id), err)
             return
-        self.ctx.emit("dock_released", robot_id=self.rid, place_id=place_id, version=released)
+        self.ctx.emit(f"{self.kind}_released", robot_id=self.rid, place_id=place_id, version=released)
 
     async def release_all(self, keep: str | None = None) -> None:
         """Release every claim but ``keep``'s."""

@@ -9,10 +9,11 @@ acts on them:
 - a robot that has waited ``StallParams.stall_s`` for the same place looks at the chain of waits starting at
   itself. A cycle through it (R3 waits for R2 at M2's dock, R2 waits for R3 at its parking spot) is a
   deadlock: the robot of the cycle that started waiting last (``vacating``: the one that came last gives way,
-  as on the grid, where the robot that started first keeps its path) drives to a free parking spot
-  (``free_spot``) and tries again; the others keep waiting;
-- an idle robot that someone has waited for ``StallParams.nudge_s`` moves off to a free parking spot away
-  from the waiter's goal (a robot parked too close to a dock no longer blocks it for good);
+  as on the grid, where the robot that started first keeps its path) claims a free parking spot on the
+  blackboard (``free_spots``, nearest first; a spot is a reserved resource like a dock) and drives there, then
+  tries again; the others keep waiting;
+- an idle robot that someone has waited for ``StallParams.nudge_s`` claims a free parking spot away from the
+  waiter's goal and moves off to it (a robot parked too close to a dock no longer blocks it for good);
 - a robot still waiting after ``StallParams.give_up_s`` (or in a cycle that nobody can resolve: no free
   spot) emits ``stall_unresolved`` naming the chain and gives the leg up: the run fails at once with the
   cycle in its events, never a silent stall.
@@ -100,28 +101,48 @@ def waiting_for_me(graph: Mapping[str, Wait], me: str, *, now_s: float, for_s: f
                   key=lambda w: (w.since_s, w.robot_id))
 
 
-def free_spot(spots: Mapping[str, XY], *, here_xy: XY, occupied_xy: Iterable[XY], clear_m: float,
-              avoid_xy: Iterable[XY] = ()) -> tuple[str, XY] | None:
-    """The nearest parking spot (name -> position) with no robot within ``clear_m`` of it (but me) and more
-    than ``clear_m`` from every point of ``avoid_xy`` (the goals the others wait for). None: none is free."""
+def free_spots(spots: Mapping[str, XY], *, here_xy: XY, occupied_xy: Iterable[XY], clear_m: float,
+               avoid_xy: Iterable[XY] = ()) -> list[tuple[str, XY]]:
+    """The parking spots (id -> position), nearest first, with no robot within ``clear_m`` of them (but me) and
+    more than ``clear_m`` from every point of ``avoid_xy`` (the goals the others wait for); not the one I stand
+    on. Free to the eye: the robot then claims one on the blackboard (agents/robot/docks.py) before it goes."""
     occupied = [o for o in occupied_xy if math.dist(o, here_xy) > 1e-9]
     avoid = list(avoid_xy)
-    best: tuple[float, str, XY] | None = None
+    out: list[tuple[float, str, XY]] = []
     for name, xy in spots.items():
         if any(math.dist(xy, o) <= clear_m for o in occupied) or any(math.dist(xy, a) <= clear_m for a in avoid):
             continue
         d = math.dist(xy, here_xy)
         if d <= clear_m:
             continue  # where I stand already: moving there frees nothing
-        if best is None or (d, name) < (best[0], best[1]):
-            best = (d, name, xy)
-    return None if best is None else (best[1], best[2])
+        out.append((d, name, xy))
+    return [(name, xy) for _, name, xy in sorted(out)]
+
+
+def free_spot(spots: Mapping[str, XY], *, here_xy: XY, occupied_xy: Iterable[XY], clear_m: float,
+              avoid_xy: Iterable[XY] = ()) -> tuple[str, XY] | None:
+    """The nearest of ``free_spots``; None: none is free."""
+    got = free_spots(spots, here_xy=here_xy, occupied_xy=occupied_xy, clear_m=clear_m, avoid_xy=avoid_xy)
+    return got[0] if got else None
+
+
+def parking_spot_id(robot_id: str) -> str:
+    """The id of a robot's own parking spot (its start): ``park-<robot id>``."""
+    return f"park-{robot_id}"
+
+
+def spot_name(spot_id: str, xy: XY) -> str:
+    """'R1's parking spot (park-R1)' for ``park-R1``, 'holding spot hold-3-4 (1.40, 1.80)' for a holding spot."""
+    if spot_id.startswith("park-"):
+        return f"{spot_id[len('park-'):]}'s parking spot ({spot_id})"
+    return f"holding spot {spot_id} ({xy[0]:.2f}, {xy[1]:.2f})"
 
 
 def holding_spots(width_m: float, height_m: float, *, is_free: Callable[[float, float], bool],
                   keep_away_xy: Iterable[XY], keep_away_m: float, step_m: float = 0.4) -> dict[str, XY]:
     """Spots on the free floor where a robot can wait out of the way: a lattice of ``step_m`` (from half a step
-    off the walls) of free points at least ``keep_away_m`` from every point of ``keep_away_xy`` (the docks)."""
+    off the walls) of free points at least ``keep_away_m`` from every point of ``keep_away_xy`` (the docks), by
+    id ``hold-<i>-<j>`` (the lattice indices)."""
     away = list(keep_away_xy)
     out: dict[str, XY] = {}
     nx, ny = int(width_m / step_m), int(height_m / step_m)
@@ -129,5 +150,5 @@ def holding_spots(width_m: float, height_m: float, *, is_free: Callable[[float, 
         for j in range(ny):
             xy = ((i + 0.5) * step_m, (j + 0.5) * step_m)
             if is_free(*xy) and all(math.dist(xy, a) >= keep_away_m for a in away):
-                out[f"holding spot ({xy[0]:.2f}, {xy[1]:.2f})"] = xy
+                out[f"hold-{i}-{j}"] = xy
     return out

@@ -59,4 +59,9 @@ def test_an_idle_robot_someone_waits_for_moves_off(parked_at_the_mill: Scenario)
              and str(e.detail.get("action", "")).startswith("idle, moved to")]
     assert moved, [e.model_dump() for e in stalls]
     assert "waits for R3 (M2's dock)" in str(moved[0].detail["graph"]), moved[0].detail
+    # It reserved the spot it moved to on the blackboard first (spot/<id>), as every robot does with the spot it
+    # parks on: no two robots head for one spot (assert_cell_ok checks one holder per spot over the events).
+    claims = [e for e in res.agent_events("spot_claimed") if e.detail.get("robot_id") == "R3"]
+    assert claims and claims[0].t_s <= moved[0].t_s, [e.model_dump() for e in claims]
+    assert str(claims[0].detail["place_id"]) in str(moved[0].detail["action"]), (claims[0].detail, moved[0].detail)
     assert res.agent_events("stall_unresolved") == []

@@ -99,10 +99,10 @@ def test_the_blackboard_refuses_a_claim_for_another_robot_and_releasing_anothers
             k = bus.keys
             r1, r2 = Blackboard(bus, writer="robot-R1"), Blackboard(bus, writer="robot-R2")
             order = Blackboard(bus, writer="order-O1")
-            with pytest.raises(BlackboardError, match="only claim a dock for itself"):
+            with pytest.raises(BlackboardError, match="only claim a dock or a spot for itself"):
                 await r2.put_acked(k.dock("M1"), DockClaim(place_id="M1", robot_id="R1", t_s=0.0), expect=None)
             v = await r1.put_acked(k.dock("M1"), DockClaim(place_id="M1", robot_id="R1", t_s=0.0), expect=None)
-            with pytest.raises(BlackboardError, match="only release a dock it holds"):
+            with pytest.raises(BlackboardError, match="only release a dock or a spot it holds"):
                 await r2.put_acked(k.dock("M1"), DockClaim(place_id="M1", robot_id=None, t_s=1.0), expect=v)
             with pytest.raises(BlackboardError, match="may not write"):  # only robots claim docks
                 await order.put_acked(k.dock("M1"), DockClaim(place_id="M1", robot_id=None, t_s=1.0), expect=v)
@@ -111,5 +111,45 @@ def test_the_blackboard_refuses_a_claim_for_another_robot_and_releasing_anothers
             await r1.put_acked(k.dock("M1"), DockClaim(place_id="M1", robot_id=None, t_s=1.0), expect=v)
             got = await r2.get(k.dock("M1"))
             assert got is not None and got.v.robot_id is None
+            # A parking spot's reservation is held by the same rules.
+            with pytest.raises(BlackboardError, match="only claim a dock or a spot for itself"):
+                await r2.put_acked(k.spot("park-R1"), DockClaim(place_id="park-R1", robot_id="R1", t_s=0.0),
+                                   expect=None)
+            with pytest.raises(BlackboardError, match="id_mismatch"):
+                await r1.put_acked(k.spot("hold-1-2"), DockClaim(place_id="park-R1", robot_id="R1", t_s=0.0),
+                                   expect=None)
+
+    run(main(), 30)
+
+
+def test_two_robots_giving_way_at_once_never_reserve_the_same_spot(paper: Scenario) -> None:
+    """Spots (``spot/<id>``) are claimed like docks: of two robots that claim one spot at the same moment one
+    wins; the loser is told who holds it and goes for its next choice; the claims are apart from the docks'
+    (a dock and a spot of the same id are two resources); a restarted robot adopts its spot claims."""
+    async def main() -> None:
+        net = MemoryNetwork()
+        async with memory_blackboard(net, "t"), net.bus("t") as b1, net.bus("t") as b2, net.bus("t") as plant:
+            c1, c2 = _ctx(b1, "R1", paper), _ctx(b2, "R2", paper)
+            alive = {"R1", "R2"}.__contains__
+            s1 = DockClaims(c1, "R1", alive=alive, grace_s=0.5, kind="spot")
+            s2 = DockClaims(c2, "R2", alive=alive, grace_s=0.5, kind="spot")
+            d2 = DockClaims(c2, "R2", alive=alive, grace_s=0.5)
+            clocks = [asyncio.create_task(c.clock.run()) for c in (c1, c2)]
+            try:
+                await _tick(plant, [c1, c2], 1.0)
+                got = await asyncio.gather(s1.claim("hold-3-4", None), s2.claim("hold-3-4", None))
+                assert got.count(None) == 1 and set(got) - {None} <= {"R1", "R2"}, got
+                loser = s2 if got[0] is None else s1
+                assert await loser.claim("hold-3-5", None) is None  # its next choice
+                stored = await c1.bb.get(b1.keys.spot("hold-3-4"))
+                assert stored is not None and stored.v.robot_id == ("R1" if got[0] is None else "R2")
+                assert await c1.bb.get(b1.keys.dock("hold-3-4")) is None  # not a dock's reservation
+                assert await d2.claim("M2", None) is None and set(d2.held) == {"M2"}
+                again = DockClaims(loser.ctx, loser.rid, alive=alive, grace_s=0.5, kind="spot")
+                await again.adopt()
+                assert set(again.held) == set(loser.held)
+            finally:
+                for t in clocks:
+                    t.cancel()
 
     run(main(), 30)

@@ -94,3 +94,8 @@ def test_dock_claims_one_holder_at_a_time() -> None:
     bad = [ev(1.0, "dock_claimed", "R1"), ev(3.0, "dock_claimed", "R2"), ev(5.0, "dock_released", "R1")]
     assert check_dock_claims(bad) == ["M1's dock claimed by R2 at t=3.0 s while R1 held it",
                                       "M1's dock released by R1 at t=5.0 s, but R2 held it"]
+    # Parking and holding spots are held the same way, apart from the docks (a dock and a spot may share an id).
+    spots = [ev(1.0, "spot_claimed", "R1", "hold-1-2"), ev(2.0, "dock_claimed", "R2", "hold-1-2"),
+             ev(3.0, "spot_claimed", "R2", "hold-1-2"), ev(4.0, "spot_released", "R1", "hold-1-2")]
+    assert check_dock_claims(spots) == ["spot hold-1-2 claimed by R2 at t=3.0 s while R1 held it",
+                                        "spot hold-1-2 released by R1 at t=4.0 s, but R2 held it"]

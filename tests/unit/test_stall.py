@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import pytest
+
 from agents.robot.stall import (
     chain_from,
     cycle_through,
     describe,
     free_spot,
+    free_spots,
     holding_spots,
     vacating,
     wait_for_graph,
@@ -60,6 +63,9 @@ def test_a_free_spot_is_clear_of_robots_and_of_the_goals_waited_for() -> None:
     # C is nearest but taken by a robot; A is within reach of a goal someone waits for; B is next.
     got = free_spot(spots, here_xy=here, occupied_xy=[(2.1, 0.0), here], clear_m=0.8, avoid_xy=[(0.3, 0.0)])
     assert got == ("B", (5.0, 0.0))
+    # All the free ones, nearest first (the robot claims them in this order until one is its own).
+    assert free_spots(spots, here_xy=here, occupied_xy=[(2.1, 0.0), here], clear_m=0.8,
+                      avoid_xy=[(0.3, 0.0)]) == [("B", (5.0, 0.0)), ("D", (9.0, 0.0))]
     # Where I stand frees nothing; with every other spot taken there is none.
     assert free_spot({"A": here, "B": (5.0, 0.0)}, here_xy=here, occupied_xy=[(5.0, 0.5)], clear_m=0.8) is None
 
@@ -71,3 +77,5 @@ def test_holding_spots_lie_on_the_free_floor_away_from_the_docks() -> None:
     spots = holding_spots(3.0, 1.2, is_free=free, keep_away_xy=[(2.7, 0.3)], keep_away_m=0.5, step_m=0.6)
     got = sorted((round(x, 6), round(y, 6)) for x, y in spots.values())
     assert got == [(0.3, 0.3), (0.3, 0.9), (0.9, 0.3), (0.9, 0.9), (2.1, 0.3), (2.1, 0.9), (2.7, 0.9)]
+    # Each by the id its blackboard reservation goes under (spot/hold-<i>-<j>): the lattice indices.
+    assert spots["hold-4-1"] == pytest.approx((2.7, 0.9)) and "hold-4-0" not in spots
