@@ -74,6 +74,10 @@ class KinematicSim:
 
     def step_for(self, duration_s: float) -> list[Contact]:
         n_sub = max(1, round(duration_s / self._substep_s))
+        if n_sub > 1 and not self._touching and self._out_of_reach(duration_s):
+            # No contact can start this step (every robot is farther from every other body than both can
+            # travel in it): the exact motion over the whole step is the same as over its sub-steps.
+            n_sub = 1
         h = duration_s / n_sub
         started: list[Contact] = []
         for _ in range(n_sub):
@@ -89,6 +93,26 @@ class KinematicSim:
             self._t += h
             started.extend(self._contacts())
         return started
+
+    def _out_of_reach(self, duration_s: float) -> bool:
+        """True if within ``duration_s`` no chassis can reach another chassis or a box (each robot moves at most
+        |v|·duration along its arc)."""
+        reach = np.abs(self._u[:, 0]) * duration_s
+        r = self._radius_m
+        xy = self._pose[:, :2]
+        n = len(self.robot_ids)
+        if n > 1:
+            d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+            room = d - 2 * r - reach[:, None] - reach[None, :]
+            np.fill_diagonal(room, np.inf)
+            if float(room.min()) <= 0.0:
+                return False
+        if len(self._boxes):
+            near = np.clip(xy[:, None, :], self._box_lo[None, :, :], self._box_hi[None, :, :])
+            gap = np.hypot(near[..., 0] - xy[:, None, 0], near[..., 1] - xy[:, None, 1])
+            if float((gap - r - reach[:, None]).min()) <= 0.0:
+                return False
+        return True
 
     def _contacts(self) -> list[Contact]:
         """The contacts that started in this sub-step (vectorised: every robot pair and robot-box pair at once;
