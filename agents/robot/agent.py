@@ -153,6 +153,11 @@ class RobotAgent:
                 self._award_hold.acquire()
             self.queue.append(award.task)
             self._queue_changed.set()
+            leg = self.leg
+            if self.current is None and leg is not None and leg.purpose == "parking" and leg.task_id is None:
+                # Work before parking: the way to a parking spot (idle, or moving off for a waiter) ends here.
+                log.info("%s: %s won on the way to park; going for it from here", self.rid, award.task.task_id)
+                leg.abort()
         self.publish_state()
         log.info("%s: won %s (%s -> %s) at %.2f", self.rid, award.task.task_id, award.task.source,
                  award.task.target, award.cost)
@@ -323,6 +328,9 @@ class RobotAgent:
         attempt releases it before waiting."""
         dead_since: float | None = None
         for attempt in range(1, self.params.max_plan_attempts + 1):
+            if purpose == "parking" and task_id is None and self.queue and self.current is None:
+                log.info("%s: work arrived while I waited to park; going for it", self.rid)
+                return None  # idle parking is not worth a wait once there is work
             hold.acquire()
             self._award_hold.release()
             try:
@@ -386,6 +394,12 @@ class RobotAgent:
         blocker = blocker or self.world.busy_goal(goal_xy)
         now = self.ctx.clock.now_s
         if blocker is None:
+            return "wait"
+        if blocker not in self.world.alive:
+            # Out of sight: its claim is taken over after the grace (wall time: a network matter), its body on
+            # the goal gives the leg up after `dead_block_s` (`_plan_with_retries`) — not a stall to give up on
+            # in simulated time (at 30x, 240 s of it pass inside an 8-s grace).
+            self._set_waiting(None)
             return "wait"
         if self.waiting is None or self.waiting.blocker != blocker or self.waiting.goal_xy_m != goal_xy:
             since = self.waiting.since_s if self.waiting is not None and self.waiting.goal_xy_m == goal_xy else now
@@ -513,6 +527,7 @@ class RobotAgent:
 
     async def _drive_to(self, goal_xy: XY, purpose: LegPurpose, task_id: str | None, *, then: Pallet,
                         prio: Priority, hold: Hold) -> LegOutcome | None:
+        stuck = 0
         while True:
             plan = await self._plan_with_retries(goal_xy, purpose, task_id, prio, hold)
             if plan is None:
@@ -539,6 +554,16 @@ class RobotAgent:
             if outcome is LegOutcome.STUCK:
                 # No progress for a while (blocked by others, or wedged): replan from here, keeping the priority.
                 self.ctx.emit("leg_stuck", robot_id=self.rid, purpose=purpose, task_id=task_id or "")
+                stuck += 1
+                if purpose == "parking" and stuck >= self.params.max_parking_stuck:
+                    # A spot to wait on is not worth a livelock: wait where I am (an obstacle the others plan
+                    # around, nudged off by the stall detector if someone needs the place).
+                    self.failure = (f"no progress towards {self._place_at(goal_xy)} in {stuck} tries of "
+                                    f"{self.params.stuck_s:.0f} s")
+                    log.warning("%s: giving the parking leg up: %s; waiting here", self.rid, self.failure)
+                    self.ctx.emit("leg_failed", robot_id=self.rid, purpose=purpose, task_id=task_id or "",
+                                  reason=self.failure)
+                    return None
                 log.warning("%s: no progress on the way to %s for %.0f s; replanning", self.rid, goal_xy,
                             self.params.stuck_s)
                 await self.ctx.clock.sleep(self.params.replan_pause_s)

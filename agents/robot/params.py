@@ -35,7 +35,9 @@ class RobotParams:
       ``wait_away_m`` — closer than this to a busy goal, the robot counts as in the way;
       ``dock_clear_m`` — a robot closer than this to a dock makes the dock busy.
     Progress:
-      ``stuck_s`` — simulated seconds without ``progress_m`` of movement: the leg is replanned.
+      ``stuck_s`` — simulated seconds without ``progress_m`` of movement: the leg is replanned;
+      ``max_parking_stuck`` — a parking leg stuck this many times in a row is given up (the robot waits where it
+      is); an award ends an idle robot's parking leg at once.
     NMPC neighbours:
       ``neighbour_radius_m`` — robots within this radius are considered at all;
       ``safety_ring_m`` — a lower-priority robot closer than this is avoided along its latest Q* (where it stands
@@ -76,6 +78,7 @@ class RobotParams:
     wait_away_m: float = 1.2
     dock_clear_m: float = 0.8
     stuck_s: float = 15.0
+    max_parking_stuck: int = 3
     progress_m: float = 0.1
     stop_speed_mps: float = 0.05
     neighbour_radius_m: float = 3.0
@@ -95,7 +98,7 @@ class RobotParams:
                      "neighbour_radius_m", "prediction_wait_s"):
             if not getattr(self, name) > 0.0:
                 raise ScenarioError(f"RobotParams.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("max_plan_attempts", "max_queue", "give_way_after"):
+        for name in ("max_plan_attempts", "max_queue", "give_way_after", "max_parking_stuck"):
             if getattr(self, name) < 1:
                 raise ScenarioError(f"RobotParams.{name} must be >= 1, got {getattr(self, name)}")
         if self.ring_prediction_max_age_ticks < 0:
