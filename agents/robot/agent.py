@@ -301,9 +301,9 @@ class RobotAgent:
             claims, place = reservation
             holder = await claims.claim(place, task_id)
             if holder is not None:
-                what = f"{place}'s dock" if claims.kind == "dock" else spot_name(place, goal_xy)
-                raise GoalBlocked(f"{what} is reserved by robot {holder or '(unknown: no blackboard answered)'}"
-                                  " on the blackboard", blocker=holder or None)
+                who = holder or "(unknown: no blackboard answered)"
+                raise GoalBlocked(f"{claims.what(place)} is reserved by robot {who} on the blackboard",
+                                  blocker=holder or None)
         inputs = self.world.plan_inputs(prio)
         try:
             return await self._plan_path(goal_xy, inputs)

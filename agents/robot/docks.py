@@ -56,27 +56,26 @@ class DockClaims:
         self.alive = alive
         self.grace_s = grace_s
         self.kind: ClaimKind = kind
+        keys = ctx.bus.keys
+        self._key: Callable[[str], Key[DockClaim]] = keys.dock if kind == "dock" else keys.spot
+        self._all: Key[DockClaim] = keys.all_docks() if kind == "dock" else keys.all_spots()
         self.held: dict[str, str] = {}
         self._gone_since: dict[str, float] = {}  # holder out of sight -> simulated time first noticed
 
-    def _key(self, place_id: str) -> Key[DockClaim]:
-        keys = self.ctx.bus.keys
-        return keys.dock(place_id) if self.kind == "dock" else keys.spot(place_id)
-
-    def _what(self, place_id: str) -> str:
+    def what(self, place_id: str) -> str:
+        """'M2's dock', 'spot park-R1': for logs and reasons."""
         return f"{place_id}'s dock" if self.kind == "dock" else f"spot {place_id}"
 
     async def adopt(self) -> None:
         """After a (re)start: the claims the blackboard says are mine."""
-        keys = self.ctx.bus.keys
         try:
-            stored = await self.ctx.bb.get_many(keys.all_docks() if self.kind == "dock" else keys.all_spots())
+            stored = await self.ctx.bb.get_many(self._all)
         except BlackboardUnavailable:
             return
         for r in stored.values():
             if r.v.robot_id == self.rid and r.timestamp is not None:
                 self.held[r.v.place_id] = r.timestamp
-                log.info("%s: I hold the claim of %s (from the blackboard)", self.rid, self._what(r.v.place_id))
+                log.info("%s: I hold the claim of %s (from the blackboard)", self.rid, self.what(r.v.place_id))
 
     async def claim(self, place_id: str, task_id: str | None) -> str | None:
         """Claim ``place_id`` (a dock's place, or a spot): None if it is mine now, else who holds it
@@ -108,12 +107,12 @@ class DockClaims:
             except StaleWrite:
                 continue
             except (BusTimeout, BlackboardError) as err:
-                log.warning("%s: claiming %s: %s", self.rid, self._what(place_id), err)
+                log.warning("%s: claiming %s: %s", self.rid, self.what(place_id), err)
                 return UNKNOWN_HOLDER
             self.held[place_id] = version
             if taking_over:
                 log.warning("%s: took over the claim of %s from %s (out of sight %.1f s)", self.rid,
-                            self._what(place_id), holder,
+                            self.what(place_id), holder,
                             asyncio.get_running_loop().time() - self._gone_since.get(holder or "", 0.0))
             self.ctx.emit(f"{self.kind}_taken_over" if taking_over else f"{self.kind}_claimed", robot_id=self.rid,
                           place_id=place_id, task_id=task_id or "", was=holder, version=version)
@@ -129,14 +128,14 @@ class DockClaims:
         try:
             released = await self.ctx.bb.put_acked(self._key(place_id), free, expect=version)
         except StaleWrite:
-            log.info("%s: the claim of %s was taken over meanwhile", self.rid, self._what(place_id))
+            log.info("%s: the claim of %s was taken over meanwhile", self.rid, self.what(place_id))
             return
         except BusTimeout as err:  # kept: released on the next leg (or taken over if I vanish)
-            log.warning("%s: releasing %s: %s; trying again later", self.rid, self._what(place_id), err)
+            log.warning("%s: releasing %s: %s; trying again later", self.rid, self.what(place_id), err)
             self.held[place_id] = version
             return
         except BlackboardError as err:
-            log.error("%s: releasing %s refused: %s", self.rid, self._what(place_id), err)
+            log.error("%s: releasing %s refused: %s", self.rid, self.what(place_id), err)
             return
         self.ctx.emit(f"{self.kind}_released", robot_id=self.rid, place_id=place_id, version=released)
 
