@@ -139,16 +139,16 @@ FaultAction = Literal["kill", "restart", "cut"]
 
 @dataclass(frozen=True, kw_only=True)
 class Fault:
-    """One fault: at simulated time ``at_sim_s``, ``target`` ("robot-R1", "machine-M2", "order-O1" or
-    "blackboard") is killed (``kill``: its task cancelled and its bus closed, as kill -9 does; it stays dead),
-    killed and started again with the same id after ``duration_s`` of wall time (``restart``), or cut off the
-    network for ``duration_s`` of wall time and joined again (``cut``: its liveliness tokens vanish and
-    come back; nothing passes either way meanwhile — a paused process or a lost link). ``on_dock`` (robots): not
-    at ``at_sim_s`` but at the first tick from then on where the robot stands on a dock (within the dock radius,
-    slower than 5 cm/s) — loading or unloading there. ``off_dock`` (robots): the first tick from ``at_sim_s`` on
-    where the robot does *not* stand on a dock (a robot killed for good on a dock blocks it: an order that needs
-    that dock fails, with its reason — a separate test). ``carrying`` (robots): the first tick from ``at_sim_s``
-    on where the robot carries a part away from every dock."""
+    """One fault: at simulated time ``at_sim_s``, ``target`` ("robot-R1", "machine-M2", "order-O1", "blackboard" or
+    "plant" — the plant only ``cut``) is killed (``kill``: its task cancelled and its bus closed, as kill -9 does;
+    it stays dead), killed and started again with the same id after ``duration_s`` of wall time (``restart``), or
+    cut off the network for ``duration_s`` of wall time and joined again (``cut``: its liveliness tokens vanish and
+    come back; nothing passes either way meanwhile — a paused process or a lost link). ``on_dock`` (robots): not at
+    ``at_sim_s`` but at the first tick from then on where the robot stands on a dock (within the dock radius, slower
+    than 5 cm/s) — loading or unloading there. ``off_dock`` (robots): the first tick from ``at_sim_s`` on where the
+    robot does *not* stand on a dock (a robot killed for good on a dock blocks it: an order that needs that dock
+    fails, with its reason — a separate test). ``carrying`` (robots): the first tick from ``at_sim_s`` on where the
+    robot carries a part away from every dock."""
 
     at_sim_s: float
     target: str
@@ -220,6 +220,7 @@ class _Cell:
         self.site = scenario.site
         self.net = MemoryNetwork()
         self.db_path = db_path
+        self.plant_bus: MemoryBus | None = None
         self.failed: dict[str, str] = {}
         self.slots: dict[str, _Slot] = {"blackboard": _Slot(self, "blackboard", "blackboard", "bb")}
         for kind, ids in (("machine", [m.id for m in scenario.machines]), ("robot", [r.id for r in scenario.robots]),
@@ -244,12 +245,15 @@ class _Cell:
 
     async def apply(self, fault: Fault, tg: asyncio.TaskGroup, record: FaultRecord) -> None:
         slot = self.slots.get(fault.target)
-        if slot is None:
-            raise ValueError(f"fault target {fault.target!r} is not in the cell (one of: {', '.join(self.slots)})")
+        if fault.target == "plant" and fault.action != "cut":
+            raise ValueError(f"the plant can only be cut off in process, not {fault.action!r}")
+        if slot is None and fault.target != "plant":
+            raise ValueError(f"fault target {fault.target!r} is not in the cell (one of: plant, "
+                             f"{', '.join(self.slots)})")
         log.warning("fault: %s %s at t=%.1f s", fault.action, fault.target, record.applied_sim_s)
         if fault.action == "cut":
-            assert slot.bus is not None
-            bus = slot.bus
+            bus = self.plant_bus if slot is None else slot.bus
+            assert bus is not None
             bus.disconnect()
             try:
                 await asyncio.sleep(fault.duration_s)
@@ -257,6 +261,7 @@ class _Cell:
                 if not bus.closed:
                     bus.reconnect()
         else:
+            assert slot is not None
             await slot.kill()
             if fault.action == "restart":
                 await asyncio.sleep(fault.duration_s)
@@ -281,7 +286,7 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
     orders: dict[str, OrderState] = {}
     timed_out = False
     observer = cell.net.open(site)
-    plant_bus = cell.net.open(site)
+    plant_bus = cell.plant_bus = cell.net.open(site)
     try:
         node = PlantNode(plant_bus, sim, scenario, settings=PlantNodeSettings(
             bus=BusSettings(site=site), mode="lockstep", max_rtf=st.max_rtf, max_sim_s=st.max_sim_s,

@@ -14,7 +14,9 @@ Time (DESIGN.md, "Time"):
   k. A robot participates from its first active command until it sends ``active=False`` (then it is
   braked to a stop within its a_x and ω̇ limits), its liveliness token vanishes, or it stays silent for
   ``lockstep_timeout_s`` (then it is dropped, reported, braked the same way, and rejoins with its next
-  command). ``max_rtf`` caps the pace
+  command). A plant that sees no other agent's liveliness token on the bus (its router paused or gone, its
+  link down: it is the one cut off, not the robots) drops no one and holds the clock until it sees the cell
+  again — simulated time does not run while nobody can act on it. ``max_rtf`` caps the pace
   (simulated seconds per wall second) so that wall-clock work — auctions, a machine's
   bookkeeping — keeps a sensible share of simulated time when no robot holds the clock.
 - **real-time**: paced to the wall clock; a late command keeps the previous one.
@@ -37,7 +39,7 @@ from bus.messages import AgentEvent, Clock, ContactEvent, Posture, RobotCmd, Rob
 from bus.periodic import Changed, poll_until
 from bus.protocol import MessageBus
 from bus.session import BusSettings
-from fabcore.errors import BlackboardUnavailable, PlantError
+from fabcore.errors import BlackboardUnavailable, BusError, PlantError
 from fabcore.scenario import Scenario
 from plant.sim import Contact, PlantSim
 
@@ -53,6 +55,8 @@ GATE_POLL_S = 0.05  # lock-step: how often a tick still waiting looks for overdu
 HOLD_MAX_S = 15.0  # wall time a hold (an agent's negotiation) may stop the lock-step clock at most
 PAUSE_S = 0.5  # the lock-step wait not polled for this long: the plant itself was paused, not the robots
 RESUME_WAIT_S = 5.0  # how long a starting plant waits for a blackboard to resume from
+CUT_OFF_PROBE_S = 0.25  # lock-step: how often the plant checks that it still sees another agent on the bus
+PROBE_TIMEOUT_S = 0.5  # how long one such check waits for the liveliness answer (a paused router never answers)
 
 
 class PlantBody(Protocol):
@@ -174,6 +178,9 @@ class PlantNode:
         self._stale_holds: set[str] = set()
         self.holds: dict[str, float] = {}  # live hold tokens (agents negotiating) -> when first seen (wall)
         self.contacts = 0
+        self.cut_off_since: float | None = None  # wall time since the plant sees no other agent (None: it does)
+        self.cut_offs: list[tuple[int, float]] = []  # (tick, wall seconds) of every cut-off the clock held through
+        self._clock_started = asyncio.Event()
 
     # --- inputs ---------------------------------------------------------------------
     async def _consume_cmds(self) -> None:
@@ -226,7 +233,70 @@ class PlantNode:
         async for key, alive in self.bus.watch_alive(self.keys.all_alive("robot")):
             rid = key.rsplit("/", 1)[-1]
             if not alive and rid in self.gate.participants:
+                if await self._cut_off():
+                    # Every token vanishes for a plant that lost its router: the robots are not gone, the plant is
+                    # cut off. A robot that really died stays silent once the plant sees the cell again, and the
+                    # lock-step timeout drops it then.
+                    continue
                 self._drop(rid, "liveliness token lost")
+
+    # --- cut off --------------------------------------------------------------------
+    async def _sees_cell(self) -> bool:
+        """Whether this plant sees any other agent's liveliness token. A bus always shows a session its own token
+        (zenoh answers it locally), so a plant that sees only its own is cut off: its router paused or gone, its
+        link down."""
+        own = self.keys.alive("plant", self.settings.plant_id)
+        try:
+            seen = await self.bus.alive(self.keys.all_alive(), timeout_s=PROBE_TIMEOUT_S)
+        except BusError as err:
+            log.debug("liveliness check failed: %s", err)
+            return False
+        return bool(seen - {own})
+
+    async def _cut_off(self) -> bool:
+        """Check (lock-step only) whether the plant is cut off; log and record the change either way. Real time
+        does not stop: there a silent robot is dropped and braked whoever is cut off."""
+        if self.settings.mode != "lockstep":
+            return False
+        sees = await self._sees_cell()
+        now = time.monotonic()
+        if not sees and self.cut_off_since is None:
+            self.cut_off_since = now
+            log.warning("tick %d: the plant sees no other agent on the bus (router unreachable or link down): the "
+                        "clock holds and no robot is dropped until it sees the cell again", self.k)
+        elif sees and self.cut_off_since is not None:
+            held_s = now - self.cut_off_since
+            self.cut_off_since = None
+            self.cut_offs.append((self.k, held_s))
+            log.warning("tick %d: the plant sees the cell again after %.1f s; the clock goes on", self.k, held_s)
+            self.bus.put(self.keys.events("plant"), AgentEvent(
+                source="plant", t_s=self.sim.time_s, what="plant_cut_off",
+                detail={"k": self.k, "held_wall_s": round(held_s, 3)}), block=True)
+            self._wake.notify()
+        return not sees
+
+    async def _watch_cut_off(self) -> None:
+        """Lock-step: look every ``CUT_OFF_PROBE_S`` whether the plant still sees the cell (the clock loop holds
+        while it does not)."""
+        if self.settings.mode != "lockstep":
+            return
+        await self._clock_started.wait()  # before, the other agents may simply not be up yet
+        while True:
+            if await self._cut_off():
+                self._wake.notify()
+            await asyncio.sleep(CUT_OFF_PROBE_S)
+
+    async def _wait_while_cut_off(self) -> bool:
+        """Lock-step: no tick while the plant is cut off. Returns whether it waited."""
+        if self.cut_off_since is None:
+            return False
+
+        async def seen() -> bool | None:
+            return True if self.cut_off_since is None else None
+
+        await poll_until(seen, interval_s=CUT_OFF_PROBE_S, timeout_s=None, what="the cell (the plant is cut off)",
+                         wake=self._wake)
+        return True
 
     def _drop(self, rid: str, reason: str) -> None:
         self.gate.drop(rid)
@@ -349,6 +419,7 @@ class PlantNode:
                 tg.create_task(self._consume_cmds())
                 tg.create_task(self._watch_robots())
                 tg.create_task(self._watch_holds())
+                tg.create_task(self._watch_cut_off())
                 await self._clock_loop(dt, recorder)
                 raise _Finished
         except* _Finished:
@@ -369,12 +440,18 @@ class PlantNode:
             log.info("all %d agents are up: the clock starts", len(tokens))
         wall0 = time.monotonic()
         t0 = self.sim.time_s
+        self._clock_started.set()
         self.publish()
         while self.settings.max_sim_s is None or self.sim.time_s < self.settings.max_sim_s:
             if self.settings.mode == "lockstep":
+                if await self._wait_while_cut_off():
+                    # The hold is not time the pace cap owes: no burst of ticks to catch up on it.
+                    wall0, t0 = time.monotonic(), self.sim.time_s
                 await self._wait_for_holds()
                 if not self.gate.ready():
                     await self._wait_for_commands(tick_start=time.monotonic())
+                if await self._wait_while_cut_off():  # cut off while it waited for commands: hold before the step
+                    wall0, t0 = time.monotonic(), self.sim.time_s
             self._step()
             if recorder is not None:
                 recorder.maybe_capture()
@@ -402,7 +479,11 @@ class PlantNode:
                 # This process itself was paused (SIGSTOP) or starved: the robots were not late, the plant was.
                 start[0] += now - last_poll[0]
             last_poll[0] = now
-            for rid in self.gate.overdue(start[0]):
+            overdue = self.gate.overdue(start[0])
+            if overdue and await self._cut_off():
+                start[0] = time.monotonic()  # not late: the plant cannot hear them (counted again once it can)
+                return None
+            for rid in overdue:
                 last = self.gate.latest.get(rid)
                 self._drop(rid, f"no command for tick {self.k} within {self.gate.timeout_s} s "
                                 f"(last command was for tick {last.k if last else 'none'})")

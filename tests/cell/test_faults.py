@@ -114,6 +114,22 @@ def test_a_robot_re_awarded_the_transport_it_was_fenced_off_takes_it_up_again(pa
 
 
 @pytest.mark.timeout(660)
+def test_a_plant_cut_off_the_bus_holds_the_clock_and_drops_no_one(paper: Scenario) -> None:
+    """The plant cut off the network for 5 s of wall time while both robots drive (a paused or restarted router:
+    every token vanishes for the plant). It sees no other agent, so it drops no robot and holds the clock until
+    it sees the cell again: simulated time stands nearly still meanwhile (before, it dropped the robots and ran
+    the clock at max_rtf: 5 s x 30 = 150 s of simulated time in which nobody could act)."""
+    res = run_cell(paper, faults=[Fault(at_sim_s=15.0, target="plant", action="cut", duration_s=5.0)])
+    assert [f.fault.target for f in res.faults] == ["plant"], "the fault was not applied"
+    held = res.agent_events("plant_cut_off")
+    assert len(held) == 1, held
+    assert held[0].detail["held_wall_s"] >= 4.0, held[0]
+    sim_during_cut_s = held[0].t_s - res.faults[0].applied_sim_s
+    assert 0.0 <= sim_during_cut_s < 2.0, (sim_during_cut_s, held[0], res.faults[0])
+    assert_cell_ok(res)
+
+
+@pytest.mark.timeout(660)
 def test_a_part_at_a_dead_machine_goes_to_another_capable_machine(paper: Scenario) -> None:
     """M2 killed for good before it finishes its part: after the order's grace (MACHINE_LOST_GRACE_S) the step is
     auctioned again, M3 wins it and the part is carried from M2's dock to M3's; the order completes."""

@@ -19,6 +19,7 @@ have been applied. A failure prints the tail of the run's log and the faults app
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import random
@@ -34,7 +35,7 @@ from typing import Any
 import pytest
 
 from bus.bridge import Bus
-from bus.messages import OrderState, RobotState, TaskRecord
+from bus.messages import AgentEvent, OrderState, RobotState, TaskRecord
 from bus.session import BusSettings
 from deploy.invariants import check_run
 from fabcore.scenario import load_scenario
@@ -44,6 +45,9 @@ pytestmark = [pytest.mark.multiprocess, pytest.mark.slow]
 
 KINDS = ("robot", "machine", "order", "plant", "blackboard", "router")
 RESTART_DELAY_S = {"kill": 1.0, "kill-restart-3s": 3.0, "stop-5s": 1.0}
+# Simulated time that may pass from a router fault until the plant sees the cell again: it notices within a probe
+# (CUT_OFF_PROBE_S + PROBE_TIMEOUT_S = 0.75 s of wall time; 15 s at 20x if no robot drives, none if one does).
+ROUTER_OUTAGE_MAX_SIM_S = 20.0
 
 
 @dataclass
@@ -59,10 +63,13 @@ class Applied:
 @dataclass
 class Log:
     applied: list[Applied] = field(default_factory=list)
+    plant_cut_offs: list[AgentEvent] = field(default_factory=list)  # the plant's "plant_cut_off" events
 
     def __str__(self) -> str:
         return "; ".join(f"{a.kind} {a.victim} at t={a.t_sim_s:.1f} s (back after {a.back_after_s} s)"
-                         for a in self.applied)
+                         for a in self.applied) + "".join(
+            f"; the plant held the clock {e.detail['held_wall_s']} s while cut off, until t={e.t_s:.1f} s"
+            for e in self.plant_cut_offs)
 
 
 def children(pid: int) -> dict[str, int]:
@@ -107,6 +114,15 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
             async for r in bus.subscribe(k.clock(), mode="latest"):
                 clock_t[0] = r.v.t_s
 
+        async def follow_plant_events() -> None:
+            sub = bus.subscribe_raw(k.events("plant"), mode="fifo")
+            while True:
+                raw = await sub.next_raw()
+                with contextlib.suppress(ValueError):
+                    ev = AgentEvent.model_validate_json(raw.payload)
+                    if ev.what == "plant_cut_off":
+                        log.plant_cut_offs.append(ev)
+
         async def until(pred: Any, what: str, timeout_s: float = 300.0) -> Any:
             deadline = time.monotonic() + timeout_s
             while time.monotonic() < deadline:
@@ -128,7 +144,7 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
             return next((rid for rid, st in sorted(robot_status.items()) if st in ("loading", "unloading")), None)
 
         followers = [asyncio.create_task(follow_tasks()), asyncio.create_task(follow_clock()),
-                     asyncio.create_task(follow_robots())]
+                     asyncio.create_task(follow_robots()), asyncio.create_task(follow_plant_events())]
         try:
             await until(lambda: clock_t[0] >= not_before_sim_s, f"simulated time {not_before_sim_s} s")
             for kind in kinds:
@@ -195,8 +211,16 @@ def faulted_run(scen_path: Path, out: Path, mode: str, kinds: tuple[str, ...], *
             proc.wait(30)
         subprocess.run(["pkill", "-f", f"tcp/127.0.0.1:{port}"], check=False)
     tail = f"MICROFAB_FAULT_SEED={seed}\n" + err[-4000:]
+    print(log)
     assert [a.kind for a in log.applied] == list(kinds), (str(log), tail)
     assert proc.returncode == 0, (str(log), tail)
+    for a in log.applied:
+        if a.kind == "router":
+            # The plant, seeing no other agent while the router is away, holds the clock (before: it dropped the
+            # robots and ran it at max_rtf — 65 s of simulated time in a 5-s pause at 20x).
+            held = [e for e in log.plant_cut_offs if e.t_s >= a.t_sim_s - 1.0]
+            assert held, ("the plant did not hold the clock while the router was away", str(log), tail)
+            assert held[0].t_s - a.t_sim_s < ROUTER_OUTAGE_MAX_SIM_S, (str(log), tail)
     scenario = load_scenario(scen_path)
     tasks = {t["task_id"]: TaskRecord.model_validate(t) for t in json.loads((out / "tasks.json").read_text())}
     orders = {o["order_id"]: OrderState.model_validate(o) for o in json.loads((out / "orders.json").read_text())}

@@ -75,6 +75,7 @@ def test_bus_drivetrain_drives_the_plant_node_in_lockstep() -> None:
             node = PlantNode(plant_bus, KinematicSim(scen), scen, settings=PlantNodeSettings(
                 bus=BusSettings(site=scen.site), max_rtf=None, max_sim_s=30.0))
             dt = BusDrivetrain(robot_bus, "R1")
+            robot_bus.declare_token(robot_bus.keys.alive("robot", "R1"))  # a plant seeing no other agent holds
             pump, plant = asyncio.create_task(dt.run()), asyncio.create_task(node.run())
             p = await dt.next_posture()
             dt.command(p.k, 0.0, 0.0)  # join

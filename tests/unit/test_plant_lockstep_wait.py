@@ -1,5 +1,6 @@
 """The plant node's lock-step wait (plant/node.py on bus.periodic.poll_until) on the memory bus: a command
-wakes the tick at once, a silent robot is dropped after ``lockstep_timeout_s`` and reported."""
+wakes the tick at once, a silent robot is dropped after ``lockstep_timeout_s`` and reported, a hold or a plant cut off
+the bus stops the clock."""
 
 from __future__ import annotations
 
@@ -8,11 +9,11 @@ import time
 from pathlib import Path
 
 from bus.memory import MemoryNetwork
-from bus.messages import EVENT_ADAPTER, RobotCmd, RobotDropped
+from bus.messages import EVENT_ADAPTER, AgentEvent, RobotCmd, RobotDropped
 from bus.session import BusSettings
 from fabcore.scenario import Scenario, load_scenario
 from plant.kinematic import KinematicSim
-from plant.node import GATE_POLL_S, PlantNode, PlantNodeSettings
+from plant.node import CUT_OFF_PROBE_S, GATE_POLL_S, PROBE_TIMEOUT_S, PlantNode, PlantNodeSettings
 
 ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 0.3
@@ -33,6 +34,7 @@ def test_commands_wake_the_tick_and_a_silent_robot_is_dropped() -> None:
             k = bus.keys
             node = PlantNode(plant_bus, KinematicSim(scen), scen, settings=PlantNodeSettings(
                 bus=BusSettings(site=scen.site), max_rtf=None))
+            bus.declare_token(k.alive("robot", "R1"))  # a robot has one (a plant seeing no other agent holds)
             postures = bus.subscribe(k.posture("R1"), mode="latest")
             events = bus.subscribe_raw(k.events("plant"))
             async with asyncio.TaskGroup() as tg:
@@ -72,6 +74,7 @@ def test_a_hold_stops_simulated_time_until_it_is_released() -> None:
             k = bus.keys
             node = PlantNode(plant_bus, KinematicSim(scen), scen, settings=PlantNodeSettings(
                 bus=BusSettings(site=scen.site), max_rtf=None))
+            bus.declare_token(k.alive("order", "O1"))  # the plant sees another agent: it is not cut off
             async with asyncio.TaskGroup() as tg:
                 plant = tg.create_task(node.run())
                 while node.k < 5:  # running freely: nobody drives
@@ -90,3 +93,44 @@ def test_a_hold_stops_simulated_time_until_it_is_released() -> None:
     k_held, k_after_wait, k_released = asyncio.run(go())
     assert k_after_wait == k_held, (k_held, k_after_wait)
     assert k_released > k_held + 5, (k_held, k_released)
+
+
+def test_a_plant_cut_off_the_bus_holds_the_clock_even_when_nobody_drives() -> None:
+    """Nobody drives, so the clock runs freely; the plant's own bus is cut off (a paused router): it sees no other
+    agent, holds the clock within a probe, and goes on — reporting the hold — once it sees the cell again. A robot
+    cut off instead (the plant still sees others) does not stop the clock."""
+    scen = scenario()
+
+    async def go() -> tuple[int, int, int, int, AgentEvent]:
+        net = MemoryNetwork()
+        async with net.bus(scen.site) as plant_bus, net.bus(scen.site) as bus, net.bus(scen.site) as robot_bus:
+            k = bus.keys
+            node = PlantNode(plant_bus, KinematicSim(scen), scen, settings=PlantNodeSettings(
+                bus=BusSettings(site=scen.site), max_rtf=50.0))
+            bus.declare_token(k.alive("order", "O1"))
+            robot_bus.declare_token(k.alive("robot", "R1"))
+            events = bus.subscribe_raw(k.events("plant"))
+            async with asyncio.TaskGroup() as tg:
+                plant = tg.create_task(node.run())
+                while node.k < 5:
+                    await asyncio.sleep(0.01)
+                robot_bus.disconnect()  # a robot cut off: the plant sees O1 still, the clock runs on
+                k0 = node.k
+                await asyncio.sleep(CUT_OFF_PROBE_S + PROBE_TIMEOUT_S + 0.2)
+                k_robot_cut = node.k
+                plant_bus.disconnect()
+                await asyncio.sleep(CUT_OFF_PROBE_S + PROBE_TIMEOUT_S + 0.2)  # noticed within one probe
+                k_held = node.k
+                await asyncio.sleep(1.0)
+                k_after = node.k
+                plant_bus.reconnect()
+                async with asyncio.timeout(5):
+                    raw = await events.next_raw()
+                plant.cancel()
+        ev = AgentEvent.model_validate_json(raw.payload)
+        return k0, k_robot_cut, k_held, k_after, ev
+
+    k0, k_robot_cut, k_held, k_after, ev = asyncio.run(go())
+    assert k_robot_cut > k0 + 5, (k0, k_robot_cut)
+    assert k_after == k_held, (k_held, k_after)
+    assert ev.what == "plant_cut_off" and ev.detail["held_wall_s"] >= 1.0, ev

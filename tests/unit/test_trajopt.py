@@ -93,6 +93,27 @@ def test_corridor_boxes_keep_the_trajectory_in_free_space(opt: TrajectoryOptimiz
     assert np.all(r[:, 1] > 2.0 - TOL) or np.all(r[:, 1] >= 1.8 - TOL)
 
 
+def test_corridor_boxes_on_a_grid_are_the_same_with_the_vectorised_free_test() -> None:
+    """``free_many`` (the grid's numpy test of many points) gives the very boxes the point-by-point test gives, on
+    a random grid map with its edges, for points inside, on obstacles and outside the floor."""
+    from agents.robot.navigation.grid import GridMap
+
+    rng = np.random.default_rng(7)
+    occ = rng.random((40, 60)) < 0.15
+    grid = GridMap(occ, resolution_m=0.1)
+    pts = rng.uniform([-0.3, -0.3], [6.3, 4.3], size=(80, 2))
+
+    def is_free(x: float, y: float) -> bool:
+        return grid.is_free(grid.world_to_cell(x, y))
+
+    xs, ys = pts[:, 0], pts[:, 1]
+    assert list(grid.is_free_xy_many(xs, ys)) == [is_free(x, y) for x, y in pts]
+    lo_a, hi_a = corridor_boxes(pts, is_free, max_half_width_m=0.6, resolution_m=0.05)
+    lo_b, hi_b = corridor_boxes(pts, is_free, max_half_width_m=0.6, resolution_m=0.05, free_many=grid.is_free_xy_many)
+    assert np.array_equal(lo_a, lo_b) and np.array_equal(hi_a, hi_b)
+    assert np.any(hi_a - lo_a > 0.2)  # boxes did grow: the comparison means something
+
+
 def test_solver_is_built_once_per_horizon_and_slot_count(opt: TrajectoryOptimizer) -> None:
     opt.optimise(start_xy_m=(0, 0), goal_xy_m=(1, 0), path_xy_m=_line((0, 0), (1, 0)), steps=10, slots=2)
     n = len(opt._solvers)

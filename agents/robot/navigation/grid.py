@@ -176,6 +176,16 @@ class GridMap:
         """True if the cell is inside the grid and not blocked."""
         return self.in_bounds(cell) and not bool(self.occupied[cell[1], cell[0]])
 
+    def is_free_xy_many(self, xs_m: NDArray[np.float64], ys_m: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """``is_free(world_to_cell(x, y))`` of many points at once."""
+        r = self.resolution_m
+        cx = np.floor((np.asarray(xs_m, dtype=float) - self.origin_m[0]) / r).astype(np.int64)
+        cy = np.floor((np.asarray(ys_m, dtype=float) - self.origin_m[1]) / r).astype(np.int64)
+        inside = (cx >= 0) & (cx < self.width) & (cy >= 0) & (cy < self.height)
+        out = np.zeros(cx.shape, dtype=bool)
+        out[inside] = ~self.occupied[cy[inside], cx[inside]]
+        return out
+
     def cell_id(self, cell: Cell) -> int:
         return cell[1] * self.width + cell[0]
 

@@ -302,6 +302,34 @@ class _Path:
         return -s + float(self.tail[i])
 
 
+@dataclass
+class _Built:
+    """The symbolic OCP and the CasADi functions built from it, for one (model type, params). CasADi Functions
+    are immutable and each ``Buffered`` checks out its own memory, so controllers share them: a process with
+    many robots (the in-process tier) builds each solver once, not once per robot. (Three controllers sharing
+    them, solving in three threads at once, 2,700 solves: no fault. The ipopt fallback is not shared.)"""
+
+    ocp: Ocp
+    functions: dict[str, ca.Function] = field(default_factory=dict)
+
+
+_BUILT: dict[tuple[type, NmpcParams], _Built] = {}
+
+
+def _built_for(model: UnicycleModel, params: NmpcParams) -> _Built:
+    key = (type(model), params)
+    try:
+        hash(key)
+    except TypeError:  # an unhashable option value (say a dict in fatrop_options): built for this controller only
+        with BUILD_LOCK:
+            return _Built(ocp=build_ocp(model, params))
+    with BUILD_LOCK:
+        built = _BUILT.get(key)
+        if built is None:
+            built = _BUILT[key] = _Built(ocp=build_ocp(model, params))
+        return built
+
+
 class Nmpc:
     """Path-following NMPC with soft collision constraints against higher-priority robots.
 
@@ -316,8 +344,8 @@ class Nmpc:
         self.params = params
         self._n = params.horizon_steps
         self._m = params.max_neighbours
-        with BUILD_LOCK:
-            self._ocp: Ocp = build_ocp(model, params)
+        self._built = _built_for(model, params)  # shared by every controller of this process with these params
+        self._ocp: Ocp = self._built.ocp
         self._lay: Layout = self._ocp.layout
         # Every solver and function is evaluated on preallocated numpy buffers (``Buffered``).
         self._solvers: dict[str, Buffered] = {}
@@ -343,7 +371,14 @@ class Nmpc:
     # ------------------------------------------------------------------ build
     def _make_solver(self, name: str) -> ca.Function:
         with BUILD_LOCK:
-            return self._make_solver_locked(name)
+            if name == "ipopt":
+                # Not shared: ipopt solvers evaluated from two threads at once crashed the process (seen with the
+                # trajectory optimiser's); fatrop's and the RTI's run concurrently on their own memories (tested).
+                return self._make_solver_locked(name)
+            fn = self._built.functions.get(name)
+            if fn is None:
+                fn = self._built.functions[name] = self._make_solver_locked(name)
+            return fn
 
     def _make_solver_locked(self, name: str) -> ca.Function:
         p, ocp = self.params, self._ocp
@@ -394,7 +429,10 @@ class Nmpc:
             qp_opts["hpipm"] = {"mode": "speed_abs", "res_g_max": tol, "res_b_max": tol, "res_d_max": tol,
                                 "res_m_max": tol}
         with BUILD_LOCK:
-            return self._ocp.make_rti(p.rti_qp_solver, qp_options=qp_opts)
+            fn = self._built.functions.get("rti")
+            if fn is None:
+                fn = self._built.functions["rti"] = self._ocp.make_rti(p.rti_qp_solver, qp_options=qp_opts)
+            return fn
 
     # ------------------------------------------------------------------ path and state
     def set_path(self, waypoints_xy_m: FloatArray | Sequence[Sequence[float]]) -> None:

@@ -34,6 +34,7 @@ from agents.robot.navigation.unicycle import UnicycleModel
 from fabcore.errors import ControlError, SolverFailed
 
 FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
 
 FAR_M = 1.0e3
 
@@ -150,11 +151,13 @@ def corridor_boxes(
     *,
     max_half_width_m: float = 1.0,
     resolution_m: float = 0.05,
+    free_many: Callable[[FloatArray, FloatArray], BoolArray] | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Grow an axis-aligned free box around each point (one per step) by ``resolution_m`` per side
     while every sample on the new edge is free. Returns (lower (n, 2), upper (n, 2)).
 
-    ``is_free(x, y)`` is the caller's free-space test (e.g. the inflated grid map). A point that is
+    ``is_free(x, y)`` is the caller's free-space test (e.g. the inflated grid map); ``free_many(xs, ys)``, if
+    given, the same test of many points at once (numpy), used instead for the edges' samples. A point that is
     itself not free gets a degenerate box at that point (the optimiser then keeps it there).
     """
     pts = np.asarray(points_xy_m, dtype=float).reshape(-1, 2)
@@ -165,6 +168,9 @@ def corridor_boxes(
     def edge_free(x0: float, x1: float, y0: float, y1: float) -> bool:
         nx = max(2, int((x1 - x0) / resolution_m) + 1)
         ny = max(2, int((y1 - y0) / resolution_m) + 1)
+        if free_many is not None:
+            xs, ys = np.meshgrid(np.linspace(x0, x1, nx), np.linspace(y0, y1, ny), indexing="ij")
+            return bool(np.all(free_many(xs.ravel(), ys.ravel())))
         return all(is_free(x, y) for x in np.linspace(x0, x1, nx) for y in np.linspace(y0, y1, ny))
 
     for i, (x, y) in enumerate(pts):
