@@ -57,6 +57,7 @@ PAUSE_S = 0.5  # the lock-step wait not polled for this long: the plant itself w
 RESUME_WAIT_S = 5.0  # how long a starting plant waits for a blackboard to resume from
 CUT_OFF_PROBE_S = 0.25  # lock-step: how often the plant checks that it still sees another agent on the bus
 PROBE_TIMEOUT_S = 0.5  # how long one such check waits for the liveliness answer (a paused router never answers)
+CUT_OFF_REPORT_S = 1.0  # a cut-off this long is logged as a warning (shorter ones are slow answers under load)
 
 
 class PlantBody(Protocol):
@@ -262,16 +263,23 @@ class PlantNode:
         now = time.monotonic()
         if not sees and self.cut_off_since is None:
             self.cut_off_since = now
-            log.warning("tick %d: the plant sees no other agent on the bus (router unreachable or link down): the "
-                        "clock holds and no robot is dropped until it sees the cell again", self.k)
+            # INFO: on a loaded machine a liveliness answer can take longer than PROBE_TIMEOUT_S, and the hold then
+            # lasts one probe (harmless in lock-step); a real outage is reported at WARNING when it ends.
+            log.info("tick %d: the plant sees no other agent on the bus (router unreachable or link down): the "
+                     "clock holds and no robot is dropped until it sees the cell again", self.k)
         elif sees and self.cut_off_since is not None:
             held_s = now - self.cut_off_since
             self.cut_off_since = None
             self.cut_offs.append((self.k, held_s))
-            log.warning("tick %d: the plant sees the cell again after %.1f s; the clock goes on", self.k, held_s)
+            log.log(logging.WARNING if held_s >= CUT_OFF_REPORT_S else logging.INFO,
+                    "tick %d: the plant saw no other agent for %.1f s (the clock held); it sees the cell again",
+                    self.k, held_s)
             self.bus.put(self.keys.events("plant"), AgentEvent(
                 source="plant", t_s=self.sim.time_s, what="plant_cut_off",
                 detail={"k": self.k, "held_wall_s": round(held_s, 3)}), block=True)
+            # This tick once more: a robot may have missed its posture, or its answer may have been lost on the
+            # way (a robot repeats the answer it gave; TickGate keeps the first).
+            self.publish()
             self._wake.notify()
         return not sees
 
@@ -479,6 +487,8 @@ class PlantNode:
                 # This process itself was paused (SIGSTOP) or starved: the robots were not late, the plant was.
                 start[0] += now - last_poll[0]
             last_poll[0] = now
+            if self.cut_off_since is not None:
+                start[0] = now  # time the plant cannot hear anyone is no robot's delay
             overdue = self.gate.overdue(start[0])
             if overdue and await self._cut_off():
                 start[0] = time.monotonic()  # not late: the plant cannot hear them (counted again once it can)

@@ -102,14 +102,24 @@ class BusDrivetrain(Drivetrain):
         self._bus = bus
         self._key_cmd = bus.keys.cmd(robot_id)
         self._sub = bus.subscribe(bus.keys.posture(robot_id), Posture, mode="latest")
+        self._last_cmd: RobotCmd | None = None
 
     async def run(self) -> None:
         async for r in self._sub:
-            if r.v.robot_id == self.robot_id:  # payloads cannot lie: the key's id must be the payload's
-                self._deliver(r.v)
+            if r.v.robot_id != self.robot_id:  # payloads cannot lie: the key's id must be the payload's
+                continue
+            p, last, cmd = r.v, self.posture, self._last_cmd
+            if last is not None and p.k == last.k and p.t_s == last.t_s:
+                # The same tick again: the plant asks once more after it was cut off (a command sent meanwhile
+                # may be lost). Repeat the answer already given, if any; the tick is not a new one to solve.
+                if cmd is not None and cmd.k == p.k:
+                    self._bus.put(self._key_cmd, cmd, block=True)
+                continue
+            self._deliver(p)
 
     def _send(self, cmd: RobotCmd) -> None:
         # Lock-step: every command is a tick the plant waits for, never dropped under congestion.
+        self._last_cmd = cmd
         self._bus.put(self._key_cmd, cmd, block=True)
 
 
