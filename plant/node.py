@@ -277,9 +277,10 @@ class PlantNode:
             self.bus.put(self.keys.events("plant"), AgentEvent(
                 source="plant", t_s=self.sim.time_s, what="plant_cut_off",
                 detail={"k": self.k, "held_wall_s": round(held_s, 3)}), block=True)
-            # This tick once more: a robot may have missed its posture, or its answer may have been lost on the
-            # way (a robot repeats the answer it gave; TickGate keeps the first).
-            self.publish()
+            # This tick's postures once more: a robot may have missed its posture, or its answer may have been
+            # lost on the way (a robot repeats the answer it gave; TickGate keeps the first). Not the clock: its
+            # readers see each tick once.
+            self.publish(clock=False)
             self._wake.notify()
         return not sees
 
@@ -316,17 +317,18 @@ class PlantNode:
         self._wake.notify()
 
     # --- outputs --------------------------------------------------------------------
-    def publish(self) -> None:
-        # Lock-step: every posture is a tick a robot must answer, so none may be dropped under congestion.
-        # Real-time: the latest value wins.
+    def publish(self, *, clock: bool = True) -> None:
+        """This tick's postures, then (``clock``) the clock. Lock-step: every posture is a tick a robot must
+        answer, so none may be dropped under congestion. Real-time: the latest value wins."""
         block = self.settings.mode == "lockstep"
         t = self.sim.time_s
         for rid, p in self.sim.postures().items():
             self.bus.put(self.keys.posture(rid), Posture(
                 robot_id=rid, k=self.k, t_s=t, x_m=p.x_m, y_m=p.y_m, yaw_rad=p.yaw_rad, v_mps=p.v_mps,
                 omega_radps=p.omega_radps, carrying=self.sim.carrying(rid)), block=block)
-        self.bus.put(self.keys.clock(), Clock(k=self.k, t_s=t, mode=self.settings.mode,
-                                              waiting_for=sorted(self.gate.participants)), block=block)
+        if clock:
+            self.bus.put(self.keys.clock(), Clock(k=self.k, t_s=t, mode=self.settings.mode,
+                                                  waiting_for=sorted(self.gate.participants)), block=block)
 
     def _brake(self, rid: str, dt_s: float) -> None:
         """One tick of a controlled stop: the command moves towards standstill by a_x·dt and ω̇·dt."""
