@@ -571,7 +571,11 @@ class Bus:
 
     async def wait_alive(self, keys: Iterable[str], *, timeout_s: float) -> None:
         """Return once every key has a live token; BusTimeout naming the missing ones."""
-        await wait_alive(self.watch_alive(self.keys.all_alive()), keys, timeout_s=timeout_s)
+
+        async def probe() -> set[str]:
+            return await self.alive(self.keys.all_alive(), timeout_s=1.0)
+
+        await wait_alive(self.watch_alive(self.keys.all_alive()), keys, timeout_s=timeout_s, probe=probe)
 
 
 class AliveWatch(AliveStream):

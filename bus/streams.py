@@ -361,9 +361,12 @@ class _Watch(Protocol):
     def close(self) -> None: ...
 
 
-async def wait_alive(watch: _Watch, keys: Iterable[str], *, timeout_s: float) -> None:
+async def wait_alive(watch: _Watch, keys: Iterable[str], *, timeout_s: float,
+                     probe: Callable[[], Awaitable[set[str]]] | None = None, probe_every_s: float = 1.0) -> None:
     """Return once every key has a live token on ``watch`` (which replays the live ones first); BusTimeout
-    naming the missing ones. Closes the watch."""
+    naming the missing ones. Closes the watch. ``probe`` (the keys alive now, e.g. a liveliness query) is asked
+    every ``probe_every_s`` while keys are missing: a watch can miss a token that appeared while it was being
+    declared (zenoh, CI: a blackboard token one session saw and another never heard of in 10 s)."""
     wanted = set(keys)
     deadline = time.monotonic() + timeout_s
     present: set[str] = set()
@@ -373,9 +376,11 @@ async def wait_alive(watch: _Watch, keys: Iterable[str], *, timeout_s: float) ->
             if left <= 0:
                 raise BusTimeout(f"not alive after {timeout_s} s: {sorted(wanted - present)}")
             try:
-                async with asyncio.timeout(left):
+                async with asyncio.timeout(min(left, probe_every_s) if probe is not None else left):
                     key, is_alive = await watch.__anext__()
             except TimeoutError:
+                if probe is not None:
+                    present |= wanted & await probe()
                 continue
             except StopAsyncIteration:
                 raise BusClosed(f"bus closed while waiting for {sorted(wanted - present)}") from None

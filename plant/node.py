@@ -180,7 +180,6 @@ class PlantNode:
         self.holds: dict[str, float] = {}  # live hold tokens (agents negotiating) -> when first seen (wall)
         self.contacts = 0
         self.cut_off_since: float | None = None  # wall time since the plant sees no other agent (None: it does)
-        self.cut_offs: list[tuple[int, float]] = []  # (tick, wall seconds) of every cut-off the clock held through
         self._clock_started = asyncio.Event()
 
     # --- inputs ---------------------------------------------------------------------
@@ -270,7 +269,6 @@ class PlantNode:
         elif sees and self.cut_off_since is not None:
             held_s = now - self.cut_off_since
             self.cut_off_since = None
-            self.cut_offs.append((self.k, held_s))
             log.log(logging.WARNING if held_s >= CUT_OFF_REPORT_S else logging.INFO,
                     "tick %d: the plant saw no other agent for %.1f s (the clock held); it sees the cell again",
                     self.k, held_s)
