@@ -50,7 +50,8 @@ async def serve_agent(settings: AgentSettings) -> int:
     async with Bus.open(settings.bus) as bus:
         scenario = await load_scenario_for_process(bus, settings.scenario, timeout_s=settings.scenario_timeout_s)
         bb = Blackboard(bus, writer=f"{settings.kind}-{settings.agent_id}")  # its own acknowledged-put key (ACL)
-        ctx = AgentContext(settings=settings, bus=bus, bb=bb, scenario=scenario, clock=SimClock(bus))
+        ctx = AgentContext(settings=settings, bus=bus, bb=bb, scenario=scenario,
+                           clock=SimClock(bus, kind=settings.kind, agent_id=settings.agent_id))
         agent = build_agent(ctx)
         bus.declare_token(bus.keys.alive(settings.kind, settings.agent_id))
         async with asyncio.TaskGroup() as tg:

@@ -131,18 +131,24 @@ class MachineAgent:
     async def process(self) -> None:
         keys = self.ctx.bus.keys
         await self.ctx.clock.wait_started()  # a restarted machine stamps no transition before it sees the clock
+        free_since_s = self.ctx.clock.now_s  # when the machine last became free to take a part
         while True:
             held = await poll_until(self._next_job, interval_s=RECHECK_S, timeout_s=None,
                                     what=f"a part at {self.machine_id}", wake=self.view.changed)
             rec = held.v
             try:
                 if rec.status == "awarded":
-                    now = self.ctx.clock.now_s
-                    nxt = rec.transition("processing", t_s=now, assignee=self.machine_id)
+                    # Processing starts when the part arrived or the machine became free, whichever is later —
+                    # not when this process heard of it (a tick or two later on a loaded machine): the same
+                    # schedule on an idle and on a loaded machine.
+                    arrived = self._delivered_at(rec)
+                    start = min(max(free_since_s if arrived is None else arrived, free_since_s),
+                                self.ctx.clock.now_s)
+                    nxt = rec.transition("processing", t_s=start, assignee=self.machine_id)
                     with self.ctx.hold("record"):  # the cell waits for this write: no simulated time passes
                         version = await self.ctx.bb.put_acked(keys.task(rec.task_id), nxt, expect=held.timestamp)
                     self.view.note(Received(held.key, nxt, version))
-                    held, rec, start = Received(held.key, nxt, version), nxt, now
+                    held, rec = Received(held.key, nxt, version), nxt
                     self.ctx.emit("process_start", task_id=rec.task_id, order_id=rec.order_id, part=rec.part,
                                   step=rec.step)
                 else:  # resumed: processing started before a restart
@@ -151,11 +157,15 @@ class MachineAgent:
                 self.current = rec.task_id
                 self.busy_until_s = start + self._processing_s(rec)
                 self.publish_state()
-                await self.ctx.clock.sleep_until(self.busy_until_s)
-                done = rec.transition("done", t_s=self.ctx.clock.now_s, assignee=self.machine_id)
+                await self.ctx.clock.sleep_until(self.busy_until_s)  # an alarm: the clock stops there for me
+                done_s = self.ctx.clock.now_s
+                done = rec.transition("done", t_s=done_s, assignee=self.machine_id)
+                # The order moves the part on from here: the clock stays held until it has taken over.
                 with self.ctx.hold("record"):
-                    version = await self.ctx.bb.put_acked(keys.task(rec.task_id), done, expect=held.timestamp)
+                    async with self.ctx.handing_off(keys.seen("order", rec.order_id, rec.task_id, "done")):
+                        version = await self.ctx.bb.put_acked(keys.task(rec.task_id), done, expect=held.timestamp)
                 self.view.note(Received(held.key, done, version))
+                free_since_s = done_s
                 self.ctx.emit("process_end", task_id=rec.task_id, order_id=rec.order_id, part=rec.part,
                               step=rec.step)
             except StaleWrite as err:

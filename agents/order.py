@@ -24,6 +24,7 @@ from agents.protocol import Auctioneer, AuctionParams, Kind
 from agents.taskview import TaskView
 from bus.messages import Announce, BidReply, OrderState, OrderStatus, TaskRecord, TaskStatus
 from bus.periodic import Changed, poll_until
+from bus.protocol import LivelinessToken
 from bus.samples import Received
 from fabcore.errors import AuctionBusy, AuctionError, MicrofabError, StaleWrite
 from fabcore.scenario import Order
@@ -77,8 +78,24 @@ class OrderAgent:
 
     def __post_init__(self) -> None:
         oid = self.spec.id
-        self.view = TaskView(self.ctx, keep=lambda t: t.order_id == oid)
+        self.view = TaskView(self.ctx, keep=lambda t: t.order_id == oid, on_note=self._on_record)
         self._changed = self.view.changed  # one wake-up for record and liveliness changes
+        # Held from before this order's liveliness token (the plant starts the clock on it) until its parts
+        # hold the clock themselves: no tick passes while a (re)started order catches up with the blackboard.
+        self._start_hold = self.ctx.holder("start")
+        self._start_hold.acquire()
+        self._awaiting: dict[str, set[TaskStatus]] = {}  # task -> the statuses a part waits for (wait_record)
+        self._seen: dict[str, LivelinessToken] = {}  # task -> the seen hold taken when it reached one of them
+
+    def _on_record(self, rec: TaskRecord) -> None:
+        """A record a part waits for reached what it waits for: take the ``seen`` hold at once (in the bus's
+        callback, before any tick can pass) — its writer waits for it before letting go of the clock
+        (``AgentContext.hand_off``); ``wait_record`` lets it go once the part holds the clock again."""
+        want = self._awaiting.get(rec.task_id)
+        if want is None or rec.task_id in self._seen or (rec.status not in want and rec.status != "failed"):
+            return
+        self._seen[rec.task_id] = self.ctx.bus.declare_token(
+            self.ctx.bus.keys.seen("order", self.order_id, rec.task_id, rec.status))
 
     @property
     def records(self) -> dict[str, TaskRecord]:
@@ -201,9 +218,16 @@ class OrderAgent:
                 raise _MachineLost(rec)
             return settled(rec)
 
-        async with _waiting():
-            return await poll_until(reached, interval_s=RECHECK_S, timeout_s=None, what=f"task {task_id}",
-                                    wake=self._changed)
+        self._awaiting[task_id] = statuses
+        try:
+            async with _waiting():
+                return await poll_until(reached, interval_s=RECHECK_S, timeout_s=None, what=f"task {task_id}",
+                                        wake=self._changed)
+        finally:  # the part holds the clock again (``_waiting``): the seen hold has done its job
+            self._awaiting.pop(task_id, None)
+            seen = self._seen.pop(task_id, None)
+            if seen is not None:
+                seen.undeclare()
 
     # --- auctions -------------------------------------------------------------------
     async def auction(self, rec: TaskRecord, kind: Kind) -> TaskRecord:
@@ -302,10 +326,9 @@ class OrderAgent:
         source = (there[-1].target or location) if there else location
         await self.transport(tid, part, step, source, machine)
 
-    async def run_part(self, part: int) -> None:
-        hold = self.ctx.holder(f"part{part}")
+    async def run_part(self, part: int, hold: Hold) -> None:
+        """Part ``part`` through its routing, holding the clock with ``hold`` (acquired) except while it waits."""
         _part_hold.set(hold)
-        hold.acquire()
         try:
             await self._run_part(part)
         finally:
@@ -357,13 +380,19 @@ class OrderAgent:
             await self.view.synced.wait()  # a restarted order resumes from what is stored
             self.spent = self._spent_so_far()
             await self.ctx.clock.wait_started()
-            await self.ctx.clock.sleep_until(self.spec.release_s)
+            if self.ctx.clock.now_s < self.spec.release_s:
+                self._start_hold.release()  # the release is an alarm: the clock stops there for this order
+                await self.ctx.clock.sleep_until(self.spec.release_s)
+                self._start_hold.acquire()
             self.status = "running"
             self.publish_state()
             try:
                 async with asyncio.TaskGroup() as parts:
                     for p in range(self.spec.quantity):
-                        parts.create_task(self.run_part(p))
+                        hold = self.ctx.holder(f"part{p}")
+                        hold.acquire()  # before the start hold goes: the clock is never free of this order
+                        parts.create_task(self.run_part(p, hold))
+                    self._start_hold.release()
             except* (AuctionError, OrderFailed) as eg:
                 self.status = "failed"
                 self.reason = "; ".join(str(e) for e in eg.exceptions)

@@ -1,10 +1,10 @@
 """An agent's cache of the task records on the blackboard: the truth is there, this is a copy.
 
 Requires: an ``AgentContext`` (bus and blackboard). Provides ``TaskView``: every task record (with its stored
-version, the blackboard's timestamp) that ``keep`` accepts, newest version per task; ``changed`` is notified
-on every change. ``run()`` keeps it current: a watch of ``task/*`` (current values, then every change), and a
-re-read of them all every ``resync_s`` of wall time and whenever a blackboard's liveliness token appears —
-so a cut that hid some updates (a paused process, a lost link, a restarted blackboard) is healed, not
+version, the blackboard's timestamp) that ``keep`` accepts, newest version per task; ``on_note`` is called and
+``changed`` notified on every change. ``run()`` keeps it current: a watch of ``task/*`` (current values, then
+every change), and a re-read of them all every ``resync_s`` of wall time and whenever a blackboard's liveliness
+token appears — so a cut that hid some updates (a paused process, a lost link, a restarted blackboard) is healed, not
 waited out forever. Precedence is by stored version, never by the length of a history.
 """
 
@@ -26,9 +26,11 @@ RESYNC_S = 2.0
 
 
 class TaskView:
-    def __init__(self, ctx: AgentContext, *, keep: Callable[[TaskRecord], bool], resync_s: float = RESYNC_S) -> None:
+    def __init__(self, ctx: AgentContext, *, keep: Callable[[TaskRecord], bool], resync_s: float = RESYNC_S,
+                 on_note: Callable[[TaskRecord], None] | None = None) -> None:
         self.ctx = ctx
         self.keep = keep
+        self.on_note = on_note  # called with every record taken, before ``changed`` is notified
         self.resync_s = resync_s
         self.records: dict[str, Received[TaskRecord]] = {}
         self.changed = Changed()
@@ -49,6 +51,8 @@ class TaskView:
         if cur is not None and cur.timestamp and r.timestamp and ts_order(r.timestamp) <= ts_order(cur.timestamp):
             return False
         self.records[t.task_id] = r
+        if self.on_note is not None:
+            self.on_note(t)
         self.changed.notify()
         return True
 

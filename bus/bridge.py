@@ -572,10 +572,13 @@ class Bus:
     async def wait_alive(self, keys: Iterable[str], *, timeout_s: float) -> None:
         """Return once every key has a live token; BusTimeout naming the missing ones."""
 
-        async def probe() -> set[str]:
-            return await self.alive(self.keys.all_alive(), timeout_s=1.0)
+        keys = list(keys)
+        selector = self.keys.alive_selector_for(keys)
 
-        await wait_alive(self.watch_alive(self.keys.all_alive()), keys, timeout_s=timeout_s, probe=probe)
+        async def probe() -> set[str]:
+            return await self.alive(selector, timeout_s=1.0)
+
+        await wait_alive(self.watch_alive(selector), keys, timeout_s=timeout_s, probe=probe)
 
 
 class AliveWatch(AliveStream):
@@ -583,11 +586,11 @@ class AliveWatch(AliveStream):
 
     def __init__(self, bus: Bus, selector: str, *, history: bool) -> None:
         super().__init__(selector)
-        push = self.push
+        offer, call_soon = self.offer, bus.waker.call_soon
 
         def on_sample(sample: zenoh.Sample) -> None:
-            item = (str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
-            bus.waker.call_soon(push, item)
+            # Queued at once, in the order zenoh delivers (pop_nowait sees it before the loop is woken).
+            offer((str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT), call_soon)
 
         try:
             self._sub = bus.session.liveliness().declare_subscriber(

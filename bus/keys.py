@@ -37,6 +37,7 @@ Layout::
 from __future__ import annotations
 
 import functools
+import hashlib
 import re
 from dataclasses import dataclass
 from typing import Any, Generic, Literal, TypeVar, overload
@@ -129,6 +130,22 @@ def check_id(what: str, value: str) -> str:
     if not isinstance(value, str) or not _ID.match(value):
         raise KeyExprError(f"invalid {what} {value!r}: ids are 1-64 characters of [A-Za-z0-9_-]")
     return value
+
+
+_ALARM = re.compile(r"/hold/[^/]+/[^/]+/at-([0-9]+)-[0-9]+$")
+
+
+def alarm_due_s(key: str) -> float | None:
+    """The due time (simulated seconds) of an alarm key (``Keys.alarm``), or None for any other key. The one
+    conversion both the sleeper and the plant use, so that they agree to the last bit on when it is due."""
+    m = _ALARM.search(key)
+    return int(m.group(1)) / 1e6 if m else None
+
+
+def alarm_due_us(t_s: float) -> int:
+    """The microsecond a sleep until ``t_s`` is due at (the nearest: float sums such as 0.1 + 0.2 are not
+    pushed to the next tick)."""
+    return max(0, round(t_s * 1e6))
 
 
 @dataclass(frozen=True, slots=True)
@@ -316,8 +333,31 @@ class Keys:
             raise KeyExprError(f"unknown agent kind {kind!r}; expected one of {AGENT_KINDS}")
         return f"{self.prefix}/hold/{kind}/{check_id(f'{kind} id', entity_id)}/{check_id('hold', what)}"
 
+    def alarm(self, kind: str, entity_id: str, due_us: int, serial: int) -> str:
+        """A ``hold`` token that becomes a hold only when simulated time reaches ``due_us`` (microseconds): an
+        agent sleeping on simulated time until then (``agents.base.SimClock.sleep_until``). The lock-step plant
+        does not step past the due time until the sleeper woke and released it, so a sleep ends at its tick,
+        whatever the machine's load (``alarm_due_s`` reads the time back)."""
+        if due_us < 0 or serial < 0:
+            raise KeyExprError(f"an alarm's due time and serial are >= 0, got {due_us}, {serial}")
+        return self.hold(kind, entity_id, f"at-{due_us}-{serial}")
+
+    def seen(self, kind: str, entity_id: str, task_id: str, status: str) -> str:
+        """The ``hold`` an agent declares the moment it sees a record it waits for reach ``status`` (the other
+        end of a hand-off: the writer keeps its own hold until this one is alive, ``AgentContext.hand_off``), so
+        that no tick passes between a record written and its reader taking over. The chunk is a digest (task
+        ids can be long; the writer and the reader compute the same one)."""
+        digest = hashlib.blake2s(f"{task_id}\0{status}".encode(), digest_size=8).hexdigest()
+        return self.hold(kind, entity_id, f"seen-{digest}")
+
     def all_holds(self) -> str:
         return f"{self.prefix}/hold/**"
+
+    def alive_selector_for(self, keys: list[str]) -> str:
+        """A selector of liveliness tokens that covers ``keys``: the agents' (``alive/**``) if they are all
+        there, else the site's (holds, seen holds)."""
+        under = f"{self.prefix}/alive/"
+        return self.all_alive() if all(k.startswith(under) for k in keys) else f"{self.prefix}/**"
 
     def all_alive(self, kind: str | None = None) -> str:
         if kind is None:

@@ -600,7 +600,8 @@ class MemoryBus:
 
     async def wait_alive(self, keys: Iterable[str], *, timeout_s: float) -> None:
         """Return once every key has a live token; BusTimeout naming the missing ones."""
-        await wait_alive(self.watch_alive(self.keys.all_alive()), keys, timeout_s=timeout_s)
+        keys = list(keys)
+        await wait_alive(self.watch_alive(self.keys.alive_selector_for(keys)), keys, timeout_s=timeout_s)
 
 
 if TYPE_CHECKING:

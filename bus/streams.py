@@ -234,6 +234,18 @@ class DecodedStream(Stream["Received[M] | PayloadError"], Generic[M]):
                 continue
             return item
 
+    def pop_nowait(self) -> Received[M] | None:
+        """The next value if one is already here (``fifo``: everything the transport has handed over, also what
+        the loop has not been told of yet), else None — never waits."""
+        while (item := self._pop()) is not None:
+            if isinstance(item, PayloadError):
+                self._count_invalid(item)
+                continue
+            if item.deleted and not self._include_deletes:
+                continue
+            return item
+        return None
+
     async def next(self, timeout_s: float | None = None) -> Received[M]:
         """The next value, or BusTimeout after ``timeout_s``."""
         try:
@@ -277,6 +289,18 @@ class AliveStream:
             return
         self._queue.append(item)
         self._event.set()
+
+    def offer(self, item: tuple[str, bool], call_soon: CallSoon) -> None:
+        """``push`` from any thread: queued at once (``pop_nowait`` sees it), the consumer woken through
+        ``call_soon``."""
+        if self._closed:
+            return
+        self._queue.append(item)
+        call_soon(self._event.set)
+
+    def pop_nowait(self) -> tuple[str, bool] | None:
+        """The next change if one is already here (also one the loop has not been told of yet), else None."""
+        return self._queue.popleft() if self._queue else None
 
     def __aiter__(self) -> AliveStream:
         return self

@@ -232,7 +232,8 @@ class _Cell:
         sc, st = self.scenario, self.settings
         ctx = AgentContext(settings=AgentSettings(kind=kind, agent_id=agent_id,  # type: ignore[arg-type]
                                                   bus=BusSettings(site=self.site), seed=st.seed),
-                           bus=bus, bb=Blackboard(bus, writer=f"{kind}-{agent_id}"), scenario=sc, clock=SimClock(bus))
+                           bus=bus, bb=Blackboard(bus, writer=f"{kind}-{agent_id}"), scenario=sc,
+                           clock=SimClock(bus, kind=kind, agent_id=agent_id))
         agent: Any
         if kind == "machine":
             agent = MachineAgent(ctx=ctx, spec=sc.machine(agent_id))

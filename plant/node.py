@@ -35,9 +35,11 @@ from typing import TYPE_CHECKING, Literal, Protocol
 from blackboard.client import Blackboard
 from blackboard.scenario import ScenarioSource, load_scenario_for_process
 from bus.bridge import Bus
+from bus.keys import alarm_due_s
 from bus.messages import AgentEvent, Clock, ContactEvent, Posture, RobotCmd, RobotDropped
 from bus.periodic import Changed, poll_until
 from bus.protocol import MessageBus
+from bus.samples import Received
 from bus.session import BusSettings
 from fabcore.errors import BlackboardUnavailable, BusError, PlantError
 from fabcore.scenario import Scenario
@@ -119,6 +121,7 @@ class TickGate:
     latest: dict[str, RobotCmd] = field(default_factory=dict)
     answered: set[str] = field(default_factory=set)
     _last_heard: dict[str, float] = field(default_factory=dict)
+    _dropped: set[str] = field(default_factory=set)  # dropped (silent), not heard since
 
     def offer(self, cmd: RobotCmd, k_now: int) -> None:
         rid = cmd.robot_id
@@ -139,7 +142,14 @@ class TickGate:
             self.latest[rid] = cmd
         if rid not in self.participants:
             self.participants.add(rid)
-            self.answered.add(rid)  # a (re)joining robot does not hold up the tick it joined in
+            if cmd.k >= k_now or rid in self._dropped:
+                # Its command answers this tick; or it is a dropped robot coming back (answering postures from
+                # before the drop): it does not hold up the tick it rejoined in.
+                self.answered.add(rid)
+            # else: a robot starting a leg whose join (standing still, for a tick just past) came in after that
+            # tick was stepped without it — the same standing still either way; it is waited for from this
+            # tick on, so its first moving command is applied at the same tick however late the join arrived.
+            self._dropped.discard(rid)
         elif cmd.k >= k_now:
             self.answered.add(rid)
 
@@ -158,6 +168,7 @@ class TickGate:
     def drop(self, robot_id: str) -> None:
         self.participants.discard(robot_id)
         self.answered.discard(robot_id)
+        self._dropped.add(robot_id)
 
     def next_tick(self) -> None:
         self.answered.clear()
@@ -178,38 +189,71 @@ class PlantNode:
         self._braking: set[str] = set()  # dropped robots the plant brings to a stop within their limits
         self._stale_holds: set[str] = set()
         self.holds: dict[str, float] = {}  # live hold tokens (agents negotiating) -> when first seen (wall)
+        self.alarms: dict[str, float] = {}  # live alarm tokens (agents sleeping on simulated time) -> due (sim s)
+        self._alarm_due_since: dict[str, float] = {}  # alarm -> when first seen due (wall)
+        self._holds_gone: set[str] | None = None  # holds seen vanishing while the clock loop asks which are alive
         self.contacts = 0
         self.cut_off_since: float | None = None  # wall time since the plant sees no other agent (None: it does)
         self._clock_started = asyncio.Event()
+        self._cmd_sub = bus.subscribe(self.keys.all_robots("cmd"), mode="fifo")
+        self._holds_watch = bus.watch_alive(self.keys.all_holds())
 
     # --- inputs ---------------------------------------------------------------------
     async def _consume_cmds(self) -> None:
-        sub = self.bus.subscribe(self.keys.all_robots("cmd"), mode="fifo")
-        async for r in sub:
-            cmd = r.v
-            if cmd.robot_id not in self._robot_ids or r.key != self.keys.cmd(cmd.robot_id):
-                log.warning("ignored command on %s for robot %r: not a robot of this scenario or wrong key",
-                            r.key, cmd.robot_id)
-                continue
-            if cmd.pallet != "keep":
-                self._pallet_pending[cmd.robot_id] = cmd.pallet
-            self.gate.offer(cmd, self.k)
-            self._wake.notify()
+        async for r in self._cmd_sub:
+            self._offer_cmd(r)
+
+    def _offer_cmd(self, r: Received[RobotCmd]) -> None:
+        cmd = r.v
+        if cmd.robot_id not in self._robot_ids or r.key != self.keys.cmd(cmd.robot_id):
+            log.warning("ignored command on %s for robot %r: not a robot of this scenario or wrong key",
+                        r.key, cmd.robot_id)
+            return
+        if cmd.pallet != "keep":
+            self._pallet_pending[cmd.robot_id] = cmd.pallet
+        self.gate.offer(cmd, self.k)
+        self._wake.notify()
+
+    def _take_arrived(self) -> None:
+        """Every command and every hold change that has arrived, before the plant decides on a tick. A robot's
+        commands and its holds (liveliness tokens) come through different queues of this loop: a leg's join
+        must not be seen after the hold it releases (the tick would be stepped without the robot), nor a leg's
+        end before the hold that bridges it to what the robot does next (a tick would slip in between)."""
+        while (h := self._holds_watch.pop_nowait()) is not None:
+            self._note_hold(*h)
+        while (r := self._cmd_sub.pop_nowait()) is not None:
+            self._offer_cmd(r)
 
     async def _watch_holds(self) -> None:
-        async for key, alive in self.bus.watch_alive(self.keys.all_holds()):
-            if alive:
+        async for key, alive in self._holds_watch:
+            self._note_hold(key, alive)
+
+    def _note_hold(self, key: str, alive: bool) -> None:
+        due = alarm_due_s(key)
+        if alive:
+            if due is None:
                 self.holds.setdefault(key, time.monotonic())
             else:
-                self.holds.pop(key, None)
-            self._wake.notify()
+                self.alarms[key] = due
+        else:
+            if self._holds_gone is not None:
+                self._holds_gone.add(key)
+            self.holds.pop(key, None)
+            self.alarms.pop(key, None)
+            self._alarm_due_since.pop(key, None)
+        self._wake.notify()
 
     def _active_holds(self) -> list[str]:
-        """The holds the clock waits for: a hold older than ``HOLD_MAX_S`` (wall) is stale — logged once, then no
-        longer waited for (a stuck holder must not freeze the cell; a dead one's token vanishes by itself)."""
+        """The holds the clock waits for, and the alarms that are due (simulated time reached theirs; the sleeper
+        has yet to wake): one older than ``HOLD_MAX_S`` (wall; an alarm counted from when it fell due) is stale —
+        logged once, then no longer waited for (a stuck holder must not freeze the cell; a dead one's token
+        vanishes by itself)."""
         now = time.monotonic()
+        t_s = self.sim.time_s
+        held = list(self.holds.items())
+        held += [(key, self._alarm_due_since.setdefault(key, now)) for key, due in self.alarms.items() if t_s >= due]
         active = []
-        for key, since in self.holds.items():
+        for key, since in held:
             if now - since < HOLD_MAX_S:
                 active.append(key)
             elif key not in self._stale_holds:
@@ -446,6 +490,13 @@ class PlantNode:
                 wait_s = default_agent_wait_s(self.scenario)
             await self.bus.wait_alive(tokens, timeout_s=wait_s)
             log.info("all %d agents are up: the clock starts", len(tokens))
+            # The holds the agents took before their tokens (an order catching up) count from the first tick,
+            # whether or not the watch has replayed them yet.
+            self._holds_gone = set()
+            alive = await self.bus.alive(self.keys.all_holds())
+            for key in alive - self._holds_gone:
+                self._note_hold(key, True)
+            self._holds_gone = None
         wall0 = time.monotonic()
         t0 = self.sim.time_s
         self._clock_started.set()
@@ -455,9 +506,16 @@ class PlantNode:
                 if await self._wait_while_cut_off():
                     # The hold is not time the pace cap owes: no burst of ticks to catch up on it.
                     wall0, t0 = time.monotonic(), self.sim.time_s
-                await self._wait_for_holds()
-                if not self.gate.ready():
-                    await self._wait_for_commands(tick_start=time.monotonic())
+                tick_start = time.monotonic()
+                while True:  # until, with everything that has arrived taken in, nobody holds and all answered
+                    self._take_arrived()
+                    if self._active_holds():
+                        await self._wait_for_holds()
+                        tick_start = time.monotonic()  # a hold is no robot's delay
+                    elif not self.gate.ready():
+                        await self._wait_for_commands(tick_start=tick_start)
+                    else:
+                        break
                 if await self._wait_while_cut_off():  # cut off while it waited for commands: hold before the step
                     wall0, t0 = time.monotonic(), self.sim.time_s
             self._step()

@@ -114,6 +114,7 @@ class RobotAgent:
         # Taken when an idle robot accepts an award (while the order's negotiation still holds the clock) and
         # given back once the leg's own hold is taken: from the award to driving, no simulated time passes.
         self._award_hold = ctx.holder("award")
+        self._still_since_s: float | None = None  # the tick the last leg ended (handling counts from it)
         self.queue: list[TaskRecord] = []
         self.current: TaskRecord | None = None
         # Crash-only caches of where a part physically is, for a task re-awarded to me after I was fenced off it
@@ -547,7 +548,7 @@ class RobotAgent:
             try:
                 outcome = await drive(self.leg, drivetrain=self.drivetrain, world=self.world,
                                       publish=self._publish_prediction, on_result=self._on_result,
-                                      then=then, joined=hold.release)
+                                      then=then, joined=hold.release, leaving=self._leaving_lockstep)
             finally:
                 self.leg = None
                 self._publish_idle_path()  # standing still until the next leg: an obstacle for the others
@@ -616,12 +617,19 @@ class RobotAgent:
         self.ctx.emit("fenced", robot_id=self.rid, task_id=task_id, carrying=carrying,
                       x_m=where[0] if where else None, y_m=where[1] if where else None)
 
+    def _leaving_lockstep(self, last: Posture) -> None:
+        """A leg ends at ``last``: the clock is bridged to whatever comes next (loading, a record, the next
+        leg), and handling counts from this tick — the same tick on an idle and on a loaded machine."""
+        self._still_since_s = last.t_s
+        self.ctx.clock.bridge()
+
     async def _hold(self, pallet: Pallet) -> None:
-        """Load or unload: stand still (out of the lock-step wait) for ``handling_s``."""
+        """Load or unload: stand still (out of the lock-step wait) for ``handling_s`` from the end of the leg."""
         p = self.drivetrain.posture
         if p is not None:
             (self.drivetrain.attach_pallet if pallet == "attach" else self.drivetrain.detach_pallet)(p.k)
-        await self.ctx.clock.sleep(self.params.handling_s)
+        since = self._still_since_s if self._still_since_s is not None else self.ctx.clock.now_s
+        await self.ctx.clock.sleep_until(since + self.params.handling_s)
 
     async def _idle(self, parked: bool) -> bool:
         """Go to the parking spot unless already parked; then wait for a task. Returns parked."""

@@ -122,9 +122,11 @@ OnResult = Callable[[Posture, NmpcResult], None]
 
 async def drive(leg: Leg, *, drivetrain: Drivetrain, world: World, publish: PublishPrediction,
                 on_result: OnResult | None = None, then: Pallet = "keep",
-                joined: Callable[[], None] | None = None) -> LegOutcome:
+                joined: Callable[[], None] | None = None,
+                leaving: Callable[[Posture], None] | None = None) -> LegOutcome:
     """Run ``leg`` tick by tick (steps A-F) until it ends; leave the lock-step with ``then`` done. ``joined`` is
-    called once the robot has commanded its first tick (it is in the lock-step wait from then on)."""
+    called once the robot has commanded its first tick (it is in the lock-step wait from then on), ``leaving``
+    with the leg's last posture just before it leaves (a bridge of the clock to what the robot does next)."""
     params, nmpc = leg.params, leg.nmpc
     n, dtau = nmpc.params.horizon_steps, nmpc.params.dtau_s
     loop = asyncio.get_running_loop()
@@ -172,6 +174,8 @@ async def drive(leg: Leg, *, drivetrain: Drivetrain, world: World, publish: Publ
                 return d.outcome
     finally:
         # Out of the wait set (also when cancelled): a robot that stops answering must not hold the clock.
+        if leaving is not None:
+            leaving(p)
         drivetrain.leave(p.k, pallet=then)
 
 

@@ -77,3 +77,14 @@ def test_a_late_command_of_a_participant_never_drives_it() -> None:
     late = RobotCmd(robot_id="R1", k=6, v_mps=0.4, omega_radps=0.0, active=True)  # a burst after a pause
     g.offer(late, 8)
     assert g.latest["R1"].k == 7 and not g.ready()  # still the tick-7 command, and tick 8 still waits for R1
+
+
+def test_a_robot_whose_join_comes_in_after_its_tick_is_waited_for_from_the_next() -> None:
+    # A robot starting a leg joins standing still for the tick it saw (k=3); the plant stepped that tick before
+    # the join came in. Standing still either way — but its first moving command (tick 4) must be applied, not
+    # skipped, or where the robot is depends on how late the join came (the machine's load).
+    g = TickGate(timeout_s=1.0, clock=FakeClock())
+    g.offer(cmd("R1", 3), 4)
+    assert "R1" in g.participants and not g.ready() and g.waiting_for() == ["R1"]
+    g.offer(cmd("R1", 4), 4)
+    assert g.ready() and g.latest["R1"].k == 4
