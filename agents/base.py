@@ -39,7 +39,7 @@ Kind = Literal["robot", "machine", "order"]
 
 SCENARIO_TIMEOUT_S = 30.0
 BRIDGE_MAX_S = 2.0  # wall time a bridge (SimClock.bridge) holds the clock at most
-HAND_OFF_S = 2.0  # wall time a writer holds the clock at most for its reader to take over (AgentContext.hand_off)
+HAND_OFF_S = 2.0  # wall time a writer holds the clock at most for its reader to take over (AgentContext.handing_off)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -90,7 +90,7 @@ class OrderAgent:
     def _on_record(self, rec: TaskRecord) -> None:
         """A record a part waits for reached what it waits for: take the ``seen`` hold at once (in the bus's
         callback, before any tick can pass) — its writer waits for it before letting go of the clock
-        (``AgentContext.hand_off``); ``wait_record`` lets it go once the part holds the clock again."""
+        (``AgentContext.handing_off``); ``wait_record`` lets it go once the part holds the clock again."""
         want = self._awaiting.get(rec.task_id)
         if want is None or rec.task_id in self._seen or (rec.status not in want and rec.status != "failed"):
             return

@@ -344,7 +344,7 @@ class Keys:
 
     def seen(self, kind: str, entity_id: str, task_id: str, status: str) -> str:
         """The ``hold`` an agent declares the moment it sees a record it waits for reach ``status`` (the other
-        end of a hand-off: the writer keeps its own hold until this one is alive, ``AgentContext.hand_off``), so
+        end of a hand-off: the writer keeps its own hold until this one is alive, ``AgentContext.handing_off``), so
         that no tick passes between a record written and its reader taking over. The chunk is a digest (task
         ids can be long; the writer and the reader compute the same one)."""
         digest = hashlib.blake2s(f"{task_id}\0{status}".encode(), digest_size=8).hexdigest()
