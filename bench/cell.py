@@ -15,14 +15,15 @@ prints:
 - with ``--predictions same_tick,previous_tick``: each floor once per way the robots read the higher-priority
   robots' predictions (``motion.predictions``: the paper's same-tick sequence, or the previous tick's shifted,
   all robots solving at once), side by side;
-- with ``--determinism``: the paper floor twice more, once idle and once under a CPU hog (one busy process per
-  core), the same seed: whether the task assignment is the same, and the makespan ratio (target within 1 %).
+- with ``--determinism``: the paper floor (or ``--determinism-floors``) twice more, once idle and once under a CPU
+  hog (one busy process per core), the same seed: whether the task assignment is the same, and the makespan ratio
+  (target within 1 %).
 
 Targets on 2 cores (issue 14): paper >= 10x real time, 6 robots >= 3x, 12 robots >= 1.5x, 20 robots / 12
 machines >= 1x, every run ok.
 
-Run: ``python bench/cell.py [--only paper,cell,r12,r20] [--predictions same_tick[,previous_tick]] [--determinism]
-[--max-wall-s 3600] [--json]``.
+Run: ``python bench/cell.py [--only paper,cell,r12,r20] [--predictions same_tick[,previous_tick]] [--determinism
+[--determinism-floors paper,cell]] [--max-wall-s 3600] [--json]``.
 """
 
 from __future__ import annotations
@@ -205,7 +206,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], allow_abbrev=False)
     ap.add_argument("--only", default="paper,cell,r12,r20", help="floors: paper, cell, r12, r20 (comma-separated)")
     ap.add_argument("--predictions", default="same_tick", help="same_tick, previous_tick or both (comma-separated)")
-    ap.add_argument("--determinism", action="store_true", help="paper idle vs under a CPU hog, same seed")
+    ap.add_argument("--determinism", action="store_true", help="floors idle vs under a CPU hog, same seed")
+    ap.add_argument("--determinism-floors", default="paper", help="the floors --determinism runs (comma-separated)")
     ap.add_argument("--max-wall-s", type=float, default=3600.0, help="wall-time bound of one run")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
@@ -215,7 +217,7 @@ def main() -> None:
     modes = a.predictions.split(",")
     if not set(modes) <= {"same_tick", "previous_tick"}:
         raise SystemExit(f"--predictions: same_tick and/or previous_tick, got {a.predictions!r}")
-    for name in a.only.split(","):
+    for name in (a.only.split(",") if a.only else []):  # --only "": no floor rows (the determinism check alone)
         if name not in table:
             raise SystemExit(f"unknown floor {name!r}: choose from {', '.join(table)}")
         for mode in modes:
@@ -224,25 +226,28 @@ def main() -> None:
             rows.append(run_floor(label, floor, work / label.replace("/", "-"), max_wall_s=a.max_wall_s))
             print_row(rows[-1], TARGET_RTF.get(name))
     det: dict[str, Any] = {}
-    if a.determinism:
-        idle = run_floor("paper-idle", table["paper"], work / "det-idle", max_wall_s=a.max_wall_s, seed=7)
+    for name in (a.determinism_floors.split(",") if a.determinism else []):
+        if name not in table:
+            raise SystemExit(f"unknown floor {name!r} for --determinism-floors: choose from {', '.join(table)}")
+        idle = run_floor(f"{name}-idle", table[name], work / f"det-{name}-idle", max_wall_s=a.max_wall_s, seed=7)
         hogs = [multiprocessing.Process(target=_spin, args=(time.monotonic() + a.max_wall_s,), daemon=True)
                 for _ in range(os.cpu_count() or 2)]
         for h in hogs:
             h.start()
         try:
-            loaded = run_floor("paper-loaded", table["paper"], work / "det-loaded", max_wall_s=a.max_wall_s, seed=7)
+            loaded = run_floor(f"{name}-loaded", table[name], work / f"det-{name}-loaded", max_wall_s=a.max_wall_s,
+                               seed=7)
         finally:
             for h in hogs:
                 h.terminate()
         same = idle.assignment == loaded.assignment
         ratio = (loaded.makespan_s / idle.makespan_s) if idle.makespan_s and loaded.makespan_s else None
-        det = {"idle_makespan_s": idle.makespan_s, "loaded_makespan_s": loaded.makespan_s,
-               "makespan_ratio": round(ratio, 4) if ratio else None, "same_assignment": same,
-               "idle_wall_s": idle.wall_s, "loaded_wall_s": loaded.wall_s}
-        print(f"determinism (paper, seed 7): makespan idle {idle.makespan_s} s, under a CPU hog "
-              f"{loaded.makespan_s} s, ratio {det['makespan_ratio']} (target within 1 %); same assignment: {same}; "
-              f"wall {idle.wall_s} / {loaded.wall_s} s", flush=True)
+        det[name] = {"idle_makespan_s": idle.makespan_s, "loaded_makespan_s": loaded.makespan_s,
+                     "makespan_ratio": round(ratio, 4) if ratio else None, "same_assignment": same,
+                     "idle_wall_s": idle.wall_s, "loaded_wall_s": loaded.wall_s}
+        print(f"determinism ({name}, seed 7): makespan idle {idle.makespan_s} s, under a CPU hog "
+              f"{loaded.makespan_s} s, ratio {det[name]['makespan_ratio']} (target within 1 %); same assignment: "
+              f"{same}; wall {idle.wall_s} / {loaded.wall_s} s", flush=True)
     if a.json:
         print(json.dumps({"rows": [asdict(r) for r in rows], "determinism": det}, indent=2))
     print(f"run directories: {work}")
