@@ -275,9 +275,21 @@ class OrderAgent:
         """Carry the part from ``source`` to ``target``: adopt the stored record if there is one (a restarted
         order), else create it; auction it while open; wait until delivered (re-auctioning a lost robot's)."""
         held = self.view.get(task_id)
-        rec = held.v if held is not None else await self.write(TaskRecord(
-            task_id=task_id, kind="transport", order_id=self.order_id, part=part, step=step, status="open",
-            source=source, target=target, history=[(self.ctx.clock.now_s, "open", None)]), create=True)
+        now = self.ctx.clock.now_s
+        if held is not None:
+            rec = held.v
+        elif source == target:
+            # The part is at that dock already (two steps in a row on one machine): no robot fetches it and puts
+            # it back — the record says it is delivered, for the machine to take it from there.
+            rec = await self.write(TaskRecord(
+                task_id=task_id, kind="transport", order_id=self.order_id, part=part, step=step, status="delivered",
+                source=source, target=target, history=[(now, "open", None), (now, "delivered", None)],
+                reason=f"the part is at {target}'s dock already"), create=True)
+            self.ctx.emit("transport_not_needed", task_id=task_id, order_id=self.order_id, part=part, at=target)
+        else:
+            rec = await self.write(TaskRecord(
+                task_id=task_id, kind="transport", order_id=self.order_id, part=part, step=step, status="open",
+                source=source, target=target, history=[(now, "open", None)]), create=True)
         while True:
             if rec.status == "delivered":
                 return
