@@ -85,7 +85,12 @@ class SimClock:
         if self._owner is None or self._bridge is not None:
             return
         self._bridge = self._bus.declare_token(self._bus.keys.hold(*self._owner, f"bridge-{next(SimClock._serial)}"))
-        self._bridge_timer = asyncio.get_running_loop().call_later(max_wall_s, self.release_bridge)
+        self._bridge_timer = asyncio.get_running_loop().call_later(max_wall_s, self._bridge_expired, max_wall_s)
+
+    def _bridge_expired(self, max_wall_s: float) -> None:
+        log.info("%s: no hold or alarm followed the bridge within %g s; letting go", self._owner, max_wall_s)
+        self._bridge_timer = None
+        self.release_bridge()
 
     def release_bridge(self) -> None:
         if self._bridge_timer is not None:

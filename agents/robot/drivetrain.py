@@ -72,6 +72,14 @@ class Drivetrain(abc.ABC):
         self._posture = p
         return p
 
+    async def newest_posture(self) -> Posture:
+        """The newest posture without waiting for another one (``next_posture`` if none came yet). To join the
+        lock-step at: a robot that holds the clock while it plans its leg must not wait for a tick that its own
+        hold keeps from coming (the last leg's last posture is the newest when the clock was held throughout)."""
+        if self._new is None and self._posture is not None:
+            return self._posture
+        return await self.next_posture()
+
     async def run(self) -> None:
         """Keep postures coming (nothing to do for an in-process floor, which delivers them itself)."""
         await asyncio.Event().wait()

@@ -136,8 +136,10 @@ async def drive(leg: Leg, *, drivetrain: Drivetrain, world: World, publish: Publ
         # priority robot that already sees the path waits for a Q* of this tick that never comes.
         publish(standing_still(leg, here, n, dtau))
     # Join the lock-step wait set standing still: from the next tick on the plant waits for every command
-    # of this leg, so each command lasts exactly one tick.
-    p = await drivetrain.next_posture()
+    # of this leg, so each command lasts exactly one tick. Joined at the newest posture (the clock is held
+    # while the leg is planned: no newer one may come); a join for a tick already stepped is waited for from
+    # the next (plant.node.TickGate), so the first moving command is for the same tick either way.
+    p = await drivetrain.newest_posture()
     publish(standing_still(leg, p, n, dtau))
     drivetrain.command(p.k, 0.0, 0.0)
     if joined is not None:
