@@ -72,6 +72,7 @@ from fabcore.scenario import Machine, Robot, Station
 log = logging.getLogger("microfab.robot")
 
 XY = tuple[float, float]
+PATH_RESYNC_S = 2.0  # wall time between re-reads of the stored paths (RobotAgent._resync_paths)
 LegPurpose = Literal["to_pickup", "to_dropoff", "parking"]
 
 
@@ -173,6 +174,24 @@ class RobotAgent:
     async def _follow_paths(self) -> None:
         async for r in self.ctx.bus.subscribe(self.keys.all_robots("path"), mode="latest"):
             self.world.note_path(r.v)
+
+    async def _resync_paths(self) -> None:
+        """The stored paths again every ``PATH_RESYNC_S`` of wall time: the subscription is a cache that a cut
+        can leave stale (a robot that went idle while I was cut off still looked moving, and every tick of mine
+        waited a second for its prediction). Only a strictly newer path (by its ``t0_s``) replaces a known one:
+        a stored answer older than what the subscription brought meanwhile must not make a moving robot look
+        idle."""
+        while True:
+            await asyncio.sleep(PATH_RESYNC_S)  # wall time: how fast a missed update is healed, not cell time
+            try:
+                stored = await self.ctx.bb.get_many(self.keys.all_robots("path"))
+            except (BlackboardError, BusTimeout) as err:  # no blackboard now: the next round heals it
+                log.debug("%s: re-reading the paths: %s", self.rid, err)
+                continue
+            for r in stored.values():
+                known = self.world.paths.get(r.v.robot_id)
+                if r.key == self.keys.path(r.v.robot_id) and (known is None or r.v.t0_s > known.t0_s):
+                    self.world.note_path(r.v)
 
     async def _follow_trajectories(self) -> None:
         async for r in self.ctx.bus.subscribe(self.keys.all_robots("trajectory"), mode="latest"):
@@ -758,6 +777,7 @@ class RobotAgent:
             tg.create_task(self.drivetrain.run())
             tg.create_task(self._follow_postures())
             tg.create_task(self._follow_paths())
+            tg.create_task(self._resync_paths())
             tg.create_task(self._follow_trajectories())
             tg.create_task(self._follow_predictions())
             tg.create_task(self._follow_alive())
