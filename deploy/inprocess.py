@@ -146,9 +146,9 @@ class Fault:
     come back; nothing passes either way meanwhile — a paused process or a lost link). ``on_dock`` (robots): not at
     ``at_sim_s`` but at the first tick from then on where the robot stands on a dock (within the dock radius, slower
     than 5 cm/s) — loading or unloading there. ``off_dock`` (robots): the first tick from ``at_sim_s`` on where the
-    robot does *not* stand on a dock (a robot killed for good on a dock blocks it: an order that needs that dock
-    fails, with its reason — a separate test). ``carrying`` (robots): the first tick from ``at_sim_s`` on where the
-    robot carries a part away from every dock."""
+    robot is not within ``dock_clear_m`` of a dock (a robot killed for good there blocks it: an order that needs
+    that dock fails, with its reason — a separate test). ``carrying`` (robots): the first tick from ``at_sim_s``
+    on where the robot carries a part away from every dock."""
 
     at_sim_s: float
     target: str
@@ -311,6 +311,8 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
                                                                for o in orders.values()):
                     return
 
+        clear_m = RobotParams.from_scenario(scenario).dock_clear_m
+
         def due(f: Fault, t_s: float) -> bool:
             if t_s < f.at_sim_s:
                 return False
@@ -321,8 +323,10 @@ async def run_in_process(scenario: Scenario, *, settings: InProcessSettings | No
                 math.hypot(p.x_m - x, p.y_m - y) < sim.dock_radius_m for x, y in docks.values())
             if f.on_dock:
                 return on_dock
+            # Off the docks as the robots see it: a body within ``dock_clear_m`` of a dock keeps it busy, and a
+            # dead one there blocks it for good (an order that needs it fails: a separate test).
             off = p is not None and not any(
-                math.hypot(p.x_m - x, p.y_m - y) < 2 * sim.dock_radius_m for x, y in docks.values())
+                math.hypot(p.x_m - x, p.y_m - y) < clear_m for x, y in docks.values())
             return off and (not f.carrying or (p is not None and p.carrying))
 
         appliers: set[asyncio.Task[None]] = set()
