@@ -224,26 +224,26 @@ class DecodedStream(Stream["Received[M] | PayloadError"], Generic[M]):
     def __aiter__(self) -> AsyncIterator[Received[M]]:
         return self
 
+    def _accept(self, item: Received[M] | PayloadError) -> Received[M] | None:
+        """The item as a consumer sees it: an invalid payload counted and skipped, a delete skipped unless asked."""
+        if isinstance(item, PayloadError):
+            self._count_invalid(item)
+            return None
+        if item.deleted and not self._include_deletes:
+            return None
+        return item
+
     async def __anext__(self) -> Received[M]:
         while True:
-            item = await self._next_item()
-            if isinstance(item, PayloadError):
-                self._count_invalid(item)
-                continue
-            if item.deleted and not self._include_deletes:
-                continue
-            return item
+            if (got := self._accept(await self._next_item())) is not None:
+                return got
 
     def pop_nowait(self) -> Received[M] | None:
         """The next value if one is already here (``fifo``: everything the transport has handed over, also what
         the loop has not been told of yet), else None — never waits."""
         while (item := self._pop()) is not None:
-            if isinstance(item, PayloadError):
-                self._count_invalid(item)
-                continue
-            if item.deleted and not self._include_deletes:
-                continue
-            return item
+            if (got := self._accept(item)) is not None:
+                return got
         return None
 
     async def next(self, timeout_s: float | None = None) -> Received[M]:
