@@ -12,6 +12,8 @@ prints:
 - CPU share per process kind (CPU seconds over the run's wall time, summed over the kind's processes, from
   ``/proc/<pid>/stat`` sampled every 0.5 s) and the robots' waiting share (1 - a robot process's CPU share,
   averaged over robots: the time a robot spends waiting for ticks, neighbours or work);
+- peak resident memory per process kind (the largest ``VmHWM`` of ``/proc/<pid>/status`` among the kind's
+  processes, MB; target for a robot <= 150 MB);
 - with ``--predictions same_tick,previous_tick``: each floor once per way the robots read the higher-priority
   robots' predictions (``motion.predictions``: the paper's same-tick sequence, or the previous tick's shifted,
   all robots solving at once), side by side;
@@ -71,6 +73,7 @@ class Row:
     nmpc_p50_ms: float | None
     nmpc_p95_ms: float | None
     cpu_share: dict[str, float] = field(default_factory=dict)
+    peak_rss_mb: dict[str, float] = field(default_factory=dict)
     robot_waiting_share: float | None = None
     assignment: dict[str, str] = field(default_factory=dict)
 
@@ -111,13 +114,25 @@ def _cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime + stime
 
 
+def _peak_rss_mb(pid: int) -> float | None:
+    """The process's peak resident set so far (``VmHWM``), MB."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
 class CpuSampler:
-    """Samples the CPU time of every child of ``root`` every ``period_s`` (the last sample of a process that
-    exits is what counts)."""
+    """Samples the CPU time and peak resident memory of every child of ``root`` every ``period_s`` (the last
+    sample of a process that exits is what counts)."""
 
     def __init__(self, root: int, period_s: float = 0.5) -> None:
         self.root, self.period_s = root, period_s
         self.last: dict[int, tuple[str, float]] = {}
+        self.rss_mb: dict[int, float] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -139,6 +154,9 @@ class CpuSampler:
                 kind, cpu = _kind(c), _cpu_s(c)
                 if kind is not None and cpu is not None:
                     self.last[c] = (kind, cpu)
+                    rss = _peak_rss_mb(c)
+                    if rss is not None:
+                        self.rss_mb[c] = max(rss, self.rss_mb.get(c, 0.0))
 
     def by_kind(self) -> tuple[dict[str, float], dict[str, list[float]]]:
         total: dict[str, float] = collections.defaultdict(float)
@@ -147,6 +165,13 @@ class CpuSampler:
             total[kind] += cpu
             each[kind].append(cpu)
         return dict(total), dict(each)
+
+    def peak_rss_by_kind(self) -> dict[str, float]:
+        peak: dict[str, float] = {}
+        for pid, rss in self.rss_mb.items():
+            kind = self.last[pid][0]
+            peak[kind] = round(max(rss, peak.get(kind, 0.0)), 1)
+        return dict(sorted(peak.items()))
 
 
 def run_floor(name: str, scenario: Path, out: Path, *, max_wall_s: float, seed: int = 0) -> Row:
@@ -184,7 +209,7 @@ def run_floor(name: str, scenario: Path, out: Path, *, max_wall_s: float, seed: 
                rtf=round(rtf, 2) if rtf else None, min_separation_m=m.get("min_separation_m"),
                robot_contacts=m.get("contacts", {}).get("robot_robot"), violations=n_viol,
                nmpc_p50_ms=nmpc.get("p50_ms"), nmpc_p95_ms=nmpc.get("p95_ms"), cpu_share=cpu_share,
-               robot_waiting_share=waiting,
+               peak_rss_mb=cpu.peak_rss_by_kind(), robot_waiting_share=waiting,
                assignment={t["task_id"]: t.get("assignee") or "" for t in tasks})
 
 
@@ -192,7 +217,8 @@ def print_row(r: Row, target: float | None) -> None:
     print(f"{r.floor:10} robots {r.robots:3}  ok {r.ok!s:5}  makespan {r.makespan_s} s  wall {r.wall_s} s  "
           f"start-up {r.startup_s} s  rtf {r.rtf}x (target {target}x)  min sep {r.min_separation_m} m  "
           f"contacts {r.robot_contacts}  violations {r.violations}  NMPC p50/p95 {r.nmpc_p50_ms}/"
-          f"{r.nmpc_p95_ms} ms  robots waiting {r.robot_waiting_share}  cpu {r.cpu_share}"
+          f"{r.nmpc_p95_ms} ms  robots waiting {r.robot_waiting_share}  cpu {r.cpu_share}  "
+          f"peak RSS MB {r.peak_rss_mb}"
           + (f"  verdict {r.verdict}" if r.verdict else ""), flush=True)
 
 

@@ -200,6 +200,11 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
         ("connect/retry", retry),
         ("listen/retry", retry),
         ("timestamping/enabled", json.dumps({"router": True, "peer": True, "client": True})),
+        # zenoh 1.x maps a 16 MB shared-memory pool per session it received a large (>= 3 KB) message from:
+        # a robot of a 6-robot cell carried 7 of them (275 MB resident, 112 MB of it these pools), and 30
+        # processes on one host need 480 MB of /dev/shm (a container's default is 64 MB). Our messages are a
+        # few KB and cross hosts anyway (``BusSettings.extra`` turns it back on).
+        ("transport/shared_memory/enabled", "false"),
     ]
     entries: list[tuple[str, str]] = []
     if settings.config_file is None:

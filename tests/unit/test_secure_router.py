@@ -62,6 +62,15 @@ def test_a_config_files_values_are_never_replaced_by_microfabs_defaults(tmp_path
     assert plain.get_json("mode") == '"peer"' and plain.get_json("transport/link/tx/lease") == "2000"
 
 
+def test_zenohs_shared_memory_pools_are_off_unless_asked_for() -> None:
+    """A 16 MB pool mapped per sending session made a 6-robot cell's robot 275 MB resident (bench/cell.py)."""
+    from bus.session import BusSettings
+
+    assert zenoh_config(BusSettings(mode="client")).get_json("transport/shared_memory/enabled") == "false"
+    on = zenoh_config(BusSettings(mode="client", extra={"transport/shared_memory/enabled": "true"}))
+    assert on.get_json("transport/shared_memory/enabled") == "true"
+
+
 def test_non_loopback_listen_needs_secure_or_insecure(tmp_path: Path) -> None:
     rs = settings_of("--zenoh-config", str(ROUTER_JSON5))
     with pytest.raises(InsecureListen, match=r"0\.0\.0\.0"):
