@@ -174,11 +174,20 @@ class MemoryNetwork:
         return {t.key for bus in self._buses if self.reachable(viewer, bus)
                 for t in bus.tokens if intersects(selector, t.key)}
 
-    def liveliness_changed(self) -> None:
-        """Tell every watch to compare what it sees with what it saw."""
+    def token_visible(self, viewer: MemoryBus, key: str) -> bool:
+        """True if ``viewer`` sees a token of exactly ``key``."""
+        return any(t.key == key for bus in self._buses if self.reachable(viewer, bus) for t in bus.tokens)
+
+    def liveliness_changed(self, key: str | None = None) -> None:
+        """Tell every watch to compare what it sees with what it saw: of the one token ``key`` (declared or
+        withdrawn), or of all (``None``: who reaches whom changed). One token's change costs each watch one
+        look at that key, not a scan of every token (holds come and go several times per tick)."""
         for bus in self._buses:
             for w in bus.watches:
-                w.refresh()
+                if key is None:
+                    w.refresh()
+                else:
+                    w.refresh_key(key)
 
     def connectivity_changed(self) -> None:
         self.routes_changed()
@@ -254,6 +263,18 @@ class MemoryAliveWatch(AliveStream):
         for key in sorted(now - self._seen):
             self.push((key, True))
         self._seen = now
+
+    def refresh_key(self, key: str) -> None:
+        """``refresh`` for one token key (the only one that changed)."""
+        if self._closed or not self._bus.network.key_exprs.intersects(self.selector, key):
+            return
+        now = self._bus.network.token_visible(self._bus, key)
+        if now != (key in self._seen):
+            self.push((key, now))
+            if now:
+                self._seen.add(key)
+            else:
+                self._seen.discard(key)
 
     def _release(self) -> None:
         self._bus.forget_watch(self)
@@ -454,7 +475,7 @@ class MemoryBus:
     def forget_token(self, token: MemoryToken) -> None:
         if token in self.tokens:
             self.tokens.remove(token)
-            self.network.liveliness_changed()
+            self.network.liveliness_changed(token.key)
 
     # --- errors -------------------------------------------------------------------------
     def count_invalid(self, err: PayloadError) -> None:
@@ -584,7 +605,7 @@ class MemoryBus:
         k = self._key(key, f"declare_token {key!r}")
         tok = MemoryToken(self, k)
         self.tokens.append(tok)
-        self.network.liveliness_changed()
+        self.network.liveliness_changed(k)
         return tok
 
     async def alive(self, selector: str, *, timeout_s: float = 1.0) -> set[str]:

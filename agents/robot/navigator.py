@@ -192,7 +192,7 @@ class Navigator:
                               np.vstack([np.repeat(tr[:1], -shift, axis=0), tr]))
             try:
                 boxes = corridor_boxes(pts, self.is_free_xy, max_half_width_m=0.6,
-                                       resolution_m=self.grid.resolution_m / 2, free_many=self.grid.is_free_xy_many)
+                                       resolution_m=self.grid.resolution_m / 2, free_rect=self.grid.is_free_rect_xy)
                 traj = self.trajopt.optimise(start_xy_m=start_xy_m, goal_xy_m=goal_xy_m, path_xy_m=pts,
                                              steps=steps, higher=others, boxes=boxes,
                                              slots=len(others))

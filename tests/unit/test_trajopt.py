@@ -112,6 +112,20 @@ def test_corridor_boxes_on_a_grid_are_the_same_with_the_vectorised_free_test() -
     lo_b, hi_b = corridor_boxes(pts, is_free, max_half_width_m=0.6, resolution_m=0.05, free_many=grid.is_free_xy_many)
     assert np.array_equal(lo_a, lo_b) and np.array_equal(hi_a, hi_b)
     assert np.any(hi_a - lo_a > 0.2)  # boxes did grow: the comparison means something
+    # The whole-edge test (a summed-area table, what the navigator uses) gives the same boxes again.
+    lo_c, hi_c = corridor_boxes(pts, is_free, max_half_width_m=0.6, resolution_m=0.05, free_rect=grid.is_free_rect_xy)
+    assert np.array_equal(lo_a, lo_c) and np.array_equal(hi_a, hi_c)
+    for seed in range(20):  # and on denser maps with an origin off zero
+        g = np.random.default_rng(seed)
+        grid2 = GridMap(g.random((30, 30)) < 0.3, resolution_m=0.1, origin_m=(-1.0, 0.5))
+        p2 = g.uniform([-1.2, 0.3], [2.2, 3.7], size=(40, 2))
+
+        def free2(x: float, y: float, grid2: GridMap = grid2) -> bool:
+            return grid2.is_free(grid2.world_to_cell(x, y))
+
+        a = corridor_boxes(p2, free2, max_half_width_m=0.6, resolution_m=0.05)
+        c = corridor_boxes(p2, free2, max_half_width_m=0.6, resolution_m=0.05, free_rect=grid2.is_free_rect_xy)
+        assert np.array_equal(a[0], c[0]) and np.array_equal(a[1], c[1]), seed
 
 
 def test_solver_is_built_once_per_horizon_and_slot_count(opt: TrajectoryOptimizer) -> None:

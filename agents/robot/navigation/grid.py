@@ -102,6 +102,7 @@ class GridMap:
         self._free_flat: list[bool] = (~occ).ravel().tolist()
         self._adjacency: dict[int, list[list[int]]] = {}
         self._components: dict[int, list[int]] = {}
+        self._blocked_sum: NDArray[np.int64] | None = None
 
     # construction ------------------------------------------------------------------------
     @classmethod
@@ -185,6 +186,26 @@ class GridMap:
         out = np.zeros(cx.shape, dtype=bool)
         out[inside] = ~self.occupied[cy[inside], cx[inside]]
         return out
+
+    def is_free_rect_xy(self, x0_m: float, x1_m: float, y0_m: float, y1_m: float) -> bool:
+        """True if every cell that ``[x0, x1] x [y0, y1]`` touches is inside the grid and free: the same answer as
+        ``is_free_xy_many`` of samples of the rectangle spaced less than a cell apart, ends included, in O(1)
+        (a summed-area table of the blocked cells, built at the first call)."""
+        r, (ox, oy) = self.resolution_m, self.origin_m
+        cx0, cx1 = math.floor((x0_m - ox) / r), math.floor((x1_m - ox) / r)
+        cy0, cy1 = math.floor((y0_m - oy) / r), math.floor((y1_m - oy) / r)
+        if cx0 > cx1:
+            cx0, cx1 = cx1, cx0
+        if cy0 > cy1:
+            cy0, cy1 = cy1, cy0
+        if cx0 < 0 or cy0 < 0 or cx1 >= self.width or cy1 >= self.height:
+            return False
+        s = self._blocked_sum
+        if s is None:
+            s = np.zeros((self.height + 1, self.width + 1), dtype=np.int64)
+            s[1:, 1:] = self.occupied.astype(np.int64).cumsum(axis=0).cumsum(axis=1)
+            self._blocked_sum = s
+        return int(s[cy1 + 1, cx1 + 1] - s[cy0, cx1 + 1] - s[cy1 + 1, cx0] + s[cy0, cx0]) == 0
 
     def cell_id(self, cell: Cell) -> int:
         return cell[1] * self.width + cell[0]

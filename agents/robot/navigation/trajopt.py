@@ -152,13 +152,16 @@ def corridor_boxes(
     max_half_width_m: float = 1.0,
     resolution_m: float = 0.05,
     free_many: Callable[[FloatArray, FloatArray], BoolArray] | None = None,
+    free_rect: Callable[[float, float, float, float], bool] | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Grow an axis-aligned free box around each point (one per step) by ``resolution_m`` per side
     while every sample on the new edge is free. Returns (lower (n, 2), upper (n, 2)).
 
     ``is_free(x, y)`` is the caller's free-space test (e.g. the inflated grid map); ``free_many(xs, ys)``, if
-    given, the same test of many points at once (numpy), used instead for the edges' samples. A point that is
-    itself not free gets a degenerate box at that point (the optimiser then keeps it there).
+    given, the same test of many points at once (numpy), used instead for the edges' samples; ``free_rect(x0, x1,
+    y0, y1)``, if given, the test of a whole edge at once (``GridMap.is_free_rect_xy``: the same answer as the
+    samples when ``resolution_m`` is at most half a grid cell). A point that is itself not free gets a
+    degenerate box at that point (the optimiser then keeps it there).
     """
     pts = np.asarray(points_xy_m, dtype=float).reshape(-1, 2)
     lo = pts.copy()
@@ -168,6 +171,8 @@ def corridor_boxes(
     def edge_free(x0: float, x1: float, y0: float, y1: float) -> bool:
         nx = max(2, int((x1 - x0) / resolution_m) + 1)
         ny = max(2, int((y1 - y0) / resolution_m) + 1)
+        if free_rect is not None:
+            return free_rect(x0, x1, y0, y1)
         if free_many is not None:
             xs, ys = np.meshgrid(np.linspace(x0, x1, nx), np.linspace(y0, y1, ny), indexing="ij")
             return bool(np.all(free_many(xs.ravel(), ys.ravel())))
