@@ -128,12 +128,10 @@ class Navigator:
                         occ[c[1], c[0]] = True
         return GridMap(occ, resolution_m=self.grid.resolution_m, origin_m=self.grid.origin_m)
 
-    def _grid_path(self, grid: GridMap, paths: list[TimedPath], offsets: list[int], start: Cell,
-                   goal: Cell) -> tuple[TimedPath, str]:
+    def _space_time_path(self, grid: GridMap, paths: list[TimedPath], offsets: list[int], start: Cell,
+                         goal: Cell) -> tuple[TimedPath, str] | None:
         """Space-time path with δ clearance; else against the bare cells (standing within δ of a
-        higher-priority path already, the δ plan cannot leave its start); else — a higher-priority
-        robot planned through where this one stands, or parks on its way for good — the static
-        shortest path, and the NMPC keeps δ from the moving robots."""
+        higher-priority path already, the δ plan cannot leave its start); None if neither exists."""
         for clearance in (self.st_params.clearance_m, 0.0):
             planner = SpaceTimePlanner(grid, params=replace(self.st_params, clearance_m=clearance))
             try:
@@ -141,6 +139,15 @@ class Navigator:
                 return planner.plan_against(res, start, goal), f"space-time, clearance {clearance:.2f} m"
             except (NoPathFound, StartBlocked):  # StartBlocked: my start is reserved at step 0
                 continue
+        return None
+
+    def _grid_path(self, grid: GridMap, paths: list[TimedPath], offsets: list[int], start: Cell,
+                   goal: Cell) -> tuple[TimedPath, str]:
+        """``_space_time_path``; else — a higher-priority robot planned through where this one stands, or
+        parks on its way for good — the static shortest path, and the NMPC keeps δ from the moving robots."""
+        found = self._space_time_path(grid, paths, offsets, start, goal)
+        if found is not None:
+            return found
         static = GridPlanner(grid, params=AStarParams(connectivity=4, dt_s=self.dt_s))
         return static.plan(start, goal), "static shortest path"
 
@@ -171,7 +178,19 @@ class Navigator:
                                   blocker=o.robot_id)
         paths = [TimedPath(cells=o.cells, dt_s=o.dt_s) for o in higher]
         offsets = [round((o.t0_s - t0_s) / self.dt_s) for o in higher]
-        path, how = self._grid_path(grid, paths, offsets, start_cell, goal_cell)
+        found = None
+        ends = [grid.cell_to_world(o.cells[-1]) for o in higher if o.cells]
+        if ends:
+            # Where a higher-priority robot's path ends (a dock it claimed, its parking spot) is no thoroughfare
+            # from now on, not only from its planned arrival: timed paths drift from the motion, and a robot
+            # passing a dock met the one heading there head-on in the lane in front of the machines, squeezed
+            # into a machine (cell.toml, real processes). Only if that leaves no path, the plain plan.
+            clear = self._grid_with([*static_robots_xy_m, *ends], keep=[start_cell])
+            if clear.is_free(goal_cell):
+                found = self._space_time_path(clear, paths, offsets, start_cell, goal_cell)
+                if found is not None:
+                    found = (found[0], f"{found[1]}, clear of higher-priority path ends")
+        path, how = found if found is not None else self._grid_path(grid, paths, offsets, start_cell, goal_cell)
         t_b = time.perf_counter()
         pts = np.array([grid.cell_to_world(c) for c in path.cells], dtype=float)
         pts[0] = start_xy_m

@@ -4,6 +4,7 @@ batched distance fields and the paper's method."""
 from __future__ import annotations
 
 import itertools
+import math
 import random
 from pathlib import Path
 from typing import Literal
@@ -544,3 +545,44 @@ def test_repair_needs_the_sipp_search() -> None:
     PrioritizedParams(spacetime=SpaceTimeParams(search="time_expanded"), strategy="restart")
     with pytest.raises(ValueError):
         SpaceTimeParams(search="time_expanded", weight=1.2)
+
+
+def test_a_path_keeps_off_where_a_higher_priority_robots_path_ends() -> None:
+    """cell.toml: R1 heads from the middle of the floor to M2's dock; R4 then plans from M3's dock to M1's, along
+    the row of docks. Its path keeps δ from M2's dock for the whole leg, not only from R1's planned arrival (a
+    robot passing a dock met the one heading there head-on, real processes); alone, it would pass over the dock."""
+    from agents.robot.navigator import Navigator, OtherPath
+
+    sc = load_scenario(REPO / "scenarios" / "cell.toml")
+    nav1, nav4 = Navigator(sc, "R1"), Navigator(sc, "R4")
+    m1, m2, m3 = (sc.machine(m).dock for m in ("M1", "M2", "M3"))
+    first = nav1.plan_leg(start_xy_m=(5.0, 4.5), goal_xy_m=(m2.x_m, m2.y_m), t0_s=0.0)
+    other = OtherPath(robot_id="R1", t0_s=0.0, dt_s=first.path.dt_s, cells=first.path.cells,
+                      trajectory_xy_m=first.trajectory_xy_m, trajectory_t0_s=0.0)
+    g = nav4.grid
+
+    def closest_to_m2_m(cells: tuple[Cell, ...]) -> float:
+        return min(math.hypot(g.cell_to_world(c)[0] - m2.x_m, g.cell_to_world(c)[1] - m2.y_m) for c in cells)
+
+    alone = nav4.plan_leg(start_xy_m=(m3.x_m, m3.y_m), goal_xy_m=(m1.x_m, m1.y_m), t0_s=0.0)
+    assert closest_to_m2_m(alone.path.cells) < sc.delta_m  # the shortest way passes over M2's dock
+    after = nav4.plan_leg(start_xy_m=(m3.x_m, m3.y_m), goal_xy_m=(m1.x_m, m1.y_m), t0_s=0.0, higher=[other])
+    assert "clear of higher-priority path ends" in after.note
+    assert closest_to_m2_m(after.path.cells) >= sc.delta_m - g.resolution_m
+    assert after.path.cells[-1] == g.world_to_cell(m1.x_m, m1.y_m)
+    assert find_conflicts([first.path, after.path], delta_m=sc.delta_m, resolution_m=g.resolution_m) == []
+
+
+def test_a_goal_beside_a_higher_priority_robots_path_end_is_still_planned() -> None:
+    """When keeping off a path end leaves no way (I stand within δ of it: my start is sealed off), the plain
+    space-time plan stands."""
+    from agents.robot.navigator import Navigator, OtherPath
+
+    sc = load_scenario(REPO / "scenarios" / "cell.toml")
+    nav1, nav4 = Navigator(sc, "R1"), Navigator(sc, "R4")
+    m2 = sc.machine("M2").dock
+    first = nav1.plan_leg(start_xy_m=(5.0, 4.5), goal_xy_m=(m2.x_m, m2.y_m - 0.5), t0_s=0.0)
+    other = OtherPath(robot_id="R1", t0_s=0.0, dt_s=first.path.dt_s, cells=first.path.cells)
+    after = nav4.plan_leg(start_xy_m=(m2.x_m + 0.25, m2.y_m - 0.5), goal_xy_m=(8.5, 4.0), t0_s=0.0, higher=[other])
+    assert "clear of higher-priority path ends" not in after.note and "space-time" in after.note
+    assert after.path.cells[-1] == nav4.grid.world_to_cell(8.5, 4.0)
