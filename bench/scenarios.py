@@ -14,7 +14,13 @@ one loop). Provides a table per size:
 - wall time per run, and the failures by kind (timed out, order failed, invariant, contact, separation,
   agent died).
 
-Run: ``python bench/scenarios.py [--per-size 50] [--sizes 2,4,8,12] [--seed 0] [--json]``.
+``--jobs N`` runs N cases at once (one process each; the in-process tier uses one core). ``--results FILE``
+appends each outcome as a JSON line (with the git commit it ran on) and, on a rerun, takes the outcomes of
+cases that FILE already holds for the same commit instead of running them again: a long sweep can be stopped
+and resumed.
+
+Run: ``python bench/scenarios.py [--per-size 50] [--sizes 2,4,8,12] [--seed 0] [--jobs 2] [--results FILE]
+[--json]``.
 """
 
 from __future__ import annotations
@@ -28,10 +34,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import argparse  # noqa: E402
 import asyncio  # noqa: E402
+import concurrent.futures  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
 import random  # noqa: E402
 import statistics  # noqa: E402
+import subprocess  # noqa: E402
 import time  # noqa: E402
 from dataclasses import asdict, dataclass  # noqa: E402
 
@@ -49,6 +57,8 @@ class BenchSettings:
     max_wall_s: float = 1800.0  # per run (wall); a run past it counts as timed out
     max_sim_s: float = 1800.0
     as_json: bool = False
+    jobs: int = 1
+    results: Path | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -146,21 +156,70 @@ def summarise(size: int, outcomes: list[Outcome]) -> dict[str, object]:
             "wall_s_median": med([o.wall_s for o in outcomes]), "failures": kinds}
 
 
+def _commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parents[1],
+                             capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return out
+
+
+def _known(results: Path | None, commit: str) -> dict[str, Outcome]:
+    """The outcomes ``results`` holds for ``commit`` (a line that does not parse is named and skipped)."""
+    if results is None or not results.exists():
+        return {}
+    known: dict[str, Outcome] = {}
+    for n, line in enumerate(results.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+            if row.get("commit") == commit:
+                known[row["case"]] = Outcome(**{k: row[k] for k in Outcome.__dataclass_fields__})
+        except (ValueError, KeyError, TypeError) as err:
+            print(f"{results}:{n}: skipped, not an outcome ({err})", file=sys.stderr)
+    return known
+
+
+def _run_case_quietly(case: Case, settings: BenchSettings) -> Outcome:
+    logging.basicConfig(level=logging.ERROR, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    return run_case(case, settings)
+
+
 def main(settings: BenchSettings) -> int:
     logging.basicConfig(level=logging.ERROR, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    commit = _commit()
+    known = _known(settings.results, commit)
     summaries = []
     runs: list[Outcome] = []
-    for size in settings.sizes:
-        outcomes = []
-        for case in cases(size, settings):
-            o = run_case(case, settings)
-            outcomes.append(o)
-            if not settings.as_json:
-                span = "-" if o.makespan_s is None else f"{o.makespan_s:.1f} s"
-                print(f"  {o.case:24s} {'ok' if o.ok else 'FAIL':4s} makespan {span:>9s}  bound "
-                      f"{o.lower_bound_s:6.1f} s  wall {o.wall_s:6.1f} s  {o.failure}", flush=True)
-        runs += outcomes
-        summaries.append(summarise(size, outcomes))
+
+    def report(o: Outcome, *, cached: bool) -> None:
+        if not cached and settings.results is not None:
+            with settings.results.open("a") as f:
+                f.write(json.dumps({"commit": commit, **asdict(o)}) + "\n")
+        if not settings.as_json:
+            span = "-" if o.makespan_s is None else f"{o.makespan_s:.1f} s"
+            tag = "  (from --results)" if cached else ""
+            print(f"  {o.case:24s} {'ok' if o.ok else 'FAIL':4s} makespan {span:>9s}  bound "
+                  f"{o.lower_bound_s:6.1f} s  wall {o.wall_s:6.1f} s  {o.failure}{tag}", flush=True)
+
+    with concurrent.futures.ProcessPoolExecutor(max_workers=max(1, settings.jobs)) as pool:
+        for size in settings.sizes:
+            todo = cases(size, settings)
+            outcomes: dict[str, Outcome] = {}
+            for case in todo:
+                if case.name in known:
+                    outcomes[case.name] = known[case.name]
+                    report(known[case.name], cached=True)
+            futures = {pool.submit(_run_case_quietly, c, settings): c for c in todo if c.name not in outcomes}
+            for fut in concurrent.futures.as_completed(futures):
+                o = fut.result()
+                outcomes[o.case] = o
+                report(o, cached=False)
+            ordered = [outcomes[c.name] for c in todo]
+            runs += ordered
+            summaries.append(summarise(size, ordered))
     if settings.as_json:
         print(json.dumps({"settings": asdict(settings), "summary": summaries, "runs": [asdict(r) for r in runs]},
                          indent=2))
@@ -186,10 +245,14 @@ def _parse(argv: list[str]) -> BenchSettings:
     ap.add_argument("--seed", type=int, default=0, help="seed of the case list")
     ap.add_argument("--max-wall-s", type=float, default=1800.0, help="wall-time bound of one run")
     ap.add_argument("--max-sim-s", type=float, default=1800.0, help="simulated-time bound of one run")
+    ap.add_argument("--jobs", type=int, default=1, help="cases run at once (one process each)")
+    ap.add_argument("--results", type=Path, default=None,
+                    help="JSON-lines file: append each outcome; reuse those of the same commit on a rerun")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     return BenchSettings(sizes=tuple(int(x) for x in a.sizes.split(",") if x.strip()), per_size=max(1, a.per_size),
-                         seed=a.seed, max_wall_s=a.max_wall_s, max_sim_s=a.max_sim_s, as_json=a.json)
+                         seed=a.seed, max_wall_s=a.max_wall_s, max_sim_s=a.max_sim_s, as_json=a.json,
+                         jobs=max(1, a.jobs), results=a.results)
 
 
 if __name__ == "__main__":
