@@ -14,6 +14,7 @@ prints:
   averaged over robots: the time a robot spends waiting for ticks, neighbours or work);
 - peak resident memory per process kind (the largest ``VmHWM`` of ``/proc/<pid>/status`` among the kind's
   processes, MB; target for a robot <= 150 MB);
+- the agents' log of each run in ``<run directory>.log`` beside it (the run directories are printed at the end);
 - with ``--predictions same_tick,previous_tick``: each floor once per way the robots read the higher-priority
   robots' predictions (``motion.predictions``: the paper's same-tick sequence, or the previous tick's shifted,
   all robots solving at once), side by side;
@@ -177,11 +178,14 @@ class CpuSampler:
 def run_floor(name: str, scenario: Path, out: Path, *, max_wall_s: float, seed: int = 0) -> Row:
     started = time.time()
     t0 = time.monotonic()
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", str(scenario), "--out", str(out),
-                             "--max-rtf", "0", "--max-wall-s", str(max_wall_s), "--seed", str(seed)],
-                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    with CpuSampler(proc.pid) as cpu:
-        _, err = proc.communicate(timeout=max_wall_s + 300)
+    log_path = out.parent / f"{out.name}.log"  # the agents' log lines (beside the run directory)
+    with log_path.open("w") as log_file:
+        proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", str(scenario), "--out", str(out),
+                                 "--max-rtf", "0", "--max-wall-s", str(max_wall_s), "--seed", str(seed)],
+                                cwd=REPO, stdout=subprocess.DEVNULL, stderr=log_file, text=True)
+        with CpuSampler(proc.pid) as cpu:
+            proc.wait(timeout=max_wall_s + 300)
+    err = log_path.read_text(errors="replace")[-300:]
     wall_s = time.monotonic() - t0
     try:
         m: dict[str, Any] = json.loads((out / "metrics.json").read_text())
