@@ -79,20 +79,30 @@ def test_silent_robot_is_dropped_and_reported(cell: Cell) -> None:
             await cell.wait_alive(bus, ("plant", "plant"))
             events = bus.subscribe_raw(k.events("plant"))
             clock = bus.subscribe(k.clock(), mode="latest")
-            raw = None
+            dropped: RobotDropped | None = None
+            others: list[str] = []
+
+            async def next_dropped() -> RobotDropped:
+                # The plant's other events may come first: a probe answered late on a loaded machine makes it
+                # report a short cut-off (`plant_cut_off`) — CI saw one at tick 2.
+                while True:
+                    ev = EVENT_ADAPTER.validate_json((await events.next_raw()).payload)
+                    if isinstance(ev, RobotDropped):
+                        return ev
+                    others.append(repr(ev))
+
             for _ in range(5):  # the events subscription may take a moment to reach the plant: retry the join
                 c = (await clock.next(10)).v
                 bus.put(k.cmd("R2"), RobotCmd(robot_id="R2", k=c.k, v_mps=0.1, omega_radps=0.0, active=True),
                         block=True)
                 try:
                     async with asyncio.timeout(4):
-                        raw = await events.next_raw()
+                        dropped = await next_dropped()
                     break
                 except TimeoutError:
                     continue
-            assert raw is not None, "the silent robot was never reported as dropped"
-            ev = EVENT_ADAPTER.validate_json(raw.payload)
-            assert isinstance(ev, RobotDropped) and ev.robot_id == "R2"
+            assert dropped is not None, f"the silent robot was never reported as dropped; other events: {others}"
+            assert dropped.robot_id == "R2"
             c2 = (await clock.next(5)).v
             await asyncio.sleep(0.3)
             c3 = (await clock.next(5)).v
