@@ -23,6 +23,7 @@ import contextlib
 import json
 import os
 import random
+import re
 import signal
 import sqlite3
 import subprocess
@@ -70,6 +71,25 @@ class Log:
                          for a in self.applied) + "".join(
             f"; the plant held the clock {e.detail['held_wall_s']} s while cut off, until t={e.t_s:.1f} s"
             for e in self.plant_cut_offs)
+
+
+CUT_OFF_LINE = re.compile(r"tick (\d+): the plant saw no other agent for [\d.]+ s \(the clock held\)")
+
+
+def cut_off_ends_s(log: Log, out: Path, err: str, tick_s: float) -> list[float]:
+    """Simulated times at which the plant reported the end of a cut-off: its ``plant_cut_off`` events as this
+    test's subscription and the run's recorder got them, and its log lines. The event is put the moment the
+    plant sees the cell again, which after a router restart can be before a subscriber's session is back
+    (CI: the run was ok, and neither subscriber had the event); the log line always reaches the run's log."""
+    ends = [e.t_s for e in log.plant_cut_offs]
+    with contextlib.suppress(OSError):
+        for line in (out / "events.jsonl").read_text().splitlines():
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                ev = json.loads(line)["event"]
+                if ev.get("what") == "plant_cut_off":
+                    ends.append(float(ev["t_s"]))
+    ends += [int(m.group(1)) * tick_s for m in CUT_OFF_LINE.finditer(err)]
+    return ends
 
 
 def children(pid: int) -> dict[str, int]:
@@ -214,14 +234,15 @@ def faulted_run(scen_path: Path, out: Path, mode: str, kinds: tuple[str, ...], *
     print(log)
     assert [a.kind for a in log.applied] == list(kinds), (str(log), tail)
     assert proc.returncode == 0, (str(log), tail)
+    scenario = load_scenario(scen_path)
     for a in log.applied:
         if a.kind == "router":
             # The plant, seeing no other agent while the router is away, holds the clock (before: it dropped the
             # robots and ran it at max_rtf — 65 s of simulated time in a 5-s pause at 20x).
-            held = [e for e in log.plant_cut_offs if e.t_s >= a.t_sim_s - 1.0]
+            held = sorted(t for t in cut_off_ends_s(log, out, err, scenario.plant.control_period_s)
+                          if t >= a.t_sim_s - 1.0)
             assert held, ("the plant did not hold the clock while the router was away", str(log), tail)
-            assert held[0].t_s - a.t_sim_s < ROUTER_OUTAGE_MAX_SIM_S, (str(log), tail)
-    scenario = load_scenario(scen_path)
+            assert held[0] - a.t_sim_s < ROUTER_OUTAGE_MAX_SIM_S, (str(log), tail)
     tasks = {t["task_id"]: TaskRecord.model_validate(t) for t in json.loads((out / "tasks.json").read_text())}
     orders = {o["order_id"]: OrderState.model_validate(o) for o in json.loads((out / "orders.json").read_text())}
     assert check_run(scenario, tasks, orders) == [], (str(log), tail)
