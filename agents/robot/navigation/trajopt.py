@@ -169,10 +169,10 @@ def corridor_boxes(
     steps = int(max_half_width_m / resolution_m)
 
     def edge_free(x0: float, x1: float, y0: float, y1: float) -> bool:
-        nx = max(2, int((x1 - x0) / resolution_m) + 1)
-        ny = max(2, int((y1 - y0) / resolution_m) + 1)
         if free_rect is not None:
             return free_rect(x0, x1, y0, y1)
+        nx = max(2, int((x1 - x0) / resolution_m) + 1)
+        ny = max(2, int((y1 - y0) / resolution_m) + 1)
         if free_many is not None:
             xs, ys = np.meshgrid(np.linspace(x0, x1, nx), np.linspace(y0, y1, ny), indexing="ij")
             return bool(np.all(free_many(xs.ravel(), ys.ravel())))
