@@ -16,8 +16,8 @@ prints:
   processes, MB; target for a robot <= 150 MB);
 - the agents' log of each run in ``<run directory>.log`` beside it (the run directories are printed at the end);
 - with ``--predictions same_tick,previous_tick``: each floor once per way the robots read the higher-priority
-  robots' predictions (``motion.predictions``: the paper's same-tick sequence, or the previous tick's shifted,
-  all robots solving at once), side by side;
+  robots' predictions (``motion.predictions``: the previous tick's shifted, all robots solving at once — the
+  default — or the paper's same-tick sequence), side by side (rows ``floor/prev`` and ``floor/same``);
 - with ``--determinism``: the paper floor (or ``--determinism-floors``) twice more, once idle and once under a CPU
   hog (one busy process per core), the same seed: whether the task assignment is the same, and the makespan ratio
   (target within 1 %).
@@ -25,7 +25,7 @@ prints:
 Targets on 2 cores (issue 14): paper >= 10x real time, 6 robots >= 3x, 12 robots >= 1.5x, 20 robots / 12
 machines >= 1x, every run ok.
 
-Run: ``python bench/cell.py [--only paper,cell,r12,r20] [--predictions same_tick[,previous_tick]] [--determinism
+Run: ``python bench/cell.py [--only paper,cell,r12,r20] [--predictions previous_tick[,same_tick]] [--determinism
 [--determinism-floors paper,cell]] [--max-wall-s 3600] [--json]``.
 """
 
@@ -235,7 +235,8 @@ def _spin(stop_at: float) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], allow_abbrev=False)
     ap.add_argument("--only", default="paper,cell,r12,r20", help="floors: paper, cell, r12, r20 (comma-separated)")
-    ap.add_argument("--predictions", default="same_tick", help="same_tick, previous_tick or both (comma-separated)")
+    ap.add_argument("--predictions", default="previous_tick",
+                    help="previous_tick (the default), same_tick or both (comma-separated)")
     ap.add_argument("--determinism", action="store_true", help="floors idle vs under a CPU hog, same seed")
     ap.add_argument("--determinism-floors", default="paper", help="the floors --determinism runs (comma-separated)")
     ap.add_argument("--max-wall-s", type=float, default=3600.0, help="wall-time bound of one run")
@@ -251,8 +252,8 @@ def main() -> None:
         if name not in table:
             raise SystemExit(f"unknown floor {name!r}: choose from {', '.join(table)}")
         for mode in modes:
-            floor = table[name] if mode == "same_tick" else with_predictions(table[name], mode, work)
-            label = name if mode == "same_tick" else f"{name}/prev"
+            floor = with_predictions(table[name], mode, work)
+            label = name if len(modes) == 1 else f"{name}/{'prev' if mode == 'previous_tick' else 'same'}"
             rows.append(run_floor(label, floor, work / label.replace("/", "-"), max_wall_s=a.max_wall_s))
             print_row(rows[-1], TARGET_RTF.get(name))
     det: dict[str, Any] = {}

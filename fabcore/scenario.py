@@ -217,9 +217,10 @@ class MotionParams(_Model):
     neighbour_radius_m: PosFloat = Field(default=3.0, description="robots within this radius are NMPC neighbours")
     solver: Literal["fatrop", "ipopt"] = Field(default="fatrop", description="NLP solver (ipopt is the fallback)")
     predictions: Literal["same_tick", "previous_tick"] = Field(
-        default="same_tick", description="which prediction of a higher-priority robot the NMPC avoids: this "
-        "tick's (the paper's sequence: solves chain along the priorities) or the previous tick's, shifted one step "
-        "(every robot solves at once; measured 7 mm inside δ in a six-robot crossing, hence not the default)")
+        default="previous_tick", description="which prediction of a higher-priority robot the NMPC avoids: the "
+        "previous tick's, shifted one step (every robot solves at once; its next position differs from the one "
+        "avoided by at most 2·a_x·Δτ² plus tracking error, inside safety_margin_m) or this tick's (the paper's "
+        "sequence: each tick's solves chain along the priorities)")
 
 
 class PlantParams(_Model):

@@ -48,13 +48,19 @@ class RobotParams:
       ``nmpc_mode`` — ``"rti"`` (one QP per tick, solved in full when that QP fails or its result breaks a limit or
       δ; it holds both in the Figure-5 tests, tests/integration/test_fig5.py) or ``"full"`` (the NLP solved to
       convergence every tick); ``nmpc.NmpcParams.mode``;
-      ``predictions`` — which Q* of a higher-priority robot the NMPC avoids: ``"same_tick"`` (default) the paper's
-      strict sequence (wait for its Q* of tick k: solves chain along the priorities); ``"previous_tick"`` its Q*
-      of tick k-1, shifted by one step, so every robot solves tick k at once. The first step of a one-tick-stale
-      Q* is off by at most 2·a_x·Δτ² = 1 cm (the neighbour's next input differs from the predicted one by at most
-      2·a_x·Δτ), well within ``motion.safety_margin_m``; the later steps are not bounded that way, but a robot
-      also avoids the lower-priority robots inside ``safety_ring_m`` along their latest Q*, and in a six-robot
-      crossing (tests/integration/test_crossing.py) both modes keep 0.444 m or more (δ 0.4 m);
+      ``predictions`` — which Q* of a higher-priority robot the NMPC avoids: ``"previous_tick"`` (default) its
+      Q* of tick k-1 shifted by one step, so every robot solves tick k at once (no tick waits on a chain of
+      solves); ``"same_tick"`` the paper's strict sequence (wait for its Q* of tick k: solves chain along the
+      priorities). The bound that makes the default safe: only the first step of a plan is driven, and the
+      neighbour's first step of tick k differs from stage 2 of its Q* of tick k-1 (what I avoid at my stage 1) by
+      at most 2·a_x·Δτ² (its next input differs from the one it predicted by at most 2·a_x·Δτ: one a_x·Δτ from
+      the input it applied, one from its own prediction of the next) + ½·v·(2·ω̇·Δτ)·Δτ² (the heading within the
+      step) + its tracking error: 1.0 + 0.15 cm + ~1 mm with the paper's limits (a_x 0.5 m/s², ω̇ 3 rad/s², Δτ
+      0.1 s), and the chord between two ticks dips at most (v_rel·Δτ/2)²/(2δ) ≈ 3 mm below the samples — 2.5 cm
+      in all, inside ``motion.safety_margin_m`` (5 cm), as long as my stage-1 constraint holds without slack
+      (the same condition as in the paper's mode). A robot also avoids the lower-priority robots inside
+      ``safety_ring_m`` along their latest Q*. Measured side by side in NOTES.md (``bench/cell.py
+      --predictions same_tick,previous_tick``; the six-robot crossing and the Figure-5 tests run both);
       ``prediction_wait_s`` — wall-clock bound on waiting for that Q*.
     Where the solve runs:
       ``solve_off_loop`` — in a worker thread (the loop keeps serving bids and the bus meanwhile). CasADi 3.8
@@ -88,7 +94,7 @@ class RobotParams:
     obstacle_clearance_m: float = 0.04
     max_neighbours: int = 3
     nmpc_mode: Literal["full", "rti"] = "full"
-    predictions: Literal["same_tick", "previous_tick"] = "same_tick"
+    predictions: Literal["same_tick", "previous_tick"] = "previous_tick"
     prediction_wait_s: float = 1.0
     slow_tick_warn_s: float = 1.0
     solve_off_loop: bool = True

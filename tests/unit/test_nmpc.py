@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -302,3 +303,63 @@ def test_mode_is_chosen_per_controller_or_per_step(model: UnicycleModel) -> None
         NmpcParams(mode="fast")  # type: ignore[arg-type]
     with pytest.raises(ControlError):
         NmpcParams(rti_min_clearance_m=0.1, safety_margin_m=0.05)
+
+
+def test_slots_are_chosen_stage_by_stage_when_neighbours_outnumber_them(model: UnicycleModel) -> None:
+    """One slot, two neighbours: the early stages' slot holds the one near the start of the horizon, the late
+    stages' the one near its end (one slot for the whole horizon would leave one of them unseen)."""
+    c = Nmpc(model, params=NmpcParams(max_neighbours=1))
+    c.set_path([[0.0, 0.0], [4.0, 0.0]])
+    n = c.horizon_steps
+    est = np.column_stack([np.linspace(0.0, 1.5, n + 1), np.zeros(n + 1)])  # driving east at 0.5 m/s
+    early = NeighbourPrediction(robot_id="early", xy_m=np.array([[0.3, 0.6]]))
+    late = NeighbourPrediction(robot_id="late", xy_m=np.array([[1.4, 0.6]]))
+    pr = c.prepare(0.0, 0.0, 0.0, neighbours=[early, late], slot_ref_xy_m=est)
+    assert set(pr.neighbours_used) == {"early", "late"}
+    assert np.allclose(pr.nb_xy[0, 0], (0.3, 0.6)) and np.allclose(pr.nb_xy[0, n - 1], (1.4, 0.6))
+    assert pr.cand_in_slot is not None and pr.cand_in_slot.any(axis=1).all()
+
+
+def _drive(c: Nmpc, nbs: list[NeighbourPrediction], ticks: int) -> tuple[dict[str, float], list[Any]]:
+    x, y, th = 0.0, 0.0, 0.0
+    dmin = {nb.robot_id: math.inf for nb in nbs}
+    results = []
+    for _ in range(ticks):
+        r = c.step(x, y, th, neighbours=nbs)
+        results.append(r)
+        x, y, th = (float(v) for v in r.predicted_states[1, :3])
+        for nb in nbs:
+            dmin[nb.robot_id] = min(dmin[nb.robot_id], math.hypot(x - nb.xy_m[0, 0], y - nb.xy_m[0, 1]))
+    return dmin, results
+
+
+def test_a_neighbour_without_a_slot_is_kept_beyond_delta(model: UnicycleModel) -> None:
+    """One slot, a neighbour on the path and one beside the way around it: the first solution of some tick
+    swerves towards the one without a slot, the slots are chosen again along it, and neither comes within δ."""
+    p = NmpcParams(max_neighbours=1)
+    c = Nmpc(model, params=p)
+    c.set_path([[0.0, 0.0], [3.0, 0.0]])
+    nbs = [NeighbourPrediction(robot_id="A", xy_m=np.array([[1.2, 0.02]])),
+           NeighbourPrediction(robot_id="B", xy_m=np.array([[1.2, -0.75]]))]
+    dmin, results = _drive(c, nbs, 80)
+    assert any(r.slots_rechosen for r in results)
+    assert min(dmin.values()) >= p.delta_m, dmin
+    assert all(r.unseen_min_m >= p.delta_m - 1e-3 for r in results if r.ok)
+
+
+def test_more_neighbours_within_delta_than_slots_brake(model: UnicycleModel) -> None:
+    """One slot, three neighbours around the way ahead: every choice of the slot gives a solution that runs into
+    one without a slot, so the robot brakes (typed status, the reason names them) and comes within δ of none."""
+    p = NmpcParams(max_neighbours=1)
+    c = Nmpc(model, params=p)
+    c.set_path([[0.0, 0.0], [3.0, 0.0]])
+    nbs = [NeighbourPrediction(robot_id=rid, xy_m=np.array([xy]))
+           for rid, xy in (("A", (0.75, 0.0)), ("B", (0.45, 0.55)), ("C", (0.45, -0.55)))]
+    dmin, results = _drive(c, nbs, 20)
+    assert results[0].status is NmpcStatus.FAILED_BRAKING and "neighbours within reach for 1 slots" in \
+        results[0].message
+    assert min(dmin.values()) >= p.delta_m, dmin
+    three = Nmpc(model, params=NmpcParams(max_neighbours=3))
+    three.set_path([[0.0, 0.0], [3.0, 0.0]])
+    r = three.step(0.0, 0.0, 0.0, neighbours=nbs)
+    assert r.ok and not r.slots_rechosen and r.unseen_min_m == math.inf  # every neighbour has a slot

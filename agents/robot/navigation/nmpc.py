@@ -32,8 +32,8 @@ from __future__ import annotations
 import enum
 import math
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import casadi as ca
@@ -59,6 +59,9 @@ FAR_M = 10.0
 #: A real-time iteration whose QP solution violates the QP's own constraints by more is taken as failed
 #: (hpipm runs to 1e-5 absolute residuals; an infeasible or unfinished QP is far above this).
 RTI_QP_FEAS_TOL = 1e-4
+#: A neighbour without a slot closer than δ + margin − this to a solution makes ``Nmpc.step`` choose the slots again
+#: (the solver's own tolerance on the slotted constraints is far below it).
+UNSEEN_TOL_M = 1e-3
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -201,6 +204,11 @@ class NmpcResult:
     message: str = ""
     mode: NmpcMode = "full"
     rti_fallback: str = ""
+    # More neighbours within the radius than slots: the closest any of them without a slot at a stage comes to
+    # this solution's position at that stage (inf when every neighbour had a slot at every stage), and whether
+    # the slots were chosen again along a first solution that came within δ + margin of one without a slot.
+    unseen_min_m: float = math.inf
+    slots_rechosen: bool = False
 
     @property
     def ok(self) -> bool:
@@ -219,6 +227,11 @@ class Prepared:
     s_m: float
     d_m: float
     xy_m: FloatArray
+    # Every neighbour within the radius (when there are more of them than slots): ids, positions for k = 1..N
+    # (C, N, 2) and whether each holds a slot at each stage (C, N) — what ``Nmpc.step`` checks a solution against.
+    cand_ids: tuple[str, ...] = ()
+    cand_xy: FloatArray | None = None
+    cand_in_slot: NDArray[np.bool_] | None = None
 
 
 @dataclass
@@ -316,6 +329,16 @@ class _Built:
 _BUILT: dict[tuple[type, NmpcParams], _Built] = {}
 
 
+@dataclass(frozen=True, kw_only=True)
+class _Slots:
+    """How ``Nmpc._neighbour_params`` filled the slots (see ``Prepared`` for the candidate fields)."""
+
+    used: tuple[str, ...]
+    cand_ids: tuple[str, ...] = ()
+    cand_xy: FloatArray | None = None
+    in_slot: NDArray[np.bool_] | None = None
+
+
 def _built_for(model: UnicycleModel, params: NmpcParams) -> _Built:
     key = (type(model), params)
     try:
@@ -367,6 +390,7 @@ class Nmpc:
         self._est_idx = lay.x_idx[np.r_[2 : self._n + 1, self._n], 0:2]
         self._theta1_idx = int(lay.x_idx[1, 2])
         self._k1 = np.arange(1, self._n + 1)
+        self._k0 = np.arange(self._n)
 
     # ------------------------------------------------------------------ build
     def _make_solver(self, name: str) -> ca.Function:
@@ -499,16 +523,64 @@ class Nmpc:
             return self._brake(bad, 0.0, solver or p.solver, {}, "non-finite posture", math.nan,
                                math.nan, math.nan, ())
         t0 = time.perf_counter()
+        before = (self._seg, self._u_prev.copy(), self._w_warm, self._lam_g_warm, self._lam_x_warm)
         pr = self.prepare(x_m, y_m, yaw_rad, neighbours=neighbours)
+        res = self._solve_prepared(pr, t0, mode or p.mode, solver or p.solver)
+        keep, delta = p.delta_m + p.safety_margin_m, p.delta_m
+        unseen, gap = self._unseen(pr, res)
+        if gap(keep) >= -UNSEEN_TOL_M:
+            return replace(res, unseen_min_m=unseen) if math.isfinite(unseen) else res
+        # A neighbour without a slot at some stage is within δ + margin of this solution: choose the slots again,
+        # stage by stage, along this solution, and solve once more from the same state (the warm start, the
+        # previous input and the segment as they were before this tick).
+        first = (self._seg, self._u_prev.copy(), self._w_warm, self._lam_g_warm, self._lam_x_warm)
+        self._seg, self._u_prev, self._w_warm, self._lam_g_warm, self._lam_x_warm = before
+        pr2 = self.prepare(x_m, y_m, yaw_rad, neighbours=neighbours, slot_ref_xy_m=res.predicted_states[:, :2])
+        res2 = self._solve_prepared(pr2, t0, mode or p.mode, solver or p.solver)
+        unseen2, gap2 = self._unseen(pr2, res2)
+        if res2.ok and gap2(keep) >= gap(keep):
+            best, best_unseen, best_gap = res2, unseen2, gap2
+        else:  # the first solution comes less close: keep it (and the controller's state after it)
+            self._seg, self._u_prev, self._w_warm, self._lam_g_warm, self._lam_x_warm = first
+            best, best_unseen, best_gap = res, unseen, gap
+        if best_gap(delta) < -UNSEEN_TOL_M:
+            # More neighbours within reach than slots, and each choice of slots leaves one that the solution
+            # takes within δ (or closer than it is now, if it is within δ already): brake.
+            self._seg, self._u_prev, self._w_warm, self._lam_g_warm, self._lam_x_warm = before
+            miss = sorted({pr.cand_ids[i] for i in np.flatnonzero(~pr.cand_in_slot.all(axis=1))}) \
+                if pr.cand_in_slot is not None else []
+            assert self._path is not None
+            return replace(self._brake(pr.x_init, time.perf_counter() - t0, best.solver, {},
+                                       f"{len(pr.cand_ids)} neighbours within reach for {self._m} slots: every "
+                                       f"choice comes within delta of one without a slot ({', '.join(miss)})",
+                                       self._path.remaining(self._seg, pr.xy_m), pr.s_m, pr.d_m,
+                                       pr.neighbours_used),
+                           unseen_min_m=best_unseen, slots_rechosen=True)
+        return replace(best, unseen_min_m=best_unseen, slots_rechosen=True, solve_time_s=time.perf_counter() - t0)
+
+    def _solve_prepared(self, pr: Prepared, t0: float, mode: NmpcMode, solver: str) -> NmpcResult:
         fallback_reason = ""
-        if (mode or p.mode) == "rti":
+        if mode == "rti":
             if self._w_warm is None:
                 fallback_reason = "no previous solution"
             else:
                 res, fallback_reason = self._step_rti(pr, t0)
                 if res is not None:
                     return res
-        return self._step_full(pr, t0, solver or p.solver, fallback_reason)
+        return self._step_full(pr, t0, solver, fallback_reason)
+
+    def _unseen(self, pr: Prepared, res: NmpcResult) -> tuple[float, Callable[[float], float]]:
+        """How close ``res`` comes to the neighbours without a slot: the least distance at any stage where one had
+        no slot (inf if none), and ``gap(r)``: the least of that distance minus ``min(r, where the neighbour is
+        now)`` — negative when the solution takes one within ``r`` of it (or, already within ``r``, closer)."""
+        if pr.cand_xy is None or pr.cand_in_slot is None or not res.ok:
+            return math.inf, lambda r: math.inf
+        pred = res.predicted_states[1 : self._n + 1, :2]
+        cand = pr.cand_xy
+        d = np.hypot(cand[:, :, 0] - pred[None, :, 0], cand[:, :, 1] - pred[None, :, 1])
+        d[pr.cand_in_slot] = math.inf
+        now = np.hypot(cand[:, 0, 0] - pr.xy_m[0], cand[:, 0, 1] - pr.xy_m[1])[:, None]
+        return float(np.min(d)), lambda r: float(np.min(d - np.minimum(r, now)))
 
     def _step_full(self, pr: Prepared, t0: float, name: str, rti_fallback: str) -> NmpcResult:
         p, path = self.params, self._path
@@ -621,11 +693,13 @@ class Nmpc:
         *,
         neighbours: Sequence[NeighbourPrediction] = (),
         estimate_xy_m: FloatArray | None = None,
+        slot_ref_xy_m: FloatArray | None = None,
     ) -> Prepared:
         """Step B: path coordinates, per-stage segments and v_D, neighbour slots -> the parameter vector.
 
         Advances the active segment. The stage segments come from ``estimate_xy_m`` (a previous
-        prediction, (N+1, 2)) if given, else from this controller's shifted last solution.
+        prediction, (N+1, 2)) if given, else from this controller's shifted last solution; the neighbour slots
+        are chosen along the same estimate, or along ``slot_ref_xy_m`` ((N+1, 2), this tick's positions) if given.
         Public so that a baseline can solve the very same problem.
         """
         if self._path is None:
@@ -666,9 +740,11 @@ class Nmpc:
         x_init = par[lay.x_init_offset :]
         x_init[:] = (x_m, y_m, th0, u_prev[0], u_prev[1])
         nb = par[lay.nb_offset : lay.x_init_offset].reshape(self._m, n, 2)
-        used = self._neighbour_params(xy0, neighbours, nb, est)
-        return Prepared(par=par, x_init=x_init, stage=stage, nb_xy=nb, neighbours_used=used, s_m=s0, d_m=d0,
-                        xy_m=xy0)
+        slot_ref = est if slot_ref_xy_m is None else np.asarray(slot_ref_xy_m, dtype=float)[: n + 1, :2]
+        slots = self._neighbour_params(xy0, neighbours, nb, slot_ref)
+        return Prepared(par=par, x_init=x_init, stage=stage, nb_xy=nb, neighbours_used=slots.used, s_m=s0,
+                        d_m=d0, xy_m=xy0, cand_ids=slots.cand_ids, cand_xy=slots.cand_xy,
+                        cand_in_slot=slots.in_slot)
 
     def note_applied(self, v_mps: float, omega_radps: float) -> None:
         """Tell the controller that a different command was applied (e.g. an override)."""
@@ -744,16 +820,19 @@ class Nmpc:
     def _neighbour_params(
         self, xy0: FloatArray, neighbours: Sequence[NeighbourPrediction], out: FloatArray,
         est: FloatArray | None = None,
-    ) -> tuple[str, ...]:
+    ) -> _Slots:
         """Fill ``out`` (max_neighbours, N, 2) with the neighbours' positions for k = 1..N (unused slots parked
-        far away); returns the ids used. Of the neighbours within ``neighbour_radius_m`` the slots go to the
-        nearest by *predicted* distance: the closest approach over the horizon between the neighbour's positions
-        and ``est`` (this robot's own estimate per stage, the shifted previous prediction), not by where they are
-        now — a robot that is farther now but heads for where I will be comes before one beside me that leaves."""
+        far away). Every neighbour within ``neighbour_radius_m`` is a candidate. With no more of them than slots,
+        each gets a slot for the whole horizon. With more, the slots are chosen *stage by stage*: at stage k the
+        ``max_neighbours`` candidates nearest to ``est[k]`` (this robot's estimate of where it will be: the
+        shifted previous prediction, or this tick's first solution) — a robot heading for where I will be comes
+        before one beside me that leaves, and three slots cover the three nearest at every stage, not the same
+        three for the whole horizon. ``Nmpc.step`` then checks the solution against every candidate."""
         n, m = self._n, self._m
-        cand = []
         radius = self.params.neighbour_radius_m
         x0, y0 = float(xy0[0]), float(xy0[1])
+        ids: list[str] = []
+        rows: list[FloatArray] = []
         for nb in neighbours:
             xy = np.asarray(nb.xy_m, dtype=float)
             if xy.ndim != 2 or xy.shape[0] == 0:
@@ -761,20 +840,26 @@ class Nmpc:
             xy = xy[min(max(int(nb.shift_steps), 0), len(xy) - 1) :, :2]
             dist = math.hypot(float(xy[0, 0]) - x0, float(xy[0, 1]) - y0)
             if dist <= radius and math.isfinite(float(xy.sum())):
-                stages = xy[1 : n + 1] if len(xy) > n else xy[np.minimum(self._k1, len(xy) - 1)]
-                closest = dist
-                if est is not None:
-                    closest = min(dist, float(np.min(np.hypot(stages[:, 0] - est[1:, 0], stages[:, 1] - est[1:, 1]))))
-                cand.append((closest, dist, nb.robot_id, stages))
-        cand.sort(key=lambda c: (c[0], c[1]))
-        used = []
-        for j in range(m):
-            if j < len(cand):
-                out[j] = cand[j][3]
-                used.append(cand[j][2])
-            else:
-                out[j] = (x0 + FAR_M, y0 + FAR_M)
-        return tuple(used)
+                ids.append(nb.robot_id)
+                rows.append(xy[1 : n + 1] if len(xy) > n else xy[np.minimum(self._k1, len(xy) - 1)])
+        out[:] = (x0 + FAR_M, y0 + FAR_M)
+        if not rows or m == 0:
+            return _Slots(used=())
+        cand = np.stack(rows)  # (C, N, 2)
+        ref = est[1 : n + 1] if est is not None else np.broadcast_to(xy0, (n, 2))
+        d = np.hypot(cand[:, :, 0] - ref[None, :, 0], cand[:, :, 1] - ref[None, :, 1])  # (C, N)
+        closest = np.minimum(d.min(axis=1), np.hypot(cand[:, 0, 0] - x0, cand[:, 0, 1] - y0))
+        if len(rows) <= m:
+            order = np.argsort(closest, kind="stable")
+            out[: len(rows)] = cand[order]
+            return _Slots(used=tuple(ids[i] for i in order))
+        pick = np.argsort(d, axis=0, kind="stable")[:m]  # (m, N): the candidate in slot j at stage k
+        out[:] = cand[pick, self._k0[None, :]]
+        in_slot = np.zeros(d.shape, dtype=bool)
+        in_slot[pick, self._k0[None, :]] = True
+        chosen = np.flatnonzero(in_slot.any(axis=1))
+        used = tuple(ids[i] for i in chosen[np.argsort(closest[chosen], kind="stable")])
+        return _Slots(used=used, cand_ids=tuple(ids), cand_xy=cand, in_slot=in_slot)
 
     def _brake(
         self, x_init: FloatArray, dt: float, name: str, stats: dict[str, Any], msg: str,
