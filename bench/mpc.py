@@ -433,7 +433,7 @@ def closed_loops(ctrls: dict[str, Controller], p: NmpcParams, m: int, ticks: int
             p50_ms=float(np.percentile(ms, 50)), p95_ms=float(np.percentile(ms, 95)), max_ms=float(np.max(ms)),
             cpu_p50_ms=float(np.percentile(np.array(r.cpu) * 1e3, 50)), min_distance_m=r.dmin, failures=r.failures,
             reached=bool(np.linalg.norm(r.q[:2] - PATH_R1[-1]) < 0.1),
-            rti_share=r.rti / ticks if name == "rti" else math.nan,
+            rti_share=r.rti / ticks if r.rti else math.nan,
         )
     return out
 

@@ -448,8 +448,10 @@ class Nmpc:
         p = self.params
         qp_opts = dict(p.rti_qp_options)
         if p.rti_qp_solver == "hpipm" and "hpipm" not in qp_opts:
-            # Absolute-residual speed mode with tolerances a real-time iteration needs (not 1e-8).
-            tol = 1e-5
+            # Absolute-residual speed mode with tolerances a real-time iteration needs (not 1e-8): 1e-4 (0.1 mm,
+            # the acceptance test's own RTI_QP_FEAS_TOL) is ~10 % faster than 1e-5 at the same acceptance share
+            # and closest approach (bench/mpc.py's scene, K = 30, 3 neighbours; NOTES.md).
+            tol = RTI_QP_FEAS_TOL
             qp_opts["hpipm"] = {"mode": "speed_abs", "res_g_max": tol, "res_b_max": tol, "res_d_max": tol,
                                 "res_m_max": tol}
         with BUILD_LOCK:
