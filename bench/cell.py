@@ -51,6 +51,7 @@ import time  # noqa: E402
 from dataclasses import asdict, dataclass, field  # noqa: E402
 from typing import Any  # noqa: E402
 
+from deploy.launcher import argv_of_pid, descendants  # noqa: E402
 from fabcore.scenario import load_scenario  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -100,11 +101,8 @@ def with_predictions(scenario: Path, mode: str, work: Path) -> Path:
 
 def _kind(pid: int) -> str | None:
     """The process kind of one of ``microfab run``'s children ('robot', 'plant', ...) from its command line."""
-    try:
-        args = [a.decode() for a in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0") if a]
-    except OSError:
-        return None
-    return args[args.index("deploy.cli") + 1] if "deploy.cli" in args[:-1] else None
+    args = argv_of_pid(pid)
+    return args[args.index("deploy.cli") + 1] if args and "deploy.cli" in args[:-1] else None
 
 
 def _cpu_s(pid: int) -> float | None:
@@ -147,11 +145,7 @@ class CpuSampler:
 
     def _run(self) -> None:
         while not self._stop.wait(self.period_s):
-            try:
-                kids = Path(f"/proc/{self.root}/task/{self.root}/children").read_text().split()
-            except OSError:
-                continue
-            for c in map(int, kids):
+            for c in descendants(self.root):  # the fork server's children too
                 kind, cpu = _kind(c), _cpu_s(c)
                 if kind is not None and cpu is not None:
                     self.last[c] = (kind, cpu)

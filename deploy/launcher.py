@@ -22,6 +22,11 @@ it, see ``bus.session.identity_from_args``).
 
 Children are spawned without ``preexec_fn`` (a fork of a threaded process may deadlock before exec): each
 child asks for SIGTERM on the launcher's death itself (``bus.runtime.die_with_parent``).
+
+``Launcher(..., fork_server=True)`` (``microfab run``) forks every ``python -m deploy.cli ...`` child from a warm
+fork server instead (deploy/forkserver.py: the imports every agent shares are done once), falling back to exec if
+the server cannot start or is lost. A forked child is a grandchild of the launcher, titled with the command line
+it stands for: ``cell_processes`` finds the cell's processes either way.
 """
 
 from __future__ import annotations
@@ -35,9 +40,11 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 from bus.protocol import MessageBus
 from bus.runtime import EXIT_CRASHED, PARENT_PID_ENV
+from deploy.forkserver import ForkServer, forkable
 from fabcore.errors import BusTimeout, LaunchError
 
 log = logging.getLogger("microfab.launcher")
@@ -62,10 +69,66 @@ def python_module_argv(*args: str) -> list[str]:
     return [sys.executable, "-m", "deploy.cli", *args]
 
 
+class ChildProcess(Protocol):
+    """What the launcher uses of a child: an ``asyncio.subprocess.Process`` or a ``forkserver.ForkedProcess``."""
+
+    @property
+    def pid(self) -> int: ...
+    @property
+    def returncode(self) -> int | None: ...
+    @property
+    def stdout(self) -> asyncio.StreamReader | None: ...
+    @property
+    def stderr(self) -> asyncio.StreamReader | None: ...
+    async def wait(self) -> int: ...
+
+
+def argv_of_pid(pid: int) -> list[str] | None:
+    """A process's command line as words: from ``/proc/<pid>/cmdline``, NUL-separated for an exec'd process, one
+    title with spaces for a forked one (``setproctitle``); None if it is gone."""
+    try:
+        raw = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return None
+    return " ".join(a.decode(errors="replace") for a in raw.split(b"\0") if a).split()
+
+
+def descendants(root: int) -> list[int]:
+    """Every live process below ``root`` (children, their children, ...), from ``/proc``."""
+    kids: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        kids.setdefault(ppid, []).append(int(d.name))
+    out, todo = [], [root]
+    while todo:
+        for c in kids.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return sorted(out)
+
+
+def cell_processes(root: int) -> dict[str, int]:
+    """The ``microfab`` processes below ``root`` (a ``microfab run``) by role: 'plant', 'router', 'blackboard',
+    'robot R1', 'order O1', ... (exec'd or forked alike)."""
+    roles = {}
+    for c in descendants(root):
+        args = argv_of_pid(c)
+        if not args or "deploy.cli" not in args[:-1]:
+            continue
+        role = args[args.index("deploy.cli") + 1]
+        roles[f"{role} {args[args.index('--id') + 1]}" if "--id" in args[:-1] else role] = c
+    return roles
+
+
 @dataclass
 class Running:
     spec: ProcSpec
-    proc: asyncio.subprocess.Process
+    proc: ChildProcess
     pumps: list[asyncio.Task[None]]
     restarts: int = 0
     exits: list[int] = field(default_factory=list)  # exit codes of the earlier, crashed incarnations
@@ -78,9 +141,11 @@ class Running:
 
 class Launcher:
     def __init__(self, bus: MessageBus | None, *, sink: Callable[[str], None] | None = None,
-                 secure: Path | None = None) -> None:
+                 secure: Path | None = None, fork_server: bool = False) -> None:
         self.bus = bus
         self.secure = secure
+        self._forks: ForkServer | None = ForkServer() if fork_server else None
+        self._forks_tried = False
         self.sink = sink or (lambda line: print(line, file=sys.stderr, flush=True))
         self.running: list[Running] = []
         self._stopping = False
@@ -99,16 +164,38 @@ class Launcher:
             argv += ["--secure", str(self.secure)]
         return argv
 
-    async def _spawn(self, spec: ProcSpec) -> tuple[asyncio.subprocess.Process, list[asyncio.Task[None]]]:
+    async def _fork_server(self) -> ForkServer | None:
+        """The fork server, started on first use; None without one (or if it could not start or was lost)."""
+        forks = self._forks
+        if forks is None:
+            return None
+        if not self._forks_tried:
+            self._forks_tried = True
+            try:
+                await forks.start(env={**os.environ, PARENT_PID_ENV: str(os.getpid())})
+            except OSError as err:
+                log.warning("no fork server (%s): starting every process by exec", err)
+        return forks if forks.alive else None
+
+    async def _spawn(self, spec: ProcSpec) -> tuple[ChildProcess, list[asyncio.Task[None]]]:
         env = {**os.environ, **spec.env, PARENT_PID_ENV: str(os.getpid())}
-        proc = await asyncio.create_subprocess_exec(
-            *self.argv_of(spec),
-            stdin=asyncio.subprocess.DEVNULL,
-            stdout=asyncio.subprocess.PIPE,
-            stderr=asyncio.subprocess.PIPE,
-            start_new_session=True,
-            env=env,
-        )
+        argv = self.argv_of(spec)
+        forks = await self._fork_server() if forkable(argv) else None
+        proc: ChildProcess | None = None
+        if forks is not None:
+            try:
+                proc = await forks.spawn(argv, env)
+            except OSError as err:
+                log.warning("%s: fork server: %s; starting it by exec", spec.name, err)
+        if proc is None:
+            proc = await asyncio.create_subprocess_exec(
+                *argv,
+                stdin=asyncio.subprocess.DEVNULL,
+                stdout=asyncio.subprocess.PIPE,
+                stderr=asyncio.subprocess.PIPE,
+                start_new_session=True,
+                env=env,
+            )
         assert proc.stdout is not None and proc.stderr is not None
         pumps = [
             asyncio.create_task(self._pump(spec.name, proc.stdout)),
@@ -200,6 +287,8 @@ class Launcher:
         await self._stop_group(users, grace_s)
         for r in infra:
             await self._stop_group([r], grace_s)
+        if self._forks is not None:
+            await self._forks.close()
         for run in self.running:
             for p in run.pumps:
                 with contextlib.suppress(Exception):

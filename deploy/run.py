@@ -63,6 +63,7 @@ class RunSettings:
     # for the scenario (host localhost) if it does not exist yet.
     secure: Path | None = None
     start_concurrency: int = 4  # agent processes started at once (each waited for by its liveliness token)
+    fork_server: bool = True  # fork the processes from a warm, pre-imported server (deploy/forkserver.py)
     restart_delay_s: float = 1.0  # a crashed process is started again after this long (wall time)
 
 
@@ -149,7 +150,7 @@ async def run_cell(settings: RunSettings) -> int:
     site = scenario.site
     scen = str(settings.scenario_path)
     common = ["--connect", endpoint, "--site", site]
-    launcher = Launcher(None, secure=settings.secure)
+    launcher = Launcher(None, secure=settings.secure, fork_server=settings.fork_server)
     run_dir = RunDir(out)
     if not settings.resume:
         # A fresh blackboard: an earlier run's records in the same folder would be taken for this run's.

@@ -17,6 +17,7 @@ import pytest
 from bus.bridge import Bus
 from bus.messages import TaskRecord
 from bus.session import BusSettings
+from deploy.launcher import cell_processes
 from fabcore.scenario import load_scenario
 from tests.conftest import REPO, free_port, run
 
@@ -83,20 +84,8 @@ def test_over_budget_order_fails_with_a_clear_reason(tmp_path: Path) -> None:
 
 
 def _children(pid: int) -> dict[str, int]:
-    """Launched processes of a `microfab run` by their CLI role (e.g. 'robot R2')."""
-    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout.split()
-    roles = {}
-    for c in out:
-        try:
-            argv = Path(f"/proc/{c}/cmdline").read_bytes().split(b"\0")
-        except FileNotFoundError:
-            continue
-        args = [a.decode() for a in argv if a]
-        if "deploy.cli" not in args:
-            continue
-        role = args[args.index("deploy.cli") + 1]
-        roles[f"{role} {args[args.index('--id') + 1]}" if "--id" in args else role] = int(c)
-    return roles
+    """Launched processes of a `microfab run` by their CLI role (e.g. 'robot R2'), exec'd or forked."""
+    return cell_processes(pid)
 
 
 @pytest.mark.timeout(960)  # up to 300 s to the kill, then the run's 600 s

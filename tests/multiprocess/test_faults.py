@@ -39,6 +39,7 @@ from bus.bridge import Bus
 from bus.messages import AgentEvent, OrderState, RobotState, TaskRecord
 from bus.session import BusSettings
 from deploy.invariants import check_run
+from deploy.launcher import cell_processes
 from fabcore.scenario import load_scenario
 from tests.conftest import REPO, free_port, run
 
@@ -94,18 +95,7 @@ def cut_off_ends_s(log: Log, out: Path, err: str, tick_s: float) -> list[float]:
 
 def children(pid: int) -> dict[str, int]:
     """The run's processes by role: 'plant', 'router', 'blackboard', 'robot R1', 'order O1', ..."""
-    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout.split()
-    roles = {}
-    for c in out:
-        try:
-            args = [a.decode() for a in Path(f"/proc/{c}/cmdline").read_bytes().split(b"\0") if a]
-        except FileNotFoundError:
-            continue
-        if "deploy.cli" not in args:
-            continue
-        role = args[args.index("deploy.cli") + 1]
-        roles[f"{role} {args[args.index('--id') + 1]}" if "--id" in args else role] = int(c)
-    return roles
+    return cell_processes(pid)
 
 
 async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, log: Log,
