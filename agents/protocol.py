@@ -151,6 +151,11 @@ class Auctioneer:
                 if after_decline is not None:
                     await after_decline(bid.bidder, reason)
             reasons = failures + refusals or ["no bidder answered"]
+            if all_busy(reasons):
+                # Every able bidder answered "queue full": another round in the same held tick would hear the
+                # same (a queue drains only as simulated time passes); the caller retries in simulated time.
+                # Before, the 20 rounds of 0.2 s of wall time each held the lock-step clock for 4 s per try.
+                raise AuctionBusy(f"{announce.task.task_id}: every able {self.kind} is busy ({'; '.join(reasons)})")
             await pause(self.params.retry_pause_s)
         text = (f"{announce.task.task_id}: no {self.kind} accepted after {self.params.max_rounds} rounds "
                 f"({'; '.join(reasons)})")
@@ -165,6 +170,12 @@ def is_busy(reasons: list[str]) -> bool:
     open_ = [r for r in reasons if not any(u in r for u in UNABLE)]
     return bool(open_) and all(BUSY in r or r.endswith("no answer to the award") or r == "no bidder answered"
                                for r in open_)
+
+
+def all_busy(reasons: list[str]) -> bool:
+    """True when every bidder that could do the task answered that its queue is full (none silent, none declined)."""
+    open_ = [r for r in reasons if not any(u in r for u in UNABLE)]
+    return bool(open_) and all(BUSY in r for r in open_)
 
 
 BidFn = Callable[[Announce], Awaitable[BidReply]]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
 
 import pytest
@@ -18,7 +18,7 @@ from agents.protocol import OVER_BUDGET, Auctioneer, AuctionParams, Bidder, is_b
 from bus.memory import MemoryBus, MemoryNetwork
 from bus.messages import Announce, AwardMsg, AwardReply, BidReply, TaskRecord
 from bus.protocol import MessageBus
-from fabcore.errors import AuctionError
+from fabcore.errors import AuctionBusy, AuctionError
 from tests.conftest import peer_pair, run
 
 pair = peer_pair
@@ -184,6 +184,32 @@ def test_zero_bidders_raise_after_max_rounds() -> None:
             assert rec.pauses == [PARAMS.retry_pause_s] * 3
 
     run(main(), 60)
+
+
+def test_every_able_bidder_busy_ends_the_auction_after_one_round_without_pausing() -> None:
+    """A full queue drains only as simulated time passes, and the auctioneer holds the lock-step clock: another
+    round would hear "queue full" again after a pause of wall time. AuctionBusy at once (the order retries in
+    simulated time); the bidder that can never do the task neither helps nor vetoes."""
+    robots = [FakeRobot("R1", None), FakeRobot("R2", None)]
+    for r in robots:
+        r.on_bid = _refusing(r, "queue full (2 tasks)")  # type: ignore[method-assign]
+    robots.append(FakeRobot("R3", None))
+    robots[2].on_bid = _refusing(robots[2], "not a transport task")  # type: ignore[method-assign]
+
+    async def check(auc: Auctioneer, rec: Recorder) -> None:
+        with pytest.raises(AuctionBusy, match=r"every able robot is busy .*R1: queue full"):
+            await auc.run(announce(), max_cost=10.0, sleep=rec.sleep)
+        assert rec.pauses == [] and [r.announces for r in robots] == [1, 1, 1]
+
+    auction(robots, check)
+
+
+def _refusing(robot: FakeRobot, reason: str) -> Callable[[Announce], Awaitable[BidReply]]:
+    async def on_bid(ann: Announce) -> BidReply:
+        robot.announces += 1
+        return BidReply(auction_id=ann.auction_id, bidder=robot.agent_id, reason=reason)
+
+    return on_bid
 
 
 def test_refusals_and_declines_are_the_reasons_after_max_rounds() -> None:
