@@ -39,7 +39,7 @@ KNOWN_FAILURES: dict[int, str] = {}
 
 # CI runs the first CI_CASES of the 30 (its time budget: each case takes minutes on 2 cores); all 30 run with
 # MICROFAB_PROPERTY_ALL=1 (the soak: about an hour).
-CI_CASES = 1
+CI_CASES = 10
 ALL_CASES = os.environ.get("MICROFAB_PROPERTY_ALL") == "1"
 SLOW_CASES = [
     pytest.param(fixed_case(i), id=f"case{i}-{_id(fixed_case(i))}",
