@@ -320,7 +320,7 @@ def _run(args: argparse.Namespace) -> int:
         realtime=args.realtime, port=args.port, max_rtf=args.max_rtf, max_sim_s=args.max_sim_s,
         max_wall_s=args.max_wall_s, seed=args.seed, record_video=args.record,
         agent_log_level=args.agent_log_level, resume=args.resume, restart_delay_s=args.restart_delay_s,
-        view_port=args.view, secure=args.secure,
+        view_port=args.view, secure=args.secure, fork_server=not args.no_fork_server,
     )
     # A stopped run still stops its processes (one shared grace period each for users and infrastructure) and
     # writes its report before the watchdog would exit hard; it exits non-zero.
@@ -353,6 +353,8 @@ def build_subcommands(sub: argparse._SubParsersAction) -> None:
                         "for this scenario if absent)")
     p.add_argument("--resume", action="store_true",
                    help="keep the blackboard of an earlier run in --out (default: every run starts from a fresh one)")
+    p.add_argument("--no-fork-server", action="store_true",
+                   help="start every process by exec (default: forked from a warm, pre-imported server)")
     p.add_argument("--log-level", default="INFO")
     p.add_argument("--agent-log-level", default="INFO", help="log level of the machine and robot processes")
     p.set_defaults(func=_run, proc="run")
