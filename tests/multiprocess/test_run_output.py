@@ -25,7 +25,9 @@ def test_a_run_into_a_pipe_prints_plain_progress_lines_and_the_summary_table(tmp
     out_dir = tmp_path / "paper"
     proc = subprocess.run([sys.executable, "-m", "deploy.cli", "run", str(REPO / "scenarios" / "paper.toml"),
                            "--out", str(out_dir), "--port", str(free_port()), "--max-sim-s", "12",
-                           "--agent-log-level", "WARNING"],
+                           # at most 1.5x real time: 12 s simulated last 8 s of wall time or more, so the progress
+                           # line (every 5 s of wall time) comes however fast the machine is
+                           "--max-rtf", "1.5", "--agent-log-level", "WARNING"],
                           cwd=REPO, capture_output=True, text=True, timeout=540)
     tail = f"stdout:\n{proc.stdout[-3000:]}\nstderr:\n{proc.stderr[-4000:]}"
     assert proc.returncode == 1, tail  # the simulated-time limit: the order is not done
