@@ -100,6 +100,7 @@ def _reap(sock: socket.socket) -> None:
 
 
 def _fork_one(sock: socket.socket, msg: bytes, fds: list[int], own: tuple[int, int]) -> None:
+    req: Any = None
     try:
         req = json.loads(msg)
         rid, argv, env = int(req["id"]), [str(a) for a in req["argv"]], {str(k): str(v) for k, v in req["env"].items()}
