@@ -167,14 +167,19 @@ class Auctioneer:
 def is_busy(reasons: list[str]) -> bool:
     """True when the last round failed only for reasons that may pass: some able bidder was busy or silent,
     and every other bidder is one that can never do the task."""
-    open_ = [r for r in reasons if not any(u in r for u in UNABLE)]
+    open_ = _able(reasons)
     return bool(open_) and all(BUSY in r or r.endswith("no answer to the award") or r == "no bidder answered"
                                for r in open_)
 
 
+def _able(reasons: list[str]) -> list[str]:
+    """The reasons of the bidders that could do the task (the others neither help nor veto a retry)."""
+    return [r for r in reasons if not any(u in r for u in UNABLE)]
+
+
 def all_busy(reasons: list[str]) -> bool:
     """True when every bidder that could do the task answered that its queue is full (none silent, none declined)."""
-    open_ = [r for r in reasons if not any(u in r for u in UNABLE)]
+    open_ = _able(reasons)
     return bool(open_) and all(BUSY in r for r in open_)
 
 

@@ -330,6 +330,15 @@ _BUILT: dict[tuple[type, NmpcParams], _Built] = {}
 
 
 @dataclass(frozen=True, kw_only=True)
+class _State:
+    seg: int
+    u_prev: FloatArray
+    w_warm: FloatArray | None
+    lam_g_warm: FloatArray | None
+    lam_x_warm: FloatArray | None
+
+
+@dataclass(frozen=True, kw_only=True)
 class _Slots:
     """How ``Nmpc._neighbour_params`` filled the slots (see ``Prepared`` for the candidate fields)."""
 
@@ -525,7 +534,7 @@ class Nmpc:
             return self._brake(bad, 0.0, solver or p.solver, {}, "non-finite posture", math.nan,
                                math.nan, math.nan, ())
         t0 = time.perf_counter()
-        before = (self._seg, self._u_prev.copy(), self._w_warm, self._lam_g_warm, self._lam_x_warm)
+        before = self._state()
         pr = self.prepare(x_m, y_m, yaw_rad, neighbours=neighbours)
         res = self._solve_prepared(pr, t0, mode or p.mode, solver or p.solver)
         keep, delta = p.delta_m + p.safety_margin_m, p.delta_m
@@ -535,20 +544,20 @@ class Nmpc:
         # A neighbour without a slot at some stage is within δ + margin of this solution: choose the slots again,
         # stage by stage, along this solution, and solve once more from the same state (the warm start, the
         # previous input and the segment as they were before this tick).
-        first = (self._seg, self._u_prev.copy(), self._w_warm, self._lam_g_warm, self._lam_x_warm)
-        self._seg, self._u_prev, self._w_warm, self._lam_g_warm, self._lam_x_warm = before
+        first = self._state()
+        self._restore(before)
         pr2 = self.prepare(x_m, y_m, yaw_rad, neighbours=neighbours, slot_ref_xy_m=res.predicted_states[:, :2])
         res2 = self._solve_prepared(pr2, t0, mode or p.mode, solver or p.solver)
         unseen2, gap2 = self._unseen(pr2, res2)
         if res2.ok and gap2(keep) >= gap(keep):
             best, best_unseen, best_gap = res2, unseen2, gap2
         else:  # the first solution comes less close: keep it (and the controller's state after it)
-            self._seg, self._u_prev, self._w_warm, self._lam_g_warm, self._lam_x_warm = first
+            self._restore(first)
             best, best_unseen, best_gap = res, unseen, gap
         if best_gap(delta) < -UNSEEN_TOL_M:
             # More neighbours within reach than slots, and each choice of slots leaves one that the solution
             # takes within δ (or closer than it is now, if it is within δ already): brake.
-            self._seg, self._u_prev, self._w_warm, self._lam_g_warm, self._lam_x_warm = before
+            self._restore(before)
             miss = sorted({pr.cand_ids[i] for i in np.flatnonzero(~pr.cand_in_slot.all(axis=1))}) \
                 if pr.cand_in_slot is not None else []
             assert self._path is not None
@@ -559,6 +568,15 @@ class Nmpc:
                                        pr.neighbours_used),
                            unseen_min_m=best_unseen, slots_rechosen=True)
         return replace(best, unseen_min_m=best_unseen, slots_rechosen=True, solve_time_s=time.perf_counter() - t0)
+
+    def _state(self) -> _State:
+        """What one tick changes in the controller (segment, previous input, warm start), to go back to."""
+        return _State(seg=self._seg, u_prev=self._u_prev.copy(), w_warm=self._w_warm, lam_g_warm=self._lam_g_warm,
+                      lam_x_warm=self._lam_x_warm)
+
+    def _restore(self, st: _State) -> None:
+        self._seg, self._u_prev, self._w_warm = st.seg, st.u_prev, st.w_warm
+        self._lam_g_warm, self._lam_x_warm = st.lam_g_warm, st.lam_x_warm
 
     def _solve_prepared(self, pr: Prepared, t0: float, mode: NmpcMode, solver: str) -> NmpcResult:
         fallback_reason = ""
