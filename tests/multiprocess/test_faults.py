@@ -40,6 +40,7 @@ from bus.messages import AgentEvent, OrderState, RobotState, TaskRecord
 from bus.session import BusSettings
 from deploy.invariants import check_run
 from deploy.launcher import cell_processes
+from fabcore.errors import BusTimeout
 from fabcore.scenario import load_scenario
 from tests.conftest import REPO, free_port, run
 
@@ -60,6 +61,11 @@ class Applied:
     t_sim_s: float
     wall_s: float
     back_after_s: float | None = None
+    run_over: bool = False  # the run ended before the victim was back (it had done its work already)
+
+
+class RunOver(Exception):
+    """The run's process ended while the test waited for something of it."""
 
 
 @dataclass
@@ -68,7 +74,8 @@ class Log:
     plant_cut_offs: list[AgentEvent] = field(default_factory=list)  # the plant's "plant_cut_off" events
 
     def __str__(self) -> str:
-        return "; ".join(f"{a.kind} {a.victim} at t={a.t_sim_s:.1f} s (back after {a.back_after_s} s)"
+        return "; ".join(f"{a.kind} {a.victim} at t={a.t_sim_s:.1f} s "
+                         + ("(the run ended before it was back)" if a.run_over else f"(back after {a.back_after_s} s)")
                          for a in self.applied) + "".join(
             f"; the plant held the clock {e.detail['held_wall_s']} s while cut off, until t={e.t_s:.1f} s"
             for e in self.plant_cut_offs)
@@ -139,8 +146,25 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
                 got = pred()
                 if got:
                     return got
+                if proc.poll() is not None:
+                    raise RunOver(f"{mode}: the run ended (exit code {proc.returncode}) while waiting for {what}")
                 await asyncio.sleep(0.1)
             raise AssertionError(f"{mode}: no {what} within {timeout_s} s (applied: {log})")
+
+        async def back_alive(key: str, timeout_s: float = 90.0) -> None:
+            """The victim's liveliness token is back; RunOver if the run ends first (a victim faulted just
+            before the last order was done: the run is over and checked, the victim is not waited for)."""
+            deadline = time.monotonic() + timeout_s
+            while True:
+                try:
+                    await bus.wait_alive([key], timeout_s=2.0)
+                    return
+                except BusTimeout:
+                    if proc.poll() is not None:
+                        raise RunOver(f"{mode}: the run ended before {key} was back") from None
+                    if time.monotonic() >= deadline:
+                        raise BusTimeout(f"{mode}: {key} not alive {timeout_s} s after the fault "
+                                         f"(applied: {log})") from None
 
         def carrying_robot() -> str | None:
             return next((r.assignee for r in records.values() if r.kind == "transport" and r.status == "picked_up"
@@ -153,10 +177,7 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
         def robot_on_a_dock() -> str | None:
             return next((rid for rid, st in sorted(robot_status.items()) if st in ("loading", "unloading")), None)
 
-        followers = [asyncio.create_task(follow_tasks()), asyncio.create_task(follow_clock()),
-                     asyncio.create_task(follow_robots()), asyncio.create_task(follow_plant_events())]
-        try:
-            await until(lambda: clock_t[0] >= not_before_sim_s, f"simulated time {not_before_sim_s} s")
+        async def apply_each() -> None:
             for kind in kinds:
                 on_dock = kind == "robot" and mode == "kill-restart-3s"
                 if on_dock:  # killed at once while it loads or unloads: its body stands on the dock
@@ -188,9 +209,19 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
                     os.kill(pid, signal.SIGKILL)
                     await until(lambda p=pid, v=victim: children(proc.pid).get(v) not in (None, p),
                                 f"{victim} restarted", 90.0)
-                await bus.wait_alive([alive_key], timeout_s=90.0)
+                await back_alive(alive_key)
                 a.back_after_s = round(time.monotonic() - a.wall_s, 1)
                 await asyncio.sleep(2.0)
+
+        followers = [asyncio.create_task(follow_tasks()), asyncio.create_task(follow_clock()),
+                     asyncio.create_task(follow_robots()), asyncio.create_task(follow_plant_events())]
+        try:
+            await until(lambda: clock_t[0] >= not_before_sim_s, f"simulated time {not_before_sim_s} s")
+            await apply_each()
+        except RunOver:
+            if not log.applied or log.applied[-1].back_after_s is not None:
+                raise  # the run ended before the next fault: what the test is about did not happen
+            log.applied[-1].run_over = True
         finally:
             for f in followers:
                 f.cancel()
@@ -213,8 +244,18 @@ def faulted_run(scen_path: Path, out: Path, mode: str, kinds: tuple[str, ...], *
         try:
             run(fault_every_kind(proc, port, mode, log, kinds, random.Random(seed),
                                  site=load_scenario(scen_path).site, not_before_sim_s=not_before_sim_s), bound_s)
-        finally:
-            _, err = proc.communicate(timeout=bound_s)
+        except BaseException:
+            # The faults did not all apply (a wait ran out): stop the run and show the tail of its log, which
+            # holds the victim's own lines, before the error propagates.
+            proc.send_signal(signal.SIGINT)
+            try:
+                _, err = proc.communicate(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                _, err = proc.communicate(timeout=30)
+            print(f"{log}\nMICROFAB_FAULT_SEED={seed}; the tail of the run's log:\n{err[-6000:]}")
+            raise
+        _, err = proc.communicate(timeout=bound_s)
     finally:
         if proc.poll() is None:
             proc.kill()
