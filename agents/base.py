@@ -21,13 +21,14 @@ import contextlib
 import itertools
 import logging
 from collections.abc import AsyncIterator, Callable, Iterator
-from dataclasses import dataclass
+from contextlib import AbstractAsyncContextManager
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from blackboard.client import Blackboard
 from blackboard.scenario import ScenarioSource
 from bus.keys import alarm_due_us
-from bus.messages import AgentEvent
+from bus.messages import AgentEvent, Turn
 from bus.periodic import Changed
 from bus.protocol import LivelinessToken, MessageBus
 from bus.session import BusSettings
@@ -40,6 +41,7 @@ Kind = Literal["robot", "machine", "order"]
 SCENARIO_TIMEOUT_S = 30.0
 BRIDGE_MAX_S = 2.0  # wall time a bridge (SimClock.bridge) holds the clock at most
 HAND_OFF_S = 2.0  # wall time a writer holds the clock at most for its reader to take over (AgentContext.handing_off)
+TURN_WAIT_S = 30.0  # wall time a turn request waits for the plant's grant at most; then it goes on without one
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -102,11 +104,32 @@ class SimClock:
 
     @property
     def now_s(self) -> float:
+        self._take_arrived()
         return max(self._t_s, 0.0)
 
     @property
     def k(self) -> int:
+        self._take_arrived()
         return self._k
+
+    def _take_arrived(self) -> None:
+        """A clock sample already in the inbox counts before the loop has run ``run`` on it: what an agent reads
+        the time for (a record written in this tick, which came after this tick's clock) must see this tick."""
+        while (r := self._sub.pop_nowait()) is not None:
+            self._note(r.v.k, r.v.t_s, r.v.mode)
+
+    def _note(self, k: int, t_s: float, mode: str | None) -> None:
+        # Never a tick back (a robot's own posture may have moved its clock on first: ``advance``), except to a
+        # plant that started over.
+        if k >= self._k or k < self._k - 1:
+            self._t_s, self._k, self.mode = t_s, k, mode
+            self._ticked.notify()
+
+    def advance(self, k: int, t_s: float) -> None:
+        """Tick ``k`` has begun at ``t_s`` (a robot's own posture of it: the plant puts it before the clock
+        sample), so that the time the robot acts at is the tick it acts in."""
+        if k > self._k:
+            self._note(k, t_s, self.mode)
 
     @property
     def started(self) -> bool:
@@ -114,8 +137,7 @@ class SimClock:
 
     async def run(self) -> None:
         async for r in self._sub:
-            self._t_s, self._k, self.mode = r.v.t_s, r.v.k, r.v.mode
-            self._ticked.notify()
+            self._note(r.v.k, r.v.t_s, r.v.mode)
 
     async def wait_tick(self) -> None:
         """Until the next clock sample."""
@@ -191,6 +213,29 @@ class Hold:
                 token.undeclare()
 
 
+class Turns:
+    """The plant's grants (``Keys.turn``) as one subscription of the agent's, opened at the first request: a
+    future per pending request, resolved by the first grant naming it at or after the tick it was made."""
+
+    def __init__(self, bus: MessageBus) -> None:
+        self.bus = bus
+        self.pending: dict[str, tuple[int, asyncio.Future[None]]] = {}
+        self._task: asyncio.Task[None] | None = None
+
+    def expect(self, request: str, k: int) -> asyncio.Future[None]:
+        if self._task is None or self._task.done():
+            self._task = asyncio.get_running_loop().create_task(self._follow())
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self.pending[request] = (k, fut)
+        return fut
+
+    async def _follow(self) -> None:
+        async for r in self.bus.subscribe(self.bus.keys.turn(), Turn, mode="fifo"):
+            got = self.pending.get(r.v.request)
+            if got is not None and r.v.k >= got[0] and not got[1].done():
+                got[1].set_result(None)
+
+
 @dataclass
 class AgentContext:
     settings: AgentSettings
@@ -198,6 +243,7 @@ class AgentContext:
     bb: Blackboard
     scenario: Scenario
     clock: SimClock
+    _turns: Turns | None = field(default=None, init=False, repr=False)
 
     @property
     def source(self) -> str:
@@ -230,6 +276,46 @@ class AgentContext:
                 log.info("%s: no reader took %s over within %g s", self.source, seen_key, timeout_s)
         finally:
             watch.close()
+
+    @contextlib.asynccontextmanager
+    async def turn(self, what: str, *, idle: Callable[[], AbstractAsyncContextManager[None]] | None = None
+                   ) -> AsyncIterator[None]:
+        """Run the block as a negotiation of its own: lock-step, wait for the plant's grant of the turn request
+        ``what`` (``Keys.turn_request``: the negotiations of one tick run one at a time, in key order, once the
+        cell is quiet), then hold the clock while the block runs. ``idle`` lets go of what the caller holds
+        while it waits (the request holds the clock meanwhile). A grant not come within ``TURN_WAIT_S`` of wall
+        time (no lock-step plant: none will come) is not waited for longer: the block runs, a warning says so.
+        Not lock-step: the block runs at once, holding the clock."""
+        if self.clock.mode != "lockstep":
+            with self.hold("negotiation"):
+                yield
+            return
+        if self._turns is None:
+            self._turns = Turns(self.bus)
+        key = self.bus.keys.turn_request(self.settings.kind, self.settings.agent_id, what)
+        granted = self._turns.expect(key, self.clock.k)
+        request = self.bus.declare_token(key)
+        try:
+            async with idle() if idle is not None else contextlib.nullcontext():
+                try:
+                    async with asyncio.timeout(TURN_WAIT_S):
+                        await asyncio.shield(granted)
+                except TimeoutError:
+                    log.warning("%s: no grant of %s within %g s; going on without a turn", self.source, key,
+                                TURN_WAIT_S)
+            h = self.holder("granted")
+            h.acquire()
+        finally:
+            self._turns.pending.pop(key, None)
+            granted.cancel()
+            try:  # one loop pass later: the hold is on the wire first
+                asyncio.get_running_loop().call_soon(request.undeclare)
+            except RuntimeError:
+                request.undeclare()
+        try:
+            yield
+        finally:
+            h.release()
 
     @contextlib.contextmanager
     def hold(self, what: str) -> Iterator[None]:

@@ -260,9 +260,10 @@ class OrderAgent:
         with the bidders' reasons."""
         while True:
             try:
-                async with self._auction_lock:
-                    with self.ctx.hold(f"auction-{kind}"):  # a negotiation takes no simulated time
-                        return await self.auction(self.newest(rec.task_id), kind)
+                # A negotiation takes no simulated time, and those of one tick run one at a time in a fixed order
+                # (the plant's turns): a bidder prices each on what the ones before it awarded, on any machine.
+                async with self.ctx.turn(rec.task_id, idle=_waiting), self._auction_lock:
+                    return await self.auction(self.newest(rec.task_id), kind)
             except AuctionBusy as err:
                 if self.ctx.clock.now_s >= self.spec.due_s:
                     raise AuctionError(f"{err} — still busy at the due date {self.spec.due_s:g} s") from None

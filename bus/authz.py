@@ -146,7 +146,7 @@ def rights_for(p: Principal, k: Keys) -> Rights:
             query=(*acked, *negotiation), liveliness_token=(k.alive("order", p.id), _holds(k, "order", p.id)),
             acked_put=(str(k.all_tasks()), str(k.state("order", p.id))), read_keys=reads, read_queries=read_queries)
     if p.role == "plant":
-        return Rights(put=(str(k.all_robots("posture")), str(k.clock()), k.events(PLANT_EVENTS_SOURCE)),
+        return Rights(put=(str(k.all_robots("posture")), str(k.clock()), str(k.turn()), k.events(PLANT_EVENTS_SOURCE)),
                       liveliness_token=(k.alive("plant", "plant"),), read_keys=reads, read_queries=read_queries)
     if p.role == "blackboard":
         # It re-publishes what it commits through the acknowledged put, and nothing else: the keys some role
@@ -256,7 +256,7 @@ def payload_matches_key(key: str, msg: BaseModel, *, strict: bool = True) -> str
             return differs("source", msg.source)
         if isinstance(msg, (ContactEvent, RobotDropped)):
             return None if ident == PLANT_EVENTS_SOURCE else f"{msg.kind} events come from the plant only"
-    if parsed.kind in ("scenario", "clock") or not strict:
+    if parsed.kind in ("scenario", "clock", "turn") or not strict:
         return None
     return f"{type(msg).__name__} is not a value of {key!r}"
 

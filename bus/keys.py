@@ -18,6 +18,7 @@ Layout::
 
     fab/<site>/scenario                          stored   the scenario (layout, agents)
     fab/<site>/clock                             stream   plant tick
+    fab/<site>/turn                              stream   plant -> the agent whose turn it is (lock-step)
     fab/<site>/robot/<id>/posture                stored   plant -> everyone
     fab/<site>/robot/<id>/cmd                    stream   robot -> plant
     fab/<site>/robot/<id>/{path,trajectory,prediction,state}   stored
@@ -61,6 +62,7 @@ from bus.messages import (
     RobotState,
     TaskRecord,
     TrajectoryMsg,
+    Turn,
     key_spec,
 )
 from fabcore.errors import KeyExprError
@@ -133,6 +135,8 @@ def check_id(what: str, value: str) -> str:
 
 
 _ALARM = re.compile(r"/hold/[^/]+/[^/]+/at-([0-9]+)-[0-9]+$")
+_TURN = re.compile(r"/hold/[^/]+/[^/]+/turn-[A-Za-z0-9_-]+$")
+TURN_WHAT_MAX = 59  # the hold chunk ``turn-<what>`` is an id (64 characters at most)
 
 
 def alarm_due_s(key: str) -> float | None:
@@ -140,6 +144,11 @@ def alarm_due_s(key: str) -> float | None:
     conversion both the sleeper and the plant use, so that they agree to the last bit on when it is due."""
     m = _ALARM.search(key)
     return int(m.group(1)) / 1e6 if m else None
+
+
+def is_turn(key: str) -> bool:
+    """True for a turn request (``Keys.turn_request``): a hold the plant grants, one at a time."""
+    return _TURN.search(key) is not None
 
 
 def alarm_due_us(t_s: float) -> int:
@@ -150,7 +159,7 @@ def alarm_due_us(t_s: float) -> int:
 
 @dataclass(frozen=True, slots=True)
 class ParsedKey:
-    """A key split into its parts: ``kind`` (robot, machine, order, task, scenario, clock, events,
+    """A key split into its parts: ``kind`` (robot, machine, order, task, scenario, clock, turn, events,
     alive, blackboard), ``entity`` (an id or None) and ``leaf`` (posture, state, … or None)."""
 
     kind: str
@@ -182,6 +191,10 @@ class Keys:
 
     def clock(self) -> Key[Clock]:
         return Key(f"{self.prefix}/clock", Clock)
+
+    def turn(self) -> Key[Turn]:
+        """The lock-step plant's grant of a turn (``turn_request``)."""
+        return Key(f"{self.prefix}/turn", Turn)
 
     def robot(self, robot_id: str, leaf: str) -> str:
         """Any robot key by its leaf, untyped (the leaf is only known at run time); prefer
@@ -342,6 +355,16 @@ class Keys:
             raise KeyExprError(f"an alarm's due time and serial are >= 0, got {due_us}, {serial}")
         return self.hold(kind, entity_id, f"at-{due_us}-{serial}")
 
+    def turn_request(self, kind: str, entity_id: str, what: str) -> str:
+        """A ``hold`` that asks the lock-step plant for a turn: it holds the clock like any hold, and once every
+        hold alive is a turn request, the plant grants the first of them in key order (``turn``), then the next
+        once the cell is quiet again — so the negotiations of one tick run one after another in an order that
+        does not depend on which agent got there first (a seeded run gives the same auctions on any machine).
+        ``what`` longer than an id allows is replaced by its digest (the order stays fixed, if not readable)."""
+        if len(what) > TURN_WHAT_MAX or not re.fullmatch(r"[A-Za-z0-9_-]+", what):
+            what = hashlib.blake2s(what.encode(), digest_size=8).hexdigest()
+        return self.hold(kind, entity_id, f"turn-{what}")
+
     def seen(self, kind: str, entity_id: str, task_id: str, status: str) -> str:
         """The ``hold`` an agent declares the moment it sees a record it waits for reach ``status`` (the other
         end of a hand-off: the writer keeps its own hold until this one is alive, ``AgentContext.handing_off``), so
@@ -396,7 +419,7 @@ def _parse(prefix: str, key: str) -> ParsedKey:
         raise KeyExprError(f"{key!r} is not under {prefix}/")
     parts = key[len(prefix) + 1 :].split("/")
     head = parts[0]
-    if head in ("scenario", "clock") and len(parts) == 1:
+    if head in ("scenario", "clock", "turn") and len(parts) == 1:
         return ParsedKey(head, None, None)
     if head in ("robot", "machine", "order") and len(parts) == 3:
         check_id(f"{head} id", parts[1])

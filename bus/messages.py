@@ -52,6 +52,15 @@ class Clock(Message):
     waiting_for: list[Id] = []
 
 
+class Turn(Message):
+    """The lock-step plant's grant: the turn request ``request`` (``Keys.turn_request``) may go on, at tick ``k``.
+    Granted again while it stays pending (a grant is a plain sample: one lost while a session reconnects must not
+    freeze the cell); the requester takes it once and ignores the repeats."""
+
+    k: int = Field(ge=0, description="tick index")
+    request: str
+
+
 class Posture(Message):
     """The 'global localisation system': the plant's measurement of one robot."""
 
@@ -431,6 +440,7 @@ NO_SPEC = KeySpec(None, False)
 KEY_SPECS: Mapping[tuple[str, str | None], KeySpec] = {
     ("scenario", None): KeySpec(Scenario, True),
     ("clock", None): KeySpec(Clock, False),
+    ("turn", None): KeySpec(Turn, False),
     ("robot", "posture"): KeySpec(Posture, True),
     ("robot", "cmd"): KeySpec(RobotCmd, False),
     ("robot", "path"): KeySpec(PathMsg, True),

@@ -35,8 +35,8 @@ from typing import TYPE_CHECKING, Literal, Protocol
 from blackboard.client import Blackboard
 from blackboard.scenario import ScenarioSource, load_scenario_for_process
 from bus.bridge import Bus
-from bus.keys import alarm_due_s
-from bus.messages import AgentEvent, Clock, ContactEvent, Posture, RobotCmd, RobotDropped
+from bus.keys import alarm_due_s, is_turn
+from bus.messages import AgentEvent, Clock, ContactEvent, Posture, RobotCmd, RobotDropped, Turn
 from bus.periodic import Changed, poll_until
 from bus.protocol import MessageBus
 from bus.samples import Received
@@ -54,6 +54,7 @@ Mode = Literal["lockstep", "realtime"]
 
 SCENARIO_TIMEOUT_S = 30.0
 GATE_POLL_S = 0.05  # lock-step: how often a tick still waiting looks for overdue robots
+TURN_REGRANT_S = 0.5  # wall time after which a grant still not taken is sent again (a sample may be lost)
 HOLD_MAX_S = 15.0  # wall time a hold (an agent's negotiation) may stop the lock-step clock at most
 PAUSE_S = 0.5  # the lock-step wait not polled for this long: the plant itself was paused, not the robots
 RESUME_WAIT_S = 5.0  # how long a starting plant waits for a blackboard to resume from
@@ -191,6 +192,8 @@ class PlantNode:
         self.holds: dict[str, float] = {}  # live hold tokens (agents negotiating) -> when first seen (wall)
         self.alarms: dict[str, float] = {}  # live alarm tokens (agents sleeping on simulated time) -> due (sim s)
         self._alarm_due_since: dict[str, float] = {}  # alarm -> when first seen due (wall)
+        self._granted: dict[str, float] = {}  # turn request -> when first granted (wall; its staleness counts from)
+        self._grant_sent: tuple[str, float] | None = None  # the last grant sent and when (wall)
         self._holds_gone: set[str] | None = None  # holds seen vanishing while the clock loop asks which are alive
         self.contacts = 0
         self.cut_off_since: float | None = None  # wall time since the plant sees no other agent (None: it does)
@@ -241,16 +244,18 @@ class PlantNode:
             self.holds.pop(key, None)
             self.alarms.pop(key, None)
             self._alarm_due_since.pop(key, None)
+            self._granted.pop(key, None)
         self._wake.notify()
 
     def _active_holds(self) -> list[str]:
         """The holds the clock waits for, and the alarms that are due (simulated time reached theirs; the sleeper
         has yet to wake): one older than ``HOLD_MAX_S`` (wall; an alarm counted from when it fell due) is stale —
         logged once, then no longer waited for (a stuck holder must not freeze the cell; a dead one's token
-        vanishes by itself)."""
+        vanishes by itself). A turn request counts from when it was granted (waiting for its turn is not
+        holding on)."""
         now = time.monotonic()
         t_s = self.sim.time_s
-        held = list(self.holds.items())
+        held = [(key, self._granted.get(key, now) if is_turn(key) else since) for key, since in self.holds.items()]
         held += [(key, self._alarm_due_since.setdefault(key, now)) for key, due in self.alarms.items() if t_s >= due]
         active = []
         for key, since in held:
@@ -269,9 +274,26 @@ class PlantNode:
             return
 
         async def released() -> bool | None:
-            return True if not self._active_holds() else None
+            active = self._active_holds()
+            if not active:
+                return True
+            self._grant_turn(active)
+            return None
 
         await poll_until(released, interval_s=GATE_POLL_S, timeout_s=None, what="the agents' holds", wake=self._wake)
+
+    def _grant_turn(self, active: list[str]) -> None:
+        """Every hold the clock waits for is a turn request (``Keys.turn_request``): the cell is quiet, and the
+        first request in key order may go on (``Turn``); sent again every ``TURN_REGRANT_S`` while pending."""
+        if not all(is_turn(key) for key in active):
+            return
+        first = min(active)
+        now = time.monotonic()
+        self._granted.setdefault(first, now)
+        if self._grant_sent is not None and self._grant_sent[0] == first and now - self._grant_sent[1] < TURN_REGRANT_S:
+            return
+        self._grant_sent = (first, now)
+        self.bus.put(self.keys.turn(), Turn(k=self.k, request=first))
 
     async def _watch_robots(self) -> None:
         async for key, alive in self.bus.watch_alive(self.keys.all_alive("robot")):

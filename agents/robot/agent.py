@@ -18,12 +18,15 @@ What it knows of the other robots lives in ``world.World``, fed here from the bu
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
 import random
-from typing import Literal
+from collections.abc import AsyncIterator, Callable
+from typing import Literal, TypeVar
 
 import numpy as np
+from pydantic import BaseModel
 
 from agents.base import AgentContext, Hold
 from agents.protocol import Bidder
@@ -50,6 +53,7 @@ from agents.robot.stall import (
     waiting_for_me,
 )
 from agents.robot.world import PlanInputs, World
+from bus.keys import Key
 from bus.messages import (
     Announce,
     AwardMsg,
@@ -65,11 +69,13 @@ from bus.messages import (
     TaskStatus,
     TrajectoryMsg,
 )
+from bus.protocol import Mode, Subscription
 from bus.samples import Received
 from fabcore.errors import BlackboardError, BlackboardUnavailable, BusTimeout, GoalBlocked, PlanningError
 from fabcore.scenario import Machine, Robot, Station
 
 log = logging.getLogger("microfab.robot")
+M = TypeVar("M", bound=BaseModel)
 
 XY = tuple[float, float]
 PATH_RESYNC_S = 2.0  # wall time between re-reads of the stored paths (RobotAgent._resync_paths)
@@ -93,6 +99,8 @@ class RobotAgent:
         keep = self.nmpc.params.delta_m + self.nmpc.params.safety_margin_m
         self.world = World(self.rid, ctx.scenario, params=self.params, keep_m=keep)
         self.drivetrain = drivetrain or BusDrivetrain(ctx.bus, self.rid)
+        # My posture of a tick comes before the plant's clock sample of it: my time is the tick I act in.
+        self.drivetrain.on_posture = lambda p: ctx.clock.advance(p.k, p.t_s)
         self.pricer = Pricer(ctx.scenario, spec, params=self.params, distance_m=self.nav.grid_distance_m)
         self.tiebreak = random.Random(f"{ctx.settings.seed}-{self.rid}").random()
         self.park_xy_m: XY = (spec.start.x_m, spec.start.y_m)
@@ -115,6 +123,7 @@ class RobotAgent:
         # Taken when an idle robot accepts an award (while the order's negotiation still holds the clock) and
         # given back once the leg's own hold is taken: from the award to driving, no simulated time passes.
         self._award_hold = ctx.holder("award")
+        self._turn_pending = False  # a turn request of mine holds the clock (``_awaiting_turn``)
         self._still_since_s: float | None = None  # the tick the last leg ended (handling counts from it)
         self.queue: list[TaskRecord] = []
         self.current: TaskRecord | None = None
@@ -151,7 +160,7 @@ class RobotAgent:
         if len([t for t in self._held() if t.task_id != award.task.task_id]) >= self.params.max_queue:
             return AwardReply(auction_id=award.auction_id, bidder=self.rid, accepted=False, reason="queue full")
         if award.task.task_id not in {t.task_id for t in self._held()}:
-            if self.current is None and not self.queue and self.leg is None:
+            if self.current is None and not self.queue and self.leg is None and not self._turn_pending:
                 self._award_hold.acquire()
             self.queue.append(award.task)
             self._queue_changed.set()
@@ -166,14 +175,25 @@ class RobotAgent:
         return AwardReply(auction_id=award.auction_id, bidder=self.rid, accepted=True)
 
     # --- the bus view of the others ---------------------------------------------------------
+    async def _follow(self, key: Key[M], note: Callable[[Received[M]], None], *, mode: Mode) -> None:
+        """Note every sample under ``key`` as it comes, and whatever has arrived before a decision of mine
+        (``World.take_arrived``: the NMPC's inputs at a tick, planning in a turn) — whichever task of the loop
+        would have got there first, so that what I decide on does not depend on the machine's load. Postures and
+        Q* are taken by tick, so none may be skipped (``fifo``); of paths, trajectories and states the newest."""
+        sub = self.ctx.bus.subscribe(key, mode=mode)
+        self.world.add_source(lambda: _drain(sub, note))
+        async for r in sub:
+            note(r)
+
     async def _follow_postures(self) -> None:
-        async for r in self.ctx.bus.subscribe(self.keys.all_robots("posture"), mode="latest"):
+        def note(r: Received[Posture]) -> None:
             if r.key == self.keys.posture(r.v.robot_id):
                 self.world.note_posture(r.v)
 
+        await self._follow(self.keys.all_robots("posture"), note, mode="fifo")
+
     async def _follow_paths(self) -> None:
-        async for r in self.ctx.bus.subscribe(self.keys.all_robots("path"), mode="latest"):
-            self.world.note_path(r.v)
+        await self._follow(self.keys.all_robots("path"), lambda r: self.world.note_path(r.v), mode="latest")
 
     async def _resync_paths(self) -> None:
         """The stored paths again every ``PATH_RESYNC_S`` of wall time: the subscription is a cache that a cut
@@ -194,17 +214,19 @@ class RobotAgent:
                     self.world.note_path(r.v)
 
     async def _follow_trajectories(self) -> None:
-        async for r in self.ctx.bus.subscribe(self.keys.all_robots("trajectory"), mode="latest"):
-            self.world.note_trajectory(r.v)
+        await self._follow(self.keys.all_robots("trajectory"), lambda r: self.world.note_trajectory(r.v),
+                           mode="latest")
 
     async def _follow_predictions(self) -> None:
-        async for r in self.ctx.bus.subscribe(self.keys.all_robots("prediction"), mode="latest"):
-            self.world.note_prediction(r.v)
+        await self._follow(self.keys.all_robots("prediction"), lambda r: self.world.note_prediction(r.v),
+                           mode="fifo")
 
     async def _follow_states(self) -> None:
-        async for r in self.ctx.bus.subscribe(self.keys.all_states("robot"), mode="latest"):
+        def note(r: Received[RobotState]) -> None:
             if r.key == self.keys.state("robot", r.v.robot_id):
                 self.world.note_state(r.v)
+
+        await self._follow(self.keys.all_states("robot"), note, mode="latest")
 
     async def _follow_alive(self) -> None:
         async for key, alive in self.ctx.bus.watch_alive(self.keys.all_alive("robot")):
@@ -223,6 +245,11 @@ class RobotAgent:
                     log.info("%s: %s is awarded to me on the blackboard; taking it", self.rid, rec.task_id)
                     if rec.task_id in self._fenced_off:
                         self.ctx.emit("taken_up_again", robot_id=self.rid, task_id=rec.task_id, status=rec.status)
+                    if self.current is None and not self.queue and self.leg is None and not self._turn_pending:
+                        # As ``on_award`` does: the record usually comes in before the award message, and then
+                        # the award takes nothing up — without this hold a tick could pass (on a loaded machine)
+                        # before my leg's own hold is taken.
+                        self._award_hold.acquire()
                     self.queue.append(rec)
                     self._queue_changed.set()
                     self.publish_state()
@@ -312,6 +339,7 @@ class RobotAgent:
 
     async def _plan(self, goal_xy: XY, prio: Priority, purpose: LegPurpose = "parking",
                     task_id: str | None = None) -> LegPlan:
+        self.world.take_arrived()  # the others' postures and paths as the cell stands at this turn
         busy = self.world.busy_goal(goal_xy)
         if busy is not None:
             raise GoalBlocked(f"goal {goal_xy} is busy: robot {busy} is within {self.params.dock_clear_m} m of it",
@@ -351,10 +379,14 @@ class RobotAgent:
             if purpose == "parking" and task_id is None and self.queue and self.current is None:
                 log.info("%s: work arrived while I waited to park; going for it", self.rid)
                 return None  # idle parking is not worth a wait once there is work
-            hold.acquire()
-            self._award_hold.release()
             try:
-                plan = await self._plan(goal_xy, prio, purpose, task_id)
+                # A negotiation of its own (the plant's turns): the robots planning in one tick claim their docks
+                # and lay their paths one after another in a fixed order, so which of two gets a dock first, and
+                # whose path the other plans around, does not depend on which process got there first.
+                async with self.ctx.turn("plan", idle=self._awaiting_turn):
+                    hold.acquire()
+                    self._award_hold.release()
+                    plan = await self._plan(goal_xy, prio, purpose, task_id)
                 self._set_waiting(None)
                 return plan
             except PlanningError as err:
@@ -636,6 +668,18 @@ class RobotAgent:
         self.ctx.emit("fenced", robot_id=self.rid, task_id=task_id, carrying=carrying,
                       x_m=where[0] if where else None, y_m=where[1] if where else None)
 
+    @contextlib.asynccontextmanager
+    async def _awaiting_turn(self) -> AsyncIterator[None]:
+        """While my turn request holds the clock: nothing else of mine does (the plant grants only once every hold
+        alive is a request), so the award hold and the bridge go, and an award meanwhile takes none."""
+        self._award_hold.release()
+        self.ctx.clock.release_bridge()
+        self._turn_pending = True
+        try:
+            yield
+        finally:
+            self._turn_pending = False
+
     def _leaving_lockstep(self, last: Posture) -> None:
         """A leg ends at ``last``: the clock is bridged to whatever comes next (loading, a record, the next
         leg), and handling counts from this tick — the same tick on an idle and on a loaded machine."""
@@ -784,3 +828,9 @@ class RobotAgent:
             tg.create_task(self._follow_states())
             tg.create_task(self._follow_tasks())
             tg.create_task(self.execute())
+
+
+def _drain(sub: Subscription[M], note: Callable[[Received[M]], None]) -> None:
+    """Note every sample already in ``sub``'s inbox, without awaiting."""
+    while (r := sub.pop_nowait()) is not None:
+        note(r)

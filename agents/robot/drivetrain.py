@@ -50,6 +50,7 @@ class Drivetrain(abc.ABC):
         self._posture: Posture | None = None
         self._new: Posture | None = None
         self._event = asyncio.Event()
+        self.on_posture: Callable[[Posture], None] | None = None  # told of each measured posture as it comes
 
     @property
     def posture(self) -> Posture | None:
@@ -62,6 +63,8 @@ class Drivetrain(abc.ABC):
             self.odometer_m += math.hypot(p.x_m - last.x_m, p.y_m - last.y_m)
         self._new = p
         self._event.set()
+        if self.on_posture is not None:
+            self.on_posture(p)
 
     async def next_posture(self) -> Posture:
         """Wait for a posture newer than the last one returned; the newest if several arrived."""

@@ -104,9 +104,21 @@ class Leg:
         if dist_goal < self.params.arrive_tol_m and abs(p.v_mps) < slow and abs(res.v_mps) < slow:
             self.nmpc.reset()
             return Decision(v_mps=0.0, omega_radps=0.0, outcome=LegOutcome.ARRIVED)
-        self.nmpc.note_applied(res.v_mps, res.omega_radps)
-        self._last_v_mps = res.v_mps
-        return Decision(v_mps=res.v_mps, omega_radps=res.omega_radps, outcome=LegOutcome.STUCK if stuck else None)
+        v_mps, omega_radps = quantised(res.v_mps), quantised(res.omega_radps)
+        self.nmpc.note_applied(v_mps, omega_radps)
+        self._last_v_mps = v_mps
+        return Decision(v_mps=v_mps, omega_radps=omega_radps, outcome=LegOutcome.STUCK if stuck else None)
+
+
+# The drive's command resolution (m/s, rad/s; far below what a wheel controller resolves, and below every limit's
+# tolerance in deploy/metrics.py). A solve's last bits differ between runs of the same inputs (seen from t = 42 s
+# of cell.toml on; the solver's internal state diverges at 1e-15 and the plant amplifies it): a command rounded
+# to this is the same command, so the run stays the same run.
+COMMAND_RESOLUTION = 1e-6
+
+
+def quantised(x: float) -> float:
+    return round(x / COMMAND_RESOLUTION) * COMMAND_RESOLUTION
 
 
 def standing_still(leg: Leg, p: Posture, horizon_steps: int, dtau_s: float) -> PredictionMsg:
@@ -156,7 +168,8 @@ async def drive(leg: Leg, *, drivetrain: Drivetrain, world: World, publish: Publ
                 last = {rid: (world.predictions[rid].k if rid in world.predictions else None) for rid in missing}
                 log.warning("%s: waited %.2f s at k=%d; no Q* of tick %d from %s (their last: %s); going on "
                             "with what I have", leg.robot_id, loop.time() - t_tick, p.k, k_needed, missing, last)
-            nbs = world.neighbours(p.k, leg.priority, (p.x_m, p.y_m))
+            world.take_arrived()
+            nbs = world.neighbours(p.k, leg.priority, (p.x_m, p.y_m), k_higher=k_needed)
             if params.solve_off_loop:
                 res = await asyncio.to_thread(leg.solve, p, nbs)  # (B, C/E)
             else:
@@ -188,6 +201,7 @@ async def _await_higher(world: World, p: Posture, k: int, me: Priority, bound_s:
     deadline = asyncio.get_running_loop().time() + bound_s
     xy = (p.x_m, p.y_m)
     while True:
+        world.take_arrived()
         missing = world.missing_predictions(k, me, xy)
         if not missing or asyncio.get_running_loop().time() >= deadline:
             return missing

@@ -10,7 +10,9 @@ Requires: the robot's id, the scenario (its boxes) and ``RobotParams``; the owne
 - steps C-E of the paper: which higher-priority robots nearby have not yet published their Q* for
   tick ``k`` (``missing_predictions``), ``wait_changed`` to sleep until that may have changed, and
   the NMPC's neighbour list (their Q* aligned with tick ``k``; robots standing still; lower-priority
-  robots too close to get out of the way, along their own latest Q*; the nearest point of each box nearby).
+  robots too close to get out of the way, along their own Q* of the tick before; the nearest point of each box
+  nearby) — chosen by tick, not by what came in last, so the same run gives the same inputs on any machine
+  (``prediction_of``, ``posture_before``, ``take_arrived``).
 
 No bus here: the world is a cache the owner keeps current.
 """
@@ -20,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +34,7 @@ from bus.messages import PathMsg, Posture, PredictionMsg, Priority, RobotState, 
 from fabcore.scenario import Box, Scenario
 
 XY = tuple[float, float]
+PREDICTION_HISTORY = 4  # ticks of Q* kept per robot (the NMPC reads this tick's or the one before)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -54,14 +58,31 @@ class World:
         self.postures: dict[str, Posture] = {}
         self.paths: dict[str, PathMsg] = {}
         self.trajectories: dict[str, TrajectoryMsg] = {}
-        self.predictions: dict[str, PredictionMsg] = {}
+        self.predictions: dict[str, PredictionMsg] = {}  # the newest of each robot
+        self._preds_by_k: dict[str, dict[int, PredictionMsg]] = {}  # the last PREDICTION_HISTORY ticks' of each
+        self._earlier_postures: dict[str, Posture] = {}  # each robot's posture before its newest
+        self._sources: list[Callable[[], None]] = []
         self.alive: set[str] = set()
         self.states: dict[str, RobotState] = {}  # the others' published states (the wait-for graph's edges)
         self._changed = asyncio.Event()
 
     # --- feeding ----------------------------------------------------------------------
+    def add_source(self, take: Callable[[], None]) -> None:
+        """``take`` notes every sample that has arrived and not been noted yet (a subscription's inbox, emptied
+        without awaiting): ``take_arrived`` calls it."""
+        self._sources.append(take)
+
+    def take_arrived(self) -> None:
+        """Note everything that has arrived before a tick's decision (the plant does the same with commands):
+        a Q* already in the inbox counts, whichever task of the loop would have noted it first."""
+        for take in self._sources:
+            take()
+
     def note_posture(self, p: Posture) -> None:
         if p.robot_id != self.me:
+            old = self.postures.get(p.robot_id)
+            if old is not None and old.k < p.k:
+                self._earlier_postures[p.robot_id] = old
             self.postures[p.robot_id] = p
 
     def note_path(self, p: PathMsg) -> None:
@@ -76,7 +97,31 @@ class World:
     def note_prediction(self, q: PredictionMsg) -> None:
         if q.robot_id != self.me:
             self.predictions[q.robot_id] = q
+            by_k = self._preds_by_k.setdefault(q.robot_id, {})
+            by_k[q.k] = q
+            for old in [k for k in by_k if k <= q.k - PREDICTION_HISTORY or k > q.k]:  # a restart begins anew
+                del by_k[old]
             self._changed.set()
+
+    def prediction_of(self, rid: str, k: int) -> PredictionMsg | None:
+        """``rid``'s Q* of tick ``k``, else its newest of an earlier tick, else its newest: what a robot avoids
+        at tick ``k`` does not depend on whether a later Q* has already come in (a deterministic run)."""
+        by_k = self._preds_by_k.get(rid, {})
+        if k in by_k:
+            return by_k[k]
+        earlier = [j for j in by_k if j < k]
+        return by_k[max(earlier)] if earlier else self.predictions.get(rid)
+
+    def posture_before(self, rid: str, k: int) -> Posture | None:
+        """``rid``'s newest posture of a tick before ``k``: the plant published all of those before my own of
+        tick ``k``, so every robot sees the same ones at tick ``k`` (of tick ``k`` itself some may still be on
+        their way); its newest if it has none that old."""
+        q = self.postures.get(rid)
+        if q is not None and q.k >= k:
+            earlier = self._earlier_postures.get(rid)
+            if earlier is not None and earlier.k < k:
+                return earlier
+        return q
 
     def note_state(self, st: RobotState) -> None:
         if st.robot_id != self.me:
@@ -144,17 +189,22 @@ class World:
                 if self._within(rid, xy, self.params.neighbour_radius_m)
                 and (rid not in self.predictions or self.predictions[rid].k < k)]
 
-    def neighbours(self, k: int, me: Priority, xy: XY) -> list[NeighbourPrediction]:
-        """The NMPC's neighbours at tick ``k`` for a robot at ``xy`` with priority ``me``."""
+    def neighbours(self, k: int, me: Priority, xy: XY, *, k_higher: int | None = None) -> list[NeighbourPrediction]:
+        """The NMPC's neighbours at tick ``k`` for a robot at ``xy`` with priority ``me``: a higher-priority robot
+        along its Q* of tick ``k_higher`` (``k``: the paper's same tick; ``k - 1``: the previous one), a lower one
+        in the ring along its Q* of tick ``k - 1`` at the newest, anyone where it stood before tick ``k`` — the
+        same inputs however fast the others' samples came in."""
         out = []
         higher = set(self.higher(me))
-        for rid, q in sorted(self.postures.items()):
+        k_higher = k if k_higher is None else k_higher
+        for rid in sorted(self.postures):
+            q = self.posture_before(rid, k)
+            assert q is not None
             dist = math.hypot(q.x_m - xy[0], q.y_m - xy[1])
             if dist > self.params.neighbour_radius_m:
                 continue
-            pred = self.predictions.get(rid)
             here = np.asarray([[q.x_m, q.y_m]])
-            if rid in higher and pred is not None:
+            if rid in higher and (pred := self.prediction_of(rid, k_higher)) is not None:
                 out.append(NeighbourPrediction(robot_id=rid, xy_m=_from_tick(pred, k, here)))
             elif not self.is_moving(rid):
                 out.append(NeighbourPrediction(robot_id=rid, xy_m=here))
@@ -164,6 +214,7 @@ class World:
                 # Q* (of tick k-1 at best: it solves after me), or where it stands when that Q* is missing or
                 # stale. (Avoiding only where it stands pinned a higher-priority robot beside a lower one that
                 # was fleeing its predicted turn: both ran side by side below δ, CI seed 183621.)
+                pred = self.prediction_of(rid, k - 1)
                 fresh = pred is not None and k - self.params.ring_prediction_max_age_ticks <= pred.k <= k
                 out.append(NeighbourPrediction(robot_id=rid, xy_m=_from_tick(pred, k, here) if pred and fresh
                                                else here))

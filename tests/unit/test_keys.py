@@ -117,7 +117,8 @@ def test_model_for_and_is_stored_come_from_one_table() -> None:
     k = Keys("demo")
     for (kind, leaf), spec in KEY_SPECS.items():
         key = {
-            ("scenario", None): k.scenario(), ("clock", None): k.clock(), ("task", None): k.task("T1"),
+            ("scenario", None): k.scenario(), ("clock", None): k.clock(), ("turn", None): k.turn(),
+            ("task", None): k.task("T1"),
             ("dock", None): k.dock("M1"), ("spot", None): k.spot("park-R1"),
             ("blackboard", "put"): k.blackboard_put(), ("blackboard", "stats"): k.blackboard_stats(),
         }.get((kind, leaf)) or f"fab/demo/{kind}/X1/{leaf}"

@@ -135,3 +135,42 @@ def test_robot_bids_are_the_allocation_price(scenario: Scenario) -> None:
     assert full.cost is None and full.reason == "queue full"
     proc = rec.model_copy(update={"kind": "process"})
     assert pricer.quote(proc, here_xy=(1.0, 1.0), held=[], now_s=0.0).reason == "not a transport task"
+
+
+def test_the_nmpc_inputs_are_chosen_by_tick_not_by_what_came_in_last(scenario: Scenario) -> None:
+    """A higher-priority robot's Q* of the tick asked for even when its next one is already in; a posture of a
+    tick before this one even when this tick's is in: the same inputs however fast the others' samples came."""
+    w = world(scenario, neighbour_radius_m=2.0)
+    me = prio("R1", 5.0)
+    w.note_alive("R2", True)
+    w.note_path(path("R2", prio("R2", 1.0)))
+    w.note_posture(posture("R2", 1.5, 2.0, k=9))
+    w.note_posture(posture("R2", 1.6, 2.0, k=10))
+    for k, y in ((9, 2.0), (10, 3.0)):
+        w.note_prediction(PredictionMsg(robot_id="R2", priority=prio("R2", 1.0), k=k, t0_s=k / 10, dtau_s=0.1,
+                                        states=[(1.5, y, 0.0)] * 31))
+    here = (1.0, 2.0)
+    got = next(n for n in w.neighbours(10, me, here, k_higher=9) if n.robot_id == "R2")
+    assert got.xy_m[0][1] == 2.0 and len(got.xy_m) == 30  # its Q* of tick 9, aligned with tick 10
+    got = next(n for n in w.neighbours(10, me, here, k_higher=10) if n.robot_id == "R2")
+    assert got.xy_m[0][1] == 3.0  # the paper's same tick
+    assert w.posture_before("R2", 10).x_m == 1.5 and w.posture_before("R2", 11).x_m == 1.6
+    assert w.prediction_of("R2", 8).k == 10  # nothing that old: its newest
+    w.note_prediction(PredictionMsg(robot_id="R2", priority=prio("R2", 1.0), k=3, t0_s=0.3, dtau_s=0.1,
+                                    states=[(1.5, 2.0, 0.0)] * 31))
+    assert w.prediction_of("R2", 9).k == 3  # restarted at tick 3: what it said before is gone
+
+
+def test_take_arrived_notes_what_waits_in_the_inboxes(scenario: Scenario) -> None:
+    w = world(scenario)
+    inbox = [PredictionMsg(robot_id="R2", priority=prio("R2", 1.0), k=4, t0_s=0.4, dtau_s=0.1,
+                           states=[(0.0, 0.0, 0.0)])]
+
+    def take() -> None:
+        while inbox:
+            w.note_prediction(inbox.pop())
+
+    w.add_source(take)
+    assert "R2" not in w.predictions
+    w.take_arrived()
+    assert w.predictions["R2"].k == 4 and not inbox
