@@ -30,7 +30,7 @@ from blackboard.scenario import ScenarioSource
 from bus.keys import alarm_due_us
 from bus.messages import AgentEvent, Turn
 from bus.periodic import Changed
-from bus.protocol import LivelinessToken, MessageBus
+from bus.protocol import LivelinessToken, MessageBus, Subscription
 from bus.session import BusSettings
 from fabcore.scenario import Scenario
 
@@ -223,14 +223,17 @@ class Turns:
         self._task: asyncio.Task[None] | None = None
 
     def expect(self, request: str, k: int) -> asyncio.Future[None]:
+        """A future for the grant of ``request`` (made at tick ``k``); call before the request is declared."""
         if self._task is None or self._task.done():
-            self._task = asyncio.get_running_loop().create_task(self._follow())
+            # Subscribed here, not in the task: a grant that answers the request at once must find it in place.
+            sub = self.bus.subscribe(self.bus.keys.turn(), Turn, mode="fifo")
+            self._task = asyncio.get_running_loop().create_task(self._follow(sub))
         fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self.pending[request] = (k, fut)
         return fut
 
-    async def _follow(self) -> None:
-        async for r in self.bus.subscribe(self.bus.keys.turn(), Turn, mode="fifo"):
+    async def _follow(self, sub: Subscription[Turn]) -> None:
+        async for r in sub:
             got = self.pending.get(r.v.request)
             if got is not None and r.v.k >= got[0] and not got[1].done():
                 got[1].set_result(None)
@@ -308,10 +311,9 @@ class AgentContext:
         finally:
             self._turns.pending.pop(key, None)
             granted.cancel()
-            try:  # one loop pass later: the hold is on the wire first
-                asyncio.get_running_loop().call_soon(request.undeclare)
-            except RuntimeError:
-                request.undeclare()
+            # At once: the granted hold (declared above) is on the wire before, and a request with the same key
+            # right after this one (a retry in the same tick) must not overlap it.
+            request.undeclare()
         try:
             yield
         finally:

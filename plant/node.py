@@ -245,6 +245,8 @@ class PlantNode:
             self.alarms.pop(key, None)
             self._alarm_due_since.pop(key, None)
             self._granted.pop(key, None)
+            if self._grant_sent is not None and self._grant_sent[0] == key:
+                self._grant_sent = None  # the same request again (the next attempt) is granted at once
         self._wake.notify()
 
     def _active_holds(self) -> list[str]:

@@ -14,7 +14,7 @@ from bus.memory import MemoryBus, MemoryNetwork
 from bus.session import BusSettings
 from fabcore.scenario import Scenario, load_scenario
 from plant.kinematic import KinematicSim
-from plant.node import PlantNode, PlantNodeSettings
+from plant.node import TURN_REGRANT_S, PlantNode, PlantNodeSettings
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -102,3 +102,40 @@ def test_without_a_lockstep_plant_a_turn_runs_at_once() -> None:
                            for h in await bus.alive(bus.keys.all_holds()))
 
     assert asyncio.run(go())
+
+
+def test_the_same_request_again_right_after_its_turn_is_granted_at_once() -> None:
+    """A robot retrying its plan asks with the same key again within one tick: granted at once, not after the
+    plant's resend interval (before: every retry of a robot at a busy dock waited 0.5 s of wall time)."""
+    scen = load_scenario(ROOT / "scenarios" / "paper.toml")
+
+    async def go() -> tuple[list[float], int]:
+        net = MemoryNetwork()
+        async with net.bus(scen.site) as plant_bus, net.bus(scen.site) as bus, net.bus(scen.site) as watcher:
+            node = PlantNode(plant_bus, KinematicSim(scen), scen, settings=PlantNodeSettings(
+                bus=BusSettings(site=scen.site), max_rtf=None))
+            c = _ctx(bus, "O1", scen)
+            bus.declare_token(bus.keys.alive("order", "O1"))
+            grants = watcher.subscribe(watcher.keys.turn(), mode="fifo")
+            async with asyncio.TaskGroup() as tg:
+                plant = tg.create_task(node.run())
+                clock = tg.create_task(c.clock.run())
+                await c.clock.wait_started()
+                took = []
+                for _ in range(3):
+                    t0 = asyncio.get_running_loop().time()
+                    async with c.turn("O1-task"):
+                        pass
+                    took.append(asyncio.get_running_loop().time() - t0)
+                await asyncio.sleep(0.05)
+                n = 0
+                while grants.pop_nowait() is not None:
+                    n += 1
+                plant.cancel()
+                clock.cancel()
+        return took, n
+
+    took, n = asyncio.run(go())
+    assert n == 3, n  # one grant per request, none sent again
+    assert max(took) < TURN_REGRANT_S, took
+
