@@ -302,7 +302,7 @@ class AgentContext:
             async with idle() if idle is not None else contextlib.nullcontext():
                 try:
                     async with asyncio.timeout(TURN_WAIT_S):
-                        await asyncio.shield(granted)
+                        await granted
                 except TimeoutError:
                     log.warning("%s: no grant of %s within %g s; going on without a turn", self.source, key,
                                 TURN_WAIT_S)
