@@ -15,6 +15,8 @@ Provides:
 - ``sequential_auction``: the contract net as the agents run it — tasks announced one at a
   time in order, each robot with room bids its marginal cost, the lowest bid wins (ties by
   robot id);
+- ``auction_with_swaps``: what the cell runs — the sequential auction, each award followed by one *swap
+  round* (``swap_gain``, ``best_improvement``; below);
 - ``batch_auction``: the batch mode (greedy global auction + swap/transfer contracts, below);
 - ``optimal_assignment``: the exact optimum (``scipy.optimize.linear_sum_assignment``) for the
   cost models in which one exists;
@@ -41,6 +43,17 @@ Batch mode (``batch_auction``), a combinatorial contract net in two phases:
    one task to another robot with room (appended to its route), a *swap* exchanges one task of
    robot A with one task of robot B in place; the best improving contract is made each step.
    Each accepted contract lowers the total cost strictly, so the loop ends.
+
+The cell's mode (``auction_with_swaps``; the orders and robots run it over the bus, ``agents/order.py``): an order
+auctions a task as it becomes ready (the lowest marginal-cost bid wins), then runs one swap round for it: every
+other robot offers to take the task over — with room, as a *transfer* (it appends the task; the cell saves the
+holder's price minus its bid), or, full, as a *swap* with the last task it holds and has not picked up (it takes
+the new task in that task's place and gives that task back; the cell saves ``swap_gain``). The largest saving
+above ``min_gain`` is made; a task given back is auctioned again by its order, and its own swap round follows —
+a chain of exchanges that ends because each lowers the total cost by more than ``min_gain``. Every step is an
+award of one order's task by that order (no agent writes another's records), so it works across processes with
+the same fencing as any re-award. On the 50×50 case it is within a few per cent of the optimum where the
+sequential auction alone is 7 % above (``python bench/auction.py``).
 
 Measured against the optimum (``python bench/auction.py``): ≤ 1.15× at 50×50 is the target.
 """
@@ -363,6 +376,123 @@ def _improve(routes: dict[str, list[TransportTask]], robot_of: Mapping[str, Robo
         current[a], current[b] = cost(a, new_a), cost(b, new_b)
         made += 1
     return made
+
+
+def in_place_distance_m(from_xy: XY, task: TransportTask, distance_fn: DistanceFn = euclidean) -> float:
+    """Metres a robot at ``from_xy`` (where its route reaches the task) drives for it: to the pick-up, then to
+    the drop-off (chained model; the task is the last of its route)."""
+    return distance_fn(from_xy, task.pickup) + distance_fn(task.pickup, task.dropoff)
+
+
+def swap_gain(*, holder_from: XY, holder_cost_per_m: float, task: TransportTask, mine: TransportTask,
+              my_cost_task: float, my_cost_mine: float, distance_fn: DistanceFn = euclidean) -> float:
+    """What the cell saves when a robot takes ``task`` (awarded to the holder, the last of its route, reached
+    from ``holder_from``) in place of ``mine`` (the last of its own route), and the holder takes ``mine`` in
+    place of ``task``. ``my_cost_task`` / ``my_cost_mine``: the bidder's marginal costs of either task in that
+    place (``marginal_cost`` on its route without ``mine``); the time priced for waiting behind a queue is the
+    same for either task in one place, so on the holder's side only the metres differ."""
+    holder_delta = holder_cost_per_m * (in_place_distance_m(holder_from, task, distance_fn)
+                                        - in_place_distance_m(holder_from, mine, distance_fn))
+    return holder_delta + my_cost_mine - my_cost_task
+
+
+@dataclass(frozen=True, kw_only=True)
+class Improvement:
+    """An offer in a swap round: ``bidder`` takes the task at ``cost``, giving ``release`` back (a swap) or
+    nothing (a transfer); ``gain``: what the cell saves."""
+
+    bidder: str
+    cost: float
+    gain: float
+    release: str | None = None
+
+
+def best_improvement(offers: Sequence[Improvement], min_gain: float) -> Improvement | None:
+    """The offer that saves most, if it saves more than ``min_gain`` (ties: the lowest bidder id)."""
+    best: Improvement | None = None
+    for o in sorted(offers, key=lambda o: o.bidder):
+        if math.isfinite(o.gain) and math.isfinite(o.cost) and o.gain > min_gain + _EPS and (
+                best is None or o.gain > best.gain + _EPS):
+            best = o
+    return best
+
+
+def auction_with_swaps(tasks: Sequence[TransportTask], robots: Sequence[RobotSpec], *,
+                       capacity: int | None = None, distance_fn: DistanceFn = euclidean,
+                       queue_price_per_s: float = 0.0, handling_s: float = 0.0, min_gain: float = 0.0,
+                       max_chain: int = 1000) -> Allocation:
+    """The cell's allocation (module docstring, "The cell's mode"), chained model: each task is auctioned as in
+    ``sequential_auction``, then one swap round is held for it; a task given back in a swap is auctioned again
+    (with its own swap round) before the next task. ``contracts`` = transfers + swaps made;
+    ``detail["swaps"]``, ``detail["transfers"]``."""
+    _check(tasks, robots, capacity)
+    d = _cached(distance_fn)
+    states = {r.robot_id: RouteState(robot=r) for r in robots}
+    order = sorted(states)
+    swaps = transfers = rounds = 0
+
+    def bid_of(st: RouteState, task: TransportTask) -> float:
+        return marginal_cost(st, task, d, queue_price_per_s=queue_price_per_s, handling_s=handling_s)
+
+    def award(task: TransportTask) -> tuple[str, float]:
+        best: tuple[float, str] | None = None
+        for rid in order:
+            st = states[rid]
+            if capacity is not None and len(st.tasks) >= capacity:
+                continue
+            bid = bid_of(st, task)
+            if math.isfinite(bid) and (best is None or bid < best[0] - _EPS):
+                best = (bid, rid)
+        if best is None:
+            raise AuctionError(f"{task.task_id}: no robot bid (all at capacity or none can reach it)")
+        states[best[1]] = states[best[1]].with_task(task)
+        return best[1], best[0]
+
+    def swap_round(task: TransportTask, holder: str, price: float) -> TransportTask | None:
+        nonlocal swaps, transfers
+        h = states[holder]
+        holder_from = RouteState(robot=h.robot, tasks=h.tasks[:-1]).end
+        offers: list[Improvement] = []
+        for rid in order:
+            st = states[rid]
+            if rid == holder:
+                continue
+            if capacity is None or len(st.tasks) < capacity:
+                cost = bid_of(st, task)
+                offers.append(Improvement(bidder=rid, cost=cost, gain=price - cost))
+            elif st.tasks:
+                mine, base = st.tasks[-1], RouteState(robot=st.robot, tasks=st.tasks[:-1])
+                cost = bid_of(base, task)
+                gain = swap_gain(holder_from=holder_from, holder_cost_per_m=h.robot.cost_per_m, task=task,
+                                 mine=mine, my_cost_task=cost, my_cost_mine=bid_of(base, mine),
+                                 distance_fn=d)
+                offers.append(Improvement(bidder=rid, cost=cost, gain=gain, release=mine.task_id))
+        best = best_improvement(offers, min_gain)
+        if best is None:
+            return None
+        states[holder] = RouteState(robot=h.robot, tasks=h.tasks[:-1])
+        taker = states[best.bidder]
+        if best.release is None:
+            transfers += 1
+            states[best.bidder] = taker.with_task(task)
+            return None
+        swaps += 1
+        states[best.bidder] = RouteState(robot=taker.robot, tasks=(*taker.tasks[:-1], task))
+        return taker.tasks[-1]
+
+    for task in tasks:
+        pending: TransportTask | None = task
+        for _ in range(max_chain):
+            if pending is None:
+                break
+            rounds += 1
+            holder, price = award(pending)
+            pending = swap_round(pending, holder, price)
+        if pending is not None:
+            award(pending)
+    routes = {rid: list(st.tasks) for rid, st in states.items()}
+    return _finish("swaps", "chained", robots, routes, d, rounds=rounds, contracts=swaps + transfers,
+                   detail={"swaps": float(swaps), "transfers": float(transfers)})
 
 
 def optimal_assignment(tasks: Sequence[TransportTask], robots: Sequence[RobotSpec], *,

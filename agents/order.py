@@ -8,6 +8,13 @@ record and its lifecycle goes through the blackboard's acknowledged put. A bid a
 left is refused; an order that cannot be served says why (``order/<id>/state`` and the log)
 instead of waiting forever. When the robot holding an unfinished transport task disappears
 (liveliness), the task is re-auctioned.
+
+After each award of a transport task, a swap round (``scenario.auction.swap_rounds``; the algorithm and what it
+achieves: ``agents.allocation``, "The cell's mode"): the other robots offer to take the task over — one with room
+as a transfer, a full one in exchange for the last task it holds and has not picked up. The best offer saving
+more than ``swap_min_gain`` is made: the record is re-awarded (compare-and-set, as any award), the taker accepts
+(giving its task back as open, for that task's order to auction again — which holds its own swap round), and the
+former holder is told. A declined or unanswered swap award goes back to the former holder.
 """
 
 from __future__ import annotations
@@ -19,10 +26,20 @@ import logging
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 
+from agents.allocation import Improvement, best_improvement
 from agents.base import AgentContext, Hold
-from agents.protocol import Auctioneer, AuctionParams, Kind
+from agents.protocol import Auctioneer, AuctionOutcome, AuctionParams, Kind, over_budget
 from agents.taskview import TaskView
-from bus.messages import Announce, BidReply, OrderState, OrderStatus, TaskRecord, TaskStatus
+from bus.messages import (
+    Announce,
+    AwardMsg,
+    BidReply,
+    Improve,
+    OrderState,
+    OrderStatus,
+    TaskRecord,
+    TaskStatus,
+)
 from bus.periodic import Changed, poll_until
 from bus.protocol import LivelinessToken
 from bus.samples import Received
@@ -251,8 +268,58 @@ class OrderAgent:
         self.spent += outcome.cost
         self.ctx.emit("auction", task_id=rec.task_id, kind=kind, winner=outcome.winner, cost=outcome.cost,
                       bids=len(outcome.bids), rounds=outcome.rounds, wall_ms=outcome.wall_s * 1e3)
+        if kind == "robot" and self.ctx.scenario.auction.swap_rounds:
+            await self.swap_round(self.newest(rec.task_id), outcome, auctioneer)
         self.publish_state()
         return self.newest(rec.task_id)
+
+    async def swap_round(self, rec: TaskRecord, outcome: AuctionOutcome, auctioneer: Auctioneer) -> None:
+        """One swap round for the transport task ``rec``, just awarded in ``outcome`` (module docstring)."""
+        holder, price = rec.assignee, rec.price
+        won = next((b for b in outcome.bids if b.bidder == holder), None)
+        spec = next((r for r in self.ctx.scenario.robots if r.id == holder), None)
+        if (rec.status != "awarded" or holder is None or price is None or won is None or spec is None
+                or "from_x_m" not in won.detail or "from_y_m" not in won.detail):
+            return
+        left = self.spec.budget - self.spent
+        ann = Announce(auction_id=f"{rec.task_id}-r{rec.round}-swap", task=rec,
+                       deadline_s=self.params().bid_deadline_s, budget_left=left + price, t_s=self.ctx.clock.now_s,
+                       improve=Improve(holder=holder, from_x_m=won.detail["from_x_m"],
+                                       from_y_m=won.detail["from_y_m"], cost_per_m=spec.cost_per_m, price=price))
+        bids = await auctioneer.collect_bids(ann)
+        offers = [Improvement(bidder=b.bidder, cost=b.cost, gain=b.gain, release=b.release) for b in bids
+                  if b.cost is not None and b.gain is not None and b.bidder != holder
+                  and not over_budget(b.cost - price, left)]
+        best = best_improvement(offers, self.ctx.scenario.auction.swap_min_gain)
+        if best is None:
+            return
+        how = "swap" if best.release else "transfer"
+        moved = await self.write(self.newest(rec.task_id).transition(
+            "awarded", t_s=self.ctx.clock.now_s, assignee=best.bidder, price=best.cost, round=rec.round + 1,
+            reason=f"{how} from {holder}" + (f" for {best.release}" if best.release else "")
+            + f", saves {best.gain:.2f}"))
+        if moved.status != "awarded" or moved.assignee != best.bidder:
+            return  # moved on meanwhile: the stored record stands
+        reply = await auctioneer.offer(best.bidder, AwardMsg(auction_id=ann.auction_id, task=moved, cost=best.cost,
+                                                             release=best.release))
+        if reply is not None and reply.accepted:
+            self.spent += best.cost - price
+            # The former holder hears it before the clock goes on (the record says so too, whenever it arrives).
+            await auctioneer.offer(holder, AwardMsg(auction_id=ann.auction_id, task=moved, cost=0.0, revoked=True))
+            log.info("%s: %s: %s from %s to %s saves %.2f", self.order_id, rec.task_id, how, holder, best.bidder,
+                     best.gain)
+            self.ctx.emit("task_swapped" if best.release else "task_transferred", task_id=rec.task_id,
+                          order_id=self.order_id, holder=holder, taker=best.bidder, release=best.release or "",
+                          gain=best.gain)
+            return
+        why = "no answer" if reply is None else reply.reason
+        log.info("%s: %s: %s to %s not taken (%s); back to %s", self.order_id, rec.task_id, how, best.bidder, why,
+                 holder)
+        back = await self.write(self.newest(rec.task_id).transition(
+            "awarded", t_s=self.ctx.clock.now_s, assignee=holder, price=price, round=rec.round + 2,
+            reason=f"{best.bidder} did not take it ({why})"))
+        if back.status == "awarded" and back.assignee == holder:
+            await auctioneer.offer(holder, AwardMsg(auction_id=ann.auction_id, task=back, cost=price))
 
     async def auction_patiently(self, rec: TaskRecord, kind: Kind) -> TaskRecord:
         """``auction``, again and again while every able bidder is busy (``AuctionBusy``: busy is not unable),
@@ -297,8 +364,15 @@ class OrderAgent:
             if rec.status == "open":
                 rec = await self.auction_patiently(rec, "robot")
             try:
-                await self.wait_record(task_id, {"delivered"}, lost_robot_check=True)
-                return
+                got = await self.wait_record(task_id, {"delivered", "open"}, lost_robot_check=True)
+                if got.status == "delivered":
+                    return
+                # Given back by its robot (a swap round: it took another task instead): auction it again.
+                gave = next((who for _, st, who in reversed(got.history[:-1]) if st == "awarded"), None)
+                log.info("%s: %s was given back (%s); auctioning it again", self.order_id, task_id, got.reason)
+                self.ctx.emit("task_given_back", task_id=task_id, order_id=self.order_id, robot_id=gave or "")
+                self.spent = self._spent_so_far()  # the robot that gave it back is not paid
+                rec = got
             except _RobotLost as lost:
                 log.warning("%s: robot %s lost holding %s; re-auctioning", self.order_id, lost.rec.assignee,
                             task_id)

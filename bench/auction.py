@@ -12,6 +12,10 @@
      cost independent of the robot's other tasks, so the Hungarian method on replicated robot
      slots is the exact optimum of that model. Both auctions run under the same model.
 
+   - the cell's allocator (``auction_with_swaps``: the sequential auction with one swap round after each
+     award, what the orders and robots run over the bus, with the scenario's default ``swap_min_gain``;
+     chained model only, so not on the depot case).
+
    Reported: median and max ratio auction / optimum of the total cost, and of the empty travel
    alone (total minus the loaded legs pick-up -> drop-off, which no allocation can change;
    cost_per_m = 1 for every robot, so cost = metres).
@@ -23,7 +27,8 @@
    ``Auctioneer.run`` = collect_bids (one query to ``robot/*/bid``, finished when all 20 answered)
    + the award to the lowest bidder (accept), on ``bus.runtime.run_loop``.
 
-Targets (issue 6): batch cost <= 1.15x optimum at 50x50; one round <= 20 ms.
+Targets (issue 6): batch cost <= 1.15x optimum at 50x50; one round <= 20 ms. Issue 14: the allocator the cell
+uses (swaps) <= 1.05x the optimum at 50x50 and <= 1.15x on empty travel (medians); one round p50 <= 10 ms.
 
     python bench/auction.py [--seeds 10] [--rounds 200] [--json]
 """
@@ -55,6 +60,7 @@ from agents.allocation import (  # noqa: E402
     RobotSpec,
     RouteState,
     TransportTask,
+    auction_with_swaps,
     batch_auction,
     euclidean,
     marginal_cost,
@@ -66,8 +72,10 @@ from bus.bridge import Bus  # noqa: E402
 from bus.messages import Announce, AwardMsg, AwardReply, BidReply, TaskRecord  # noqa: E402
 from bus.runtime import run_loop, run_process  # noqa: E402
 from bus.session import BusSettings  # noqa: E402
+from fabcore.scenario import AuctionParams as ScenarioAuction  # noqa: E402
 
 FLOOR_M = 20.0
+SWAP_MIN_GAIN = ScenarioAuction().swap_min_gain  # what the cell's orders use (scenario default)
 SITE = "bench"
 N_BIDDERS = 20
 WORKERS = 2
@@ -101,8 +109,11 @@ CASES: tuple[tuple[str, int, int, CostModel, int], ...] = (
 def allocation_bench(seeds: int) -> list[dict[str, Any]]:
     out: list[dict[str, Any]] = []
     for name, n, m, model, cap in CASES:
+        methods: dict[str, Any] = {"sequential": sequential_auction, "batch": batch_auction}
+        if model == "chained":
+            methods["cell (swaps)"] = auction_with_swaps
         per: dict[str, dict[str, list[float]]] = {k: {"ratio": [], "empty_ratio": [], "wall_ms": []}
-                                                  for k in ("sequential", "batch")}
+                                                  for k in methods}
         opt_costs: list[float] = []
         opt_ms: list[float] = []
         for seed in range(seeds):
@@ -112,9 +123,10 @@ def allocation_bench(seeds: int) -> list[dict[str, Any]]:
             opt = optimal_assignment(tasks, robots, capacity=cap, model=model)
             opt_ms.append((time.perf_counter() - t0) * 1e3)
             opt_costs.append(opt.total_cost)
-            for key, fn in (("sequential", sequential_auction), ("batch", batch_auction)):
+            for key, fn in methods.items():
                 t0 = time.perf_counter()
-                alloc: Allocation = fn(tasks, robots, capacity=cap, model=model)
+                alloc: Allocation = (fn(tasks, robots, capacity=cap, min_gain=SWAP_MIN_GAIN) if key == "cell (swaps)"
+                                     else fn(tasks, robots, capacity=cap, model=model))
                 per[key]["wall_ms"].append((time.perf_counter() - t0) * 1e3)
                 assigned = sorted(t.task_id for ts in alloc.routes.values() for t in ts)
                 assert assigned == sorted(t.task_id for t in tasks), f"{key}: not every task once"
@@ -271,9 +283,13 @@ def main() -> int:
     alloc = allocation_bench(args.seeds)
     rnd = None if args.no_zenoh else zenoh_bench(args.rounds)
     fifty = next(r for r in alloc if r["tasks"] == 50 and r["robots"] == 50)
-    targets = {"batch_50x50_ratio_max<=1.15": fifty["batch"]["ratio_max"] <= 1.15}
+    cell = fifty["cell (swaps)"]
+    targets = {"batch_50x50_ratio_max<=1.15": fifty["batch"]["ratio_max"] <= 1.15,
+               "cell_50x50_ratio_p50<=1.05": cell["ratio_median"] <= 1.05,
+               "cell_50x50_empty_p50<=1.15": cell["empty_ratio_median"] <= 1.15}
     if rnd is not None:
         targets["round_p50<=20ms"] = rnd["round"]["p50_ms"] <= 20.0
+        targets["round_p50<=10ms"] = rnd["round"]["p50_ms"] <= 10.0
     result = {"allocation": alloc, "zenoh_round": rnd, "targets": targets}
     if args.json:
         print(json.dumps(result, indent=2))
@@ -283,15 +299,17 @@ def main() -> int:
     print("  one task per robot: cost = position -> pick-up -> drop-off;")
     print("  50 to 10: capacity 5, robots return to their depot after each task (exact optimum of that model);")
     print("  'empty' = the ratio of the empty travel alone (total minus the loaded legs no allocation changes)")
-    hdr = (f"{'case':<24}{'method':<12}{'ratio p50':>10}{'ratio max':>10}{'empty p50':>10}{'empty max':>10}"
+    hdr = (f"{'case':<24}{'method':<14}{'ratio p50':>10}{'ratio max':>10}{'empty p50':>10}{'empty max':>10}"
            f"{'wall ms':>9}")
     print(hdr)
     for r in alloc:
-        for key in ("sequential", "batch"):
+        for key in ("sequential", "batch", "cell (swaps)"):
+            if key not in r:
+                continue
             d = r[key]
-            print(f"{r['case']:<24}{key:<12}{d['ratio_median']:>9.3f}x{d['ratio_max']:>9.3f}x"
+            print(f"{r['case']:<24}{key:<14}{d['ratio_median']:>9.3f}x{d['ratio_max']:>9.3f}x"
                   f"{d['empty_ratio_median']:>9.3f}x{d['empty_ratio_max']:>9.3f}x{d['wall_ms_median']:>9.1f}")
-        print(f"{'':<24}{'optimum':<12}{'1.000x':>10}{'':>30}{r['optimum_wall_ms_median']:>9.1f}"
+        print(f"{'':<24}{'optimum':<14}{'1.000x':>10}{'':>30}{r['optimum_wall_ms_median']:>9.1f}"
               f"   (median cost {r['optimum_cost_median']:.1f})")
     if rnd is not None:
         print(f"\none auction round over zenoh: {rnd['sessions']}, {rnd['round']['n']} rounds "

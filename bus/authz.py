@@ -203,6 +203,8 @@ def may_write_acked(p: Principal, k: Keys, key: str, new: BaseModel, stored: Bas
                 return f"{p.username} may only write {kind} task records"
             if old is None or old.assignee != p.id or old.kind != kind:
                 return f"{p.username} may only move on a task the stored record awards to it"
+            if new.status == "awarded":
+                return f"{p.username} may not award a task (an order awards; a holder gives one back as open)"
     if isinstance(new, DockClaim):
         held = stored.robot_id if isinstance(stored, DockClaim) else None
         if new.robot_id is not None and new.robot_id != p.id:

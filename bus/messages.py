@@ -219,7 +219,8 @@ KEEP: Final = _Keep.KEEP
 # "processing" (a lost machine's job is re-opened: the part goes to another machine).
 TASK_TRANSITIONS: Mapping[TaskStatus, frozenset[TaskStatus]] = {
     "open": frozenset({"open", "awarded", "failed"}),
-    "awarded": frozenset({"open", "picked_up", "processing", "failed"}),
+    # awarded -> awarded: a re-award to another robot before the pick-up (a swap round, agents/order.py)
+    "awarded": frozenset({"open", "awarded", "picked_up", "processing", "failed"}),
     "picked_up": frozenset({"open", "delivered", "failed"}),
     "processing": frozenset({"open", "done", "failed"}),
     "delivered": frozenset(),
@@ -319,16 +320,31 @@ class TaskRecord(Message):
             return "an open task has no assignee"
         if status == "awarded" and assignee is None:
             return "an award names its assignee"
+        if status == "awarded" and self.status == "awarded" and assignee == self.assignee:
+            return f"it is awarded to {assignee!r} already"
         if status in _HOLDER_STATUSES and (assignee is None or assignee != self.assignee):
             return f"only the holder {self.assignee!r} moves it on, not {assignee!r}"
         return ""
+
+
+class Improve(Message):
+    """A swap round's context (``Announce.improve``): the task is awarded to ``holder``, whose route reaches its
+    pick-up from (``from_x_m``, ``from_y_m``) at ``cost_per_m``, for ``price``. Bidders offer to take it over
+    (``agents.allocation.swap_gain``)."""
+
+    holder: Id
+    from_x_m: float = Field(allow_inf_nan=False)
+    from_y_m: float = Field(allow_inf_nan=False)
+    cost_per_m: float = Field(ge=0.0, allow_inf_nan=False)
+    price: float = Field(ge=0.0, allow_inf_nan=False)
 
 
 class Announce(Message):
     """A call for bids, sent as the payload of a query to ``<kind>/*/bid``.
 
     ``deadline_s`` is the wall-clock time bidders have to answer; ``budget_left`` lets a
-    bidder skip what the order cannot pay; ``t_s`` is the plant's simulated time.
+    bidder skip what the order cannot pay; ``t_s`` is the plant's simulated time; ``improve``: a swap
+    round for a task awarded already (else a first auction).
     """
 
     auction_id: str
@@ -336,10 +352,12 @@ class Announce(Message):
     deadline_s: float = Field(gt=0.0)
     budget_left: float
     t_s: float = 0.0
+    improve: Improve | None = None
 
 
 class BidReply(Message):
-    """A bid (``cost`` set) or a refusal to bid (``cost`` None, ``reason`` says why)."""
+    """A bid (``cost`` set) or a refusal to bid (``cost`` None, ``reason`` says why). In a swap round also
+    ``gain`` (what the cell saves) and ``release`` (a swap: the task the bidder gives back; None: a transfer)."""
 
     auction_id: str
     bidder: Id
@@ -347,12 +365,19 @@ class BidReply(Message):
     completion_s: float | None = None
     reason: str = ""
     detail: dict[str, float] = {}
+    gain: float | None = Field(default=None, allow_inf_nan=False)
+    release: Id | None = None
 
 
 class AwardMsg(Message):
+    """The award of ``task`` (as stored) to the bidder; ``release``: the task it gives back for it (a swap);
+    ``revoked``: sent to the former holder of a task re-awarded in a swap round — it is no longer yours."""
+
     auction_id: str
     task: TaskRecord
     cost: float
+    release: Id | None = None
+    revoked: bool = False
 
 
 class AwardReply(Message):

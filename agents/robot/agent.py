@@ -71,7 +71,13 @@ from bus.messages import (
 )
 from bus.protocol import Mode, Subscription
 from bus.samples import Received
-from fabcore.errors import BlackboardError, BlackboardUnavailable, BusTimeout, GoalBlocked, PlanningError
+from fabcore.errors import (
+    BlackboardError,
+    BlackboardUnavailable,
+    BusTimeout,
+    GoalBlocked,
+    PlanningError,
+)
 from fabcore.scenario import Machine, Robot, Station
 
 log = logging.getLogger("microfab.robot")
@@ -132,6 +138,7 @@ class RobotAgent:
         self.on_board: str | None = None
         self.put_down: str | None = None
         self._fenced_off: set[str] = set()  # tasks this robot was fenced off (a re-award is taken up again)
+        self._not_mine: set[str] = set()  # held tasks whose record names another now (or that I gave back)
         self.status: RobotStatus = "idle"
         self.leg: Leg | None = None
         self.solve_ms: list[float] = []
@@ -146,19 +153,97 @@ class RobotAgent:
         p = self.drivetrain.posture
         return (p.x_m, p.y_m) if p is not None else self.park_xy_m
 
+    def _releasable(self, *, besides: str | None = None) -> TaskRecord | None:
+        """The task I could give back in a swap: the last I hold (not counting ``besides``, the task a swap award
+        brings, which the blackboard may have brought in already), while its part is not on me and I am not
+        loading it (a queued task, or the current one on the way to its pick-up)."""
+        held = [t for t in self._held() if t.task_id != besides]
+        if not held:
+            return None
+        last = held[-1]
+        if last.status != "awarded" or last.task_id in (self.on_board, self.put_down):
+            return None
+        if last is self.current and (self.status == "loading" or self.on_board is not None):
+            return None
+        return last
+
     async def on_bid(self, ann: Announce) -> BidReply:
-        q = await asyncio.to_thread(self.pricer.quote, ann.task, here_xy=self._here(), held=self._held(),
-                                    now_s=self.ctx.clock.now_s)
+        if ann.improve is not None:
+            q = await asyncio.to_thread(self.pricer.offer, ann.task, ann.improve, here_xy=self._here(),
+                                        held=self._held(), releasable=self._releasable(), now_s=self.ctx.clock.now_s)
+        else:
+            q = await asyncio.to_thread(self.pricer.quote, ann.task, here_xy=self._here(), held=self._held(),
+                                        now_s=self.ctx.clock.now_s)
         if q.cost is None:
             return BidReply(auction_id=ann.auction_id, bidder=self.rid, reason=q.reason)
+        detail = {"to_pickup_m": q.to_pickup_m, "carry_m": q.carry_m, "queue_s": q.queue_s}
+        if q.from_xy is not None:
+            detail.update(from_x_m=q.from_xy[0], from_y_m=q.from_xy[1])
         return BidReply(auction_id=ann.auction_id, bidder=self.rid, cost=q.cost, completion_s=q.completion_s,
-                        detail={"to_pickup_m": q.to_pickup_m, "carry_m": q.carry_m, "queue_s": q.queue_s})
+                        detail=detail, gain=q.gain, release=q.release)
+
+    def _drop(self, task_id: str, why: str) -> None:
+        """``task_id`` is no longer mine (its record names another, or I gave it back): out of my queue, the way
+        to its pick-up aborted, and no leg for it starts (``_not_mine``); an idle robot's award hold goes."""
+        self._not_mine.add(task_id)
+        before = len(self.queue)
+        self.queue = [t for t in self.queue if t.task_id != task_id]
+        if len(self.queue) != before:
+            log.warning("%s: %s %s; dropped from my queue", self.rid, task_id, why)
+            self.publish_state()
+        if self.current is None and not self.queue:
+            self._award_hold.release()
+        leg = self.leg
+        if (self.current is not None and self.current.task_id == task_id and leg is not None
+                and leg.purpose == "to_pickup" and not leg.aborted):
+            log.warning("%s: %s %s; aborting the way to its pick-up", self.rid, task_id, why)
+            leg.abort()
+
+    async def _give_back(self, task_id: str, for_task: str) -> str:
+        """Give ``task_id`` back (a swap: its order auctions it again) — "" when done, else why not. Marked not
+        mine before the first await, so that a leg of mine cannot start loading its part meanwhile."""
+        rel = self._releasable(besides=for_task)
+        if rel is None or rel.task_id != task_id:
+            return f"{task_id} is not mine to give back now"
+        self._not_mine.add(task_id)
+        try:
+            with self.ctx.hold("read"):
+                got = await self._mine(task_id)
+            if got is None or got.v.status != "awarded":
+                self._not_mine.discard(task_id)
+                return f"{task_id} is no longer awarded to me"
+            rec = got.v.transition("open", t_s=self.ctx.clock.now_s, assignee=None, price=None,
+                                   reason=f"{self.rid} gave it back for {for_task} (a swap)")
+            async with self.ctx.handing_off(self.keys.seen("order", rec.order_id, task_id, "open")):
+                with self.ctx.hold("record"):
+                    await self.ctx.bb.put_acked(self.keys.task(task_id), rec, expect=got.timestamp or "any")
+        except (BlackboardError, BusTimeout) as err:
+            self._not_mine.discard(task_id)
+            if task_id not in {t.task_id for t in self._held()}:
+                await self._take_up_again(task_id)
+            return f"could not give {task_id} back: {err}"
+        self._drop(task_id, f"given back for {for_task}")
+        self.ctx.emit("gave_back", robot_id=self.rid, task_id=task_id, for_task=for_task)
+        return ""
 
     async def on_award(self, award: AwardMsg) -> AwardReply:
+        tid = award.task.task_id
+        if award.revoked:
+            # A swap round gave the task to another robot: not mine (the record says so too; this says it before
+            # the order lets the clock go).
+            if award.task.assignee != self.rid:
+                self._drop(tid, f"was re-awarded to {award.task.assignee} in a swap round")
+            return AwardReply(auction_id=award.auction_id, bidder=self.rid, accepted=True)
         # Not counting the task itself: the robot may have taken it from the blackboard already (the order
-        # stores the award before it sends it).
-        if len([t for t in self._held() if t.task_id != award.task.task_id]) >= self.params.max_queue:
+        # stores the award before it sends it); nor the one I give back for it.
+        others = [t for t in self._held() if t.task_id not in (tid, award.release)]
+        if len(others) >= self.params.max_queue:
             return AwardReply(auction_id=award.auction_id, bidder=self.rid, accepted=False, reason="queue full")
+        if award.release is not None and award.release != tid:
+            why = await self._give_back(award.release, tid)
+            if why:
+                return AwardReply(auction_id=award.auction_id, bidder=self.rid, accepted=False, reason=why)
+        self._not_mine.discard(tid)
         if award.task.task_id not in {t.task_id for t in self._held()}:
             if self.current is None and not self.queue and self.leg is None and not self._turn_pending:
                 self._award_hold.acquire()
@@ -250,21 +335,13 @@ class RobotAgent:
                         # the award takes nothing up — without this hold a tick could pass (on a loaded machine)
                         # before my leg's own hold is taken.
                         self._award_hold.acquire()
+                    self._not_mine.discard(rec.task_id)
                     self.queue.append(rec)
                     self._queue_changed.set()
                     self.publish_state()
                 continue
-            before = len(self.queue)
-            self.queue = [t for t in self.queue if t.task_id != rec.task_id]
-            if len(self.queue) != before:
-                log.warning("%s: %s was re-awarded (%s); dropped from my queue", self.rid, rec.task_id, rec.assignee)
-                self.publish_state()
-            leg = self.leg
-            if (self.current is not None and self.current.task_id == rec.task_id and leg is not None
-                    and leg.purpose == "to_pickup" and not leg.aborted):
-                log.warning("%s: %s was re-awarded (%s); aborting the way to its pick-up", self.rid, rec.task_id,
-                            rec.assignee)
-                leg.abort()
+            if rec.task_id in {t.task_id for t in self._held()}:
+                self._drop(rec.task_id, f"was re-awarded ({rec.assignee})")
 
     # --- publishing -------------------------------------------------------------------------
     def _priority(self) -> Priority:
@@ -581,9 +658,13 @@ class RobotAgent:
                         prio: Priority, hold: Hold) -> LegOutcome | None:
         stuck = 0
         while True:
+            if purpose == "to_pickup" and task_id in self._not_mine:
+                return LegOutcome.ABORTED  # re-awarded (a swap round) before the leg started
             plan = await self._plan_with_retries(goal_xy, purpose, task_id, prio, hold)
             if plan is None:
                 return None
+            if purpose == "to_pickup" and task_id in self._not_mine:
+                return LegOutcome.ABORTED
             if not plan.note.startswith("trajectory optimised"):
                 self.ctx.emit("trajopt_fallback", robot_id=self.rid, note=plan.note)
             self._publish_plan(plan, prio, task_id)
@@ -735,7 +816,7 @@ class RobotAgent:
                     return
                 with self.ctx.hold("read"):
                     held_now = await self._mine(task.task_id)
-                if held_now is None:
+                if held_now is None or task.task_id in self._not_mine:
                     log.warning("%s: %s was reassigned while I drove to it; dropping it", self.rid, task.task_id)
                     return
                 self.status = "loading"
@@ -769,6 +850,7 @@ class RobotAgent:
         if got is not None and task_id not in {t.task_id for t in self.queue}:
             log.info("%s: %s is awarded to me again (%s); taking it up again", self.rid, task_id, got.v.status)
             self.ctx.emit("taken_up_again", robot_id=self.rid, task_id=task_id, status=got.v.status)
+            self._not_mine.discard(task_id)
             self.queue.insert(0, got.v)
             self._queue_changed.set()
 

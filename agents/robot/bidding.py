@@ -10,14 +10,15 @@ the one ``bench/auction.py`` measures, so the benchmark and the cell cannot pric
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
-from agents.allocation import RobotSpec, RouteState, TransportTask, marginal_distance_m, queue_time_s
+from agents.allocation import RobotSpec, RouteState, TransportTask, marginal_distance_m, queue_time_s, swap_gain
 from agents.allocation import marginal_cost as allocation_marginal_cost
 from agents.robot.params import RobotParams
-from bus.messages import TaskRecord
+from bus.messages import Improve, TaskRecord
 from fabcore.scenario import Robot, Scenario
 
 XY = tuple[float, float]
@@ -25,14 +26,18 @@ XY = tuple[float, float]
 
 @dataclass(frozen=True, kw_only=True)
 class Quote:
-    """A bid (``cost`` set) or a refusal (``reason`` set)."""
+    """A bid (``cost`` set) or a refusal (``reason`` set); ``from_xy``: where my route reaches the task. In a swap
+    round also ``gain`` (what the cell saves) and ``release`` (the task I give back in a swap)."""
 
     cost: float | None = None
     completion_s: float | None = None
     to_pickup_m: float = 0.0
     carry_m: float = 0.0
     queue_s: float = 0.0
+    from_xy: XY | None = None
     reason: str = ""
+    gain: float | None = None
+    release: str | None = None
 
 
 class Pricer:
@@ -69,5 +74,33 @@ class Pricer:
         queue_s = queue_time_s(route, d, handling_s=self.params.handling_s)
         carry_m = d(task.pickup, task.dropoff)
         extra_m = marginal_distance_m(route, task, d)
-        return Quote(cost=cost, to_pickup_m=extra_m - carry_m, carry_m=carry_m, queue_s=queue_s,
+        return Quote(cost=cost, to_pickup_m=extra_m - carry_m, carry_m=carry_m, queue_s=queue_s, from_xy=route.end,
                      completion_s=now_s + queue_s + extra_m / self.speed_mps + 2 * self.params.handling_s)
+
+    def offer(self, rec: TaskRecord, improve: Improve, *, here_xy: XY, held: Sequence[TaskRecord],
+              releasable: TaskRecord | None, now_s: float) -> Quote:
+        """My offer in a swap round for ``rec``, awarded to ``improve.holder``: with room, a transfer (I append
+        it; the cell saves the holder's price minus my bid); full, a swap with ``releasable`` — the last task I
+        hold, not picked up (``agents.allocation.swap_gain``); else the reason for none."""
+        if improve.holder == self.spec.id:
+            return Quote(reason="the holder")
+        if rec.task_id in {t.task_id for t in held}:
+            return Quote(reason="mine already")
+        if len(held) < self.params.max_queue:
+            q = self.quote(rec, here_xy=here_xy, held=held, now_s=now_s)
+            if q.cost is None or not math.isfinite(q.cost):
+                return Quote(reason=q.reason or "cannot reach it")
+            return replace(q, gain=improve.price - q.cost)
+        if releasable is None or held[-1].task_id != releasable.task_id or releasable.kind != "transport":
+            return Quote(reason="queue full, and nothing to give back")
+        base = list(held[:-1])
+        q_task = self.quote(rec, here_xy=here_xy, held=base, now_s=now_s)
+        q_mine = self.quote(releasable, here_xy=here_xy, held=base, now_s=now_s)
+        if q_task.cost is None or q_mine.cost is None:
+            return Quote(reason=q_task.reason or q_mine.reason)
+        gain = swap_gain(holder_from=(improve.from_x_m, improve.from_y_m), holder_cost_per_m=improve.cost_per_m,
+                         task=self.task_of(rec), mine=self.task_of(releasable), my_cost_task=q_task.cost,
+                         my_cost_mine=q_mine.cost, distance_fn=self._distance_m)
+        if not math.isfinite(gain):
+            return Quote(reason="cannot reach it")
+        return replace(q_task, gain=gain, release=releasable.task_id)

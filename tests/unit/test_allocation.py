@@ -9,15 +9,19 @@ import numpy as np
 import pytest
 
 from agents.allocation import (
+    Improvement,
     RobotSpec,
     RouteState,
     TransportTask,
     allocation_cost,
+    auction_with_swaps,
     batch_auction,
+    best_improvement,
     marginal_cost,
     optimal_assignment,
     route_cost,
     sequential_auction,
+    swap_gain,
 )
 from fabcore.errors import AuctionError
 
@@ -134,3 +138,50 @@ def test_unreachable_tasks_get_no_bid() -> None:
         sequential_auction(tasks, robots, distance_fn=never)
     with pytest.raises(AuctionError, match="no robot bid"):
         batch_auction(tasks, robots, distance_fn=never)
+
+
+def test_swap_gain_on_a_hand_made_crossing() -> None:
+    """The holder H at (0, 0) won A (pick-up 10 m east), a robot Q at (10, 0) holds B (pick-up at H's feet): each
+    takes the other's, and the cell saves both approaches (10 m each, at H's 2 per metre and Q's 1)."""
+    a, b = task("A", 10.0, 0.0, 10.0, 1.0), task("B", 0.0, 0.0, 0.0, 1.0)
+    q = RouteState(robot=RobotSpec(robot_id="Q", x_m=10.0, y_m=0.0))
+    gain = swap_gain(holder_from=(0.0, 0.0), holder_cost_per_m=2.0, task=a, mine=b, my_cost_task=marginal_cost(q, a),
+                     my_cost_mine=marginal_cost(q, b))
+    assert gain == pytest.approx(2.0 * (11.0 - 1.0) + (11.0 - 1.0))
+    # The same exchange seen from the other side saves the same.
+    h = RouteState(robot=RobotSpec(robot_id="H", x_m=0.0, y_m=0.0, cost_per_m=2.0))
+    back = swap_gain(holder_from=(10.0, 0.0), holder_cost_per_m=1.0, task=b, mine=a, my_cost_task=marginal_cost(h, b),
+                     my_cost_mine=marginal_cost(h, a))
+    assert back == pytest.approx(gain)
+
+
+def test_best_improvement_takes_the_largest_saving_above_the_threshold_ties_by_bidder() -> None:
+    offers = [Improvement(bidder="R3", cost=5.0, gain=2.0), Improvement(bidder="R2", cost=6.0, gain=2.0, release="T9"),
+              Improvement(bidder="R1", cost=4.0, gain=0.4), Improvement(bidder="R4", cost=math.inf, gain=9.0)]
+    best = best_improvement(offers, 0.5)
+    assert best is not None and (best.bidder, best.release) == ("R2", "T9")
+    assert best_improvement(offers[2:3], 0.5) is None  # saves less than the threshold
+    assert best_improvement([], 0.0) is None
+
+
+@pytest.mark.parametrize("capacity", [1, 2])
+def test_the_cells_swap_rounds_come_within_5_percent_of_the_optimum_where_the_sequential_auction_does_not(
+        capacity: int) -> None:
+    """50 tasks x 50 robots, the seeds of bench/auction.py's first five: the swaps the cell runs (one round after
+    each award, a given-back task auctioned again) against the Hungarian optimum (one task per robot). With room
+    for two tasks a robot's offers are transfers too; the allocation is never worse than one task per robot's
+    optimum by more than 5 % in the median, while the sequential auction alone is ~7 % above it."""
+    swap_ratios, seq_ratios = [], []
+    for seed in range(5):
+        tasks, robots = batch(50, 50, seed)
+        opt = optimal_assignment(tasks, robots)
+        alloc = auction_with_swaps(tasks, robots, capacity=capacity, min_gain=0.5)
+        check_complete(dict(alloc.routes), tasks, capacity=capacity)
+        assert alloc.total_cost == pytest.approx(allocation_cost(alloc.routes, robots))
+        assert alloc.contracts == alloc.detail["swaps"] + alloc.detail["transfers"] > 0
+        swap_ratios.append(alloc.total_cost / opt.total_cost)
+        seq_ratios.append(sequential_auction(tasks, robots, capacity=1).total_cost / opt.total_cost)
+    if capacity == 1:
+        assert min(swap_ratios) >= 1.0 - 1e-9
+    assert float(np.median(swap_ratios)) <= 1.05, swap_ratios
+    assert float(np.median(seq_ratios)) > 1.05, seq_ratios  # the bar the swaps clear is a real one
