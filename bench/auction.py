@@ -69,7 +69,7 @@ from agents.allocation import (  # noqa: E402
 )
 from agents.protocol import Auctioneer, AuctionParams, Bidder  # noqa: E402
 from bus.bridge import Bus  # noqa: E402
-from bus.messages import Announce, AwardMsg, AwardReply, BidReply, TaskRecord  # noqa: E402
+from bus.messages import Announce, AwardMsg, AwardReply, BidReply, Improve, TaskRecord  # noqa: E402
 from bus.runtime import run_loop, run_process  # noqa: E402
 from bus.session import BusSettings  # noqa: E402
 from fabcore.scenario import AuctionParams as ScenarioAuction  # noqa: E402
@@ -221,14 +221,25 @@ async def round_bench(endpoint: str, rounds: int, n_tasks: int, warmup: int = 20
         auc.collect_bids = timed_collect  # type: ignore[method-assign,assignment]
         auc.offer = timed_offer  # type: ignore[method-assign]
         round_ms: list[float] = []
+        swap_ms: list[float] = []
         bids_seen: list[int] = []
         for k in range(warmup + rounds):
             t0 = time.perf_counter()
-            out = await auc.run(announce(k), max_cost=math.inf)
+            ann = announce(k)
+            out = await auc.run(ann, max_cost=math.inf)
             dt = (time.perf_counter() - t0) * 1e3
+            # The cell's swap round that follows each award (agents/order.py): one more call for offers.
+            t1 = time.perf_counter()
+            awarded = ann.task.transition("awarded", t_s=0.0, assignee=out.winner, price=out.cost)
+            swap = Announce(auction_id=f"{ann.auction_id}-swap", task=awarded, deadline_s=1.0, budget_left=1e9,
+                            improve=Improve(holder=out.winner, from_x_m=0.0, from_y_m=0.0, cost_per_m=1.0,
+                                            price=out.cost))
+            offers = await collect(swap)
+            dt_swap = (time.perf_counter() - t1) * 1e3
             if k >= warmup:
                 round_ms.append(dt)
-                bids_seen.append(len(out.bids))
+                swap_ms.append(dt + dt_swap)
+                bids_seen.append(min(len(out.bids), len(offers)))
                 costs = [b.cost for b in out.bids if b.cost is not None]
                 assert out.cost == min(costs), "the lowest bid did not win"
         collect_ms, offer_ms = collect_ms[-rounds:], offer_ms[-rounds:]
@@ -240,6 +251,7 @@ async def round_bench(endpoint: str, rounds: int, n_tasks: int, warmup: int = 20
 
     return {"bidders": N_BIDDERS, "sessions": "20 zenoh client sessions in 2 processes, through a router",
             "round": pct(round_ms), "collect_bids": pct(collect_ms), "award": pct(offer_ms),
+            "round_and_swap_round": pct(swap_ms),
             "bids_per_round_min": min(bids_seen)}
 
 
@@ -316,7 +328,7 @@ def main() -> int:
               f"(every round got {rnd['bids_per_round_min']}+ bids)")
         print(f"{'measure':<28}{'p50 ms':>9}{'p95 ms':>9}{'max ms':>9}")
         for name, key in (("round (collect + award)", "round"), ("  collect_bids", "collect_bids"),
-                          ("  award (accept)", "award")):
+                          ("  award (accept)", "award"), ("round + the swap round", "round_and_swap_round")):
             d = rnd[key]
             print(f"{name:<28}{d['p50_ms']:>9.2f}{d['p95_ms']:>9.2f}{d['max_ms']:>9.2f}")
     for t, ok in targets.items():
