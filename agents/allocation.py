@@ -45,15 +45,15 @@ Batch mode (``batch_auction``), a combinatorial contract net in two phases:
    Each accepted contract lowers the total cost strictly, so the loop ends.
 
 The cell's mode (``auction_with_swaps``; the orders and robots run it over the bus, ``agents/order.py``): an order
-auctions a task as it becomes ready (the lowest marginal-cost bid wins), then runs one swap round for it: every
-other robot offers to take the task over — with room, as a *transfer* (it appends the task; the cell saves the
-holder's price minus its bid), or, full, as a *swap* with the last task it holds and has not picked up (it takes
-the new task in that task's place and gives that task back; the cell saves ``swap_gain``). The largest saving
-above ``min_gain`` is made; a task given back is auctioned again by its order, and its own swap round follows —
-a chain of exchanges that ends because each lowers the total cost by more than ``min_gain``. Every step is an
-award of one order's task by that order (no agent writes another's records), so it works across processes with
-the same fencing as any re-award. On the 50×50 case it is within a few per cent of the optimum where the
-sequential auction alone is 7 % above (``python bench/auction.py``).
+auctions a task as it becomes ready (the lowest marginal-cost bid wins), then runs one swap round for it among the
+robots that could not bid because their queue is full: each offers to take the new task in place of the last task
+it holds and has not picked up, and to give that one back (the cell saves ``swap_gain``). The largest saving above
+``min_gain`` is made; the task given back is auctioned again by its order, and its own swap round follows — a chain
+of exchanges that ends because each lowers the total cost by more than ``min_gain``. (A robot with room bid in the
+auction, and the winner's bid was the lowest: taking the task over could not save anything, so it is not asked.)
+Every step is an award of one order's task by that order (no agent writes another's records), so it works across
+processes with the same fencing as any re-award. On the 50×50 case it is within a few per cent of the optimum
+where the sequential auction alone is 7 % above (``python bench/auction.py``).
 
 Measured against the optimum (``python bench/auction.py``): ≤ 1.15× at 50×50 is the target.
 """
@@ -398,13 +398,13 @@ def swap_gain(*, holder_from: XY, holder_cost_per_m: float, task: TransportTask,
 
 @dataclass(frozen=True, kw_only=True)
 class Improvement:
-    """An offer in a swap round: ``bidder`` takes the task at ``cost``, giving ``release`` back (a swap) or
-    nothing (a transfer); ``gain``: what the cell saves."""
+    """An offer in a swap round: ``bidder`` takes the task at ``cost``, giving ``release`` back; ``gain``: what the
+    cell saves."""
 
     bidder: str
     cost: float
     gain: float
-    release: str | None = None
+    release: str
 
 
 def best_improvement(offers: Sequence[Improvement], min_gain: float) -> Improvement | None:
@@ -422,19 +422,19 @@ def auction_with_swaps(tasks: Sequence[TransportTask], robots: Sequence[RobotSpe
                        queue_price_per_s: float = 0.0, handling_s: float = 0.0, min_gain: float = 0.0,
                        max_chain: int = 1000) -> Allocation:
     """The cell's allocation (module docstring, "The cell's mode"), chained model: each task is auctioned as in
-    ``sequential_auction``, then one swap round is held for it; a task given back in a swap is auctioned again
-    (with its own swap round) before the next task. ``contracts`` = transfers + swaps made;
-    ``detail["swaps"]``, ``detail["transfers"]``."""
+    ``sequential_auction``, then one swap round is held for it among the full robots; a task given back is
+    auctioned again (with its own swap round) before the next task. ``contracts`` = swaps made. Without a
+    ``capacity`` no robot is ever full: the same as ``sequential_auction``."""
     _check(tasks, robots, capacity)
     d = _cached(distance_fn)
     states = {r.robot_id: RouteState(robot=r) for r in robots}
     order = sorted(states)
-    swaps = transfers = rounds = 0
+    swaps = rounds = 0
 
     def bid_of(st: RouteState, task: TransportTask) -> float:
         return marginal_cost(st, task, d, queue_price_per_s=queue_price_per_s, handling_s=handling_s)
 
-    def award(task: TransportTask) -> tuple[str, float]:
+    def award(task: TransportTask) -> str:
         best: tuple[float, str] | None = None
         for rid in order:
             st = states[rid]
@@ -446,37 +446,28 @@ def auction_with_swaps(tasks: Sequence[TransportTask], robots: Sequence[RobotSpe
         if best is None:
             raise AuctionError(f"{task.task_id}: no robot bid (all at capacity or none can reach it)")
         states[best[1]] = states[best[1]].with_task(task)
-        return best[1], best[0]
+        return best[1]
 
-    def swap_round(task: TransportTask, holder: str, price: float) -> TransportTask | None:
-        nonlocal swaps, transfers
+    def swap_round(task: TransportTask, holder: str) -> TransportTask | None:
+        nonlocal swaps
         h = states[holder]
         holder_from = RouteState(robot=h.robot, tasks=h.tasks[:-1]).end
         offers: list[Improvement] = []
         for rid in order:
             st = states[rid]
-            if rid == holder:
+            if rid == holder or capacity is None or len(st.tasks) < capacity or not st.tasks:
                 continue
-            if capacity is None or len(st.tasks) < capacity:
-                cost = bid_of(st, task)
-                offers.append(Improvement(bidder=rid, cost=cost, gain=price - cost))
-            elif st.tasks:
-                mine, base = st.tasks[-1], RouteState(robot=st.robot, tasks=st.tasks[:-1])
-                cost = bid_of(base, task)
-                gain = swap_gain(holder_from=holder_from, holder_cost_per_m=h.robot.cost_per_m, task=task,
-                                 mine=mine, my_cost_task=cost, my_cost_mine=bid_of(base, mine),
-                                 distance_fn=d)
-                offers.append(Improvement(bidder=rid, cost=cost, gain=gain, release=mine.task_id))
+            mine, base = st.tasks[-1], RouteState(robot=st.robot, tasks=st.tasks[:-1])
+            cost = bid_of(base, task)
+            gain = swap_gain(holder_from=holder_from, holder_cost_per_m=h.robot.cost_per_m, task=task, mine=mine,
+                             my_cost_task=cost, my_cost_mine=bid_of(base, mine), distance_fn=d)
+            offers.append(Improvement(bidder=rid, cost=cost, gain=gain, release=mine.task_id))
         best = best_improvement(offers, min_gain)
         if best is None:
             return None
+        swaps += 1
         states[holder] = RouteState(robot=h.robot, tasks=h.tasks[:-1])
         taker = states[best.bidder]
-        if best.release is None:
-            transfers += 1
-            states[best.bidder] = taker.with_task(task)
-            return None
-        swaps += 1
         states[best.bidder] = RouteState(robot=taker.robot, tasks=(*taker.tasks[:-1], task))
         return taker.tasks[-1]
 
@@ -486,13 +477,12 @@ def auction_with_swaps(tasks: Sequence[TransportTask], robots: Sequence[RobotSpe
             if pending is None:
                 break
             rounds += 1
-            holder, price = award(pending)
-            pending = swap_round(pending, holder, price)
+            pending = swap_round(pending, award(pending))
         if pending is not None:
             award(pending)
     routes = {rid: list(st.tasks) for rid, st in states.items()}
-    return _finish("swaps", "chained", robots, routes, d, rounds=rounds, contracts=swaps + transfers,
-                   detail={"swaps": float(swaps), "transfers": float(transfers)})
+    return _finish("swaps", "chained", robots, routes, d, rounds=rounds, contracts=swaps,
+                   detail={"swaps": float(swaps)})
 
 
 def optimal_assignment(tasks: Sequence[TransportTask], robots: Sequence[RobotSpec], *,

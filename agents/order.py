@@ -10,11 +10,12 @@ instead of waiting forever. When the robot holding an unfinished transport task 
 (liveliness), the task is re-auctioned.
 
 After each award of a transport task, a swap round (``scenario.auction.swap_rounds``; the algorithm and what it
-achieves: ``agents.allocation``, "The cell's mode"): the other robots offer to take the task over — one with room
-as a transfer, a full one in exchange for the last task it holds and has not picked up. The best offer saving
-more than ``swap_min_gain`` is made: the record is re-awarded (compare-and-set, as any award), the taker accepts
-(giving its task back as open, for that task's order to auction again — which holds its own swap round), and the
-former holder is told. A declined or unanswered swap award goes back to the former holder.
+achieves: ``agents.allocation``, "The cell's mode"): the robots that could not bid because their queue is full,
+and that hold a task they could give back, offer to take the task in exchange for the last task they hold and
+have not picked up. The best offer saving more than ``swap_min_gain`` is made: the record is re-awarded
+(compare-and-set, as any award), the taker accepts (giving its task back as open, for that task's order to auction
+again — which holds its own swap round), and the former holder is told. A declined or unanswered swap award goes
+back to the former holder.
 """
 
 from __future__ import annotations
@@ -286,18 +287,21 @@ class OrderAgent:
                        deadline_s=self.params().bid_deadline_s, budget_left=left + price, t_s=self.ctx.clock.now_s,
                        improve=Improve(holder=holder, from_x_m=won.detail["from_x_m"],
                                        from_y_m=won.detail["from_y_m"], cost_per_m=spec.cost_per_m, price=price))
-        bids = await auctioneer.collect_bids(ann)
+        # Only the robots whose queue was full and who hold a task they could give back can save anything (the
+        # others bid, and the holder's bid was the lowest): no such robot, no round.
+        asked = sorted(b.bidder for b in outcome.bids if b.cost is None and b.detail.get("releasable"))
+        if not asked:
+            return
+        bids = await auctioneer.collect_bids_from(ann, asked)
         offers = [Improvement(bidder=b.bidder, cost=b.cost, gain=b.gain, release=b.release) for b in bids
-                  if b.cost is not None and b.gain is not None and b.bidder != holder
+                  if b.cost is not None and b.gain is not None and b.release is not None and b.bidder != holder
                   and not over_budget(b.cost - price, left)]
         best = best_improvement(offers, self.ctx.scenario.auction.swap_min_gain)
         if best is None:
             return
-        how = "swap" if best.release else "transfer"
         moved = await self.write(self.newest(rec.task_id).transition(
             "awarded", t_s=self.ctx.clock.now_s, assignee=best.bidder, price=best.cost, round=rec.round + 1,
-            reason=f"{how} from {holder}" + (f" for {best.release}" if best.release else "")
-            + f", saves {best.gain:.2f}"))
+            reason=f"swap from {holder} for {best.release}, saves {best.gain:.2f}"))
         if moved.status != "awarded" or moved.assignee != best.bidder:
             return  # moved on meanwhile: the stored record stands
         reply = await auctioneer.offer(best.bidder, AwardMsg(auction_id=ann.auction_id, task=moved, cost=best.cost,
@@ -306,15 +310,13 @@ class OrderAgent:
             self.spent += best.cost - price
             # The former holder hears it before the clock goes on (the record says so too, whenever it arrives).
             await auctioneer.offer(holder, AwardMsg(auction_id=ann.auction_id, task=moved, cost=0.0, revoked=True))
-            log.info("%s: %s: %s from %s to %s saves %.2f", self.order_id, rec.task_id, how, holder, best.bidder,
-                     best.gain)
-            self.ctx.emit("task_swapped" if best.release else "task_transferred", task_id=rec.task_id,
-                          order_id=self.order_id, holder=holder, taker=best.bidder, release=best.release or "",
-                          gain=best.gain)
+            log.info("%s: %s: swap from %s to %s (for %s) saves %.2f", self.order_id, rec.task_id, holder,
+                     best.bidder, best.release, best.gain)
+            self.ctx.emit("task_swapped", task_id=rec.task_id, order_id=self.order_id, holder=holder,
+                          taker=best.bidder, release=best.release, gain=best.gain)
             return
         why = "no answer" if reply is None else reply.reason
-        log.info("%s: %s: %s to %s not taken (%s); back to %s", self.order_id, rec.task_id, how, best.bidder, why,
-                 holder)
+        log.info("%s: %s: swap to %s not taken (%s); back to %s", self.order_id, rec.task_id, best.bidder, why, holder)
         back = await self.write(self.newest(rec.task_id).transition(
             "awarded", t_s=self.ctx.clock.now_s, assignee=holder, price=price, round=rec.round + 2,
             reason=f"{best.bidder} did not take it ({why})"))

@@ -93,6 +93,16 @@ class Auctioneer:
                 best[bid.bidder] = bid
         return list(best.values())
 
+    async def collect_bids_from(self, announce: Announce, bidders: list[str]) -> list[BidReply]:
+        """The bids of ``bidders`` only (one query each, at once), kept as ``collect_bids`` keeps them."""
+        async def one(bidder: str) -> list[BidReply]:
+            key = self.bus.keys.bid(self.kind, bidder)
+            replies = await self.bus.query(key, payload=announce, timeout_s=announce.deadline_s)
+            return [r.v for r in replies
+                    if r.v.auction_id == announce.auction_id and r.v.bidder == bidder and r.key == key][:1]
+
+        return [b for got in await asyncio.gather(*(one(b) for b in bidders)) for b in got]
+
     async def offer(self, bidder: str, award: AwardMsg) -> AwardReply | None:
         replies = await self.bus.query(self.bus.keys.award(self.kind, bidder), payload=award,
                                        timeout_s=self.params.award_timeout_s)

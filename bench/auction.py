@@ -228,7 +228,8 @@ async def round_bench(endpoint: str, rounds: int, n_tasks: int, warmup: int = 20
             ann = announce(k)
             out = await auc.run(ann, max_cost=math.inf)
             dt = (time.perf_counter() - t0) * 1e3
-            # The cell's swap round that follows each award (agents/order.py): one more call for offers.
+            # A swap round after the award (agents/order.py) asking all 20 — the worst case: the cell asks only the
+            # robots that answered "queue full" and hold a task they could give back, and holds none without them.
             t1 = time.perf_counter()
             awarded = ann.task.transition("awarded", t_s=0.0, assignee=out.winner, price=out.cost)
             swap = Announce(auction_id=f"{ann.auction_id}-swap", task=awarded, deadline_s=1.0, budget_left=1e9,
@@ -328,7 +329,7 @@ def main() -> int:
               f"(every round got {rnd['bids_per_round_min']}+ bids)")
         print(f"{'measure':<28}{'p50 ms':>9}{'p95 ms':>9}{'max ms':>9}")
         for name, key in (("round (collect + award)", "round"), ("  collect_bids", "collect_bids"),
-                          ("  award (accept)", "award"), ("round + the swap round", "round_and_swap_round")):
+                          ("  award (accept)", "award"), ("round + a swap round of all 20", "round_and_swap_round")):
             d = rnd[key]
             print(f"{name:<28}{d['p50_ms']:>9.2f}{d['p95_ms']:>9.2f}{d['max_ms']:>9.2f}")
     for t, ok in targets.items():

@@ -19,8 +19,11 @@ appends each outcome as a JSON line (with the git commit it ran on) and, on a re
 cases that FILE already holds for the same commit instead of running them again: a long sweep can be stopped
 and resumed.
 
+``--no-swaps`` turns the orders' swap rounds off (``auction.swap_rounds``), to compare the allocation's effect
+on the makespan.
+
 Run: ``python bench/scenarios.py [--per-size 50] [--sizes 2,4,8,12] [--seed 0] [--jobs 2] [--results FILE]
-[--json]``.
+[--no-swaps] [--json]``.
 """
 
 from __future__ import annotations
@@ -59,6 +62,7 @@ class BenchSettings:
     as_json: bool = False
     jobs: int = 1
     results: Path | None = None
+    swap_rounds: bool = True  # the orders' swap rounds after each transport award (``--no-swaps``: off)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -67,10 +71,11 @@ class Case:
     machines: int
     orders: int
     seed: int
+    swap_rounds: bool = True
 
     @property
     def name(self) -> str:
-        return f"r{self.robots}-m{self.machines}-o{self.orders}-s{self.seed}"
+        return f"r{self.robots}-m{self.machines}-o{self.orders}-s{self.seed}" + ("" if self.swap_rounds else "-noswap")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -92,7 +97,8 @@ def cases(size: int, settings: BenchSettings) -> list[Case]:
     for _ in range(settings.per_size):
         machines = rng.randint(max(3, size // 2), min(12, size + 2))
         orders = rng.randint(1, max(2, size // 2 + 1))
-        out.append(Case(robots=size, machines=machines, orders=orders, seed=rng.randrange(1_000_000)))
+        out.append(Case(robots=size, machines=machines, orders=orders, seed=rng.randrange(1_000_000),
+                        swap_rounds=settings.swap_rounds))
     return out
 
 
@@ -118,6 +124,8 @@ def verdict(res: InProcessResult) -> str:
 def run_case(case: Case, settings: BenchSettings) -> Outcome:
     scenario = generate_scenario(GenerateParams(robots=case.robots, machines=case.machines, orders=case.orders,
                                                 seed=case.seed))
+    scenario = scenario.model_copy(update={"auction": scenario.auction.model_copy(
+        update={"swap_rounds": case.swap_rounds})})
     bound = makespan_lower_bound_s(scenario)
 
     async def bounded() -> InProcessResult:
@@ -248,11 +256,12 @@ def _parse(argv: list[str]) -> BenchSettings:
     ap.add_argument("--jobs", type=int, default=1, help="cases run at once (one process each)")
     ap.add_argument("--results", type=Path, default=None,
                     help="JSON-lines file: append each outcome; reuse those of the same commit on a rerun")
+    ap.add_argument("--no-swaps", action="store_true", help="without the orders' swap rounds (to compare)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     return BenchSettings(sizes=tuple(int(x) for x in a.sizes.split(",") if x.strip()), per_size=max(1, a.per_size),
                          seed=a.seed, max_wall_s=a.max_wall_s, max_sim_s=a.max_sim_s, as_json=a.json,
-                         jobs=max(1, a.jobs), results=a.results)
+                         jobs=max(1, a.jobs), results=a.results, swap_rounds=not a.no_swaps)
 
 
 if __name__ == "__main__":

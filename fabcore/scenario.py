@@ -248,11 +248,11 @@ class AuctionParams(_Model):
                                             "return "
                                             "harmless, so this only trades recovery time against needless "
                                             "write-offs")
-    swap_rounds: bool = Field(default=True, description="after each award of a transport task, a swap round: "
-                              "another robot may take the task over (a transfer) or exchange it for the last task "
-                              "it holds and has not picked up (a swap) where that saves more than swap_min_gain "
-                              "(agents/allocation.py)")
-    swap_min_gain: NonNegFloat = Field(default=0.5, description="the least a transfer or swap must save, in cost "
+    swap_rounds: bool = Field(default=True, description="after each award of a transport task, a swap round: a "
+                              "robot whose queue is full may take the task in exchange for the last task it holds "
+                              "and has not picked up (which its order auctions again), where that saves more than "
+                              "swap_min_gain (agents/allocation.py)")
+    swap_min_gain: NonNegFloat = Field(default=0.5, description="the least a swap must save, in cost "
                                        "units (metres x cost_per_m): smaller savings are not worth a re-award")
 
 

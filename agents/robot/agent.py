@@ -175,7 +175,9 @@ class RobotAgent:
             q = await asyncio.to_thread(self.pricer.quote, ann.task, here_xy=self._here(), held=self._held(),
                                         now_s=self.ctx.clock.now_s)
         if q.cost is None:
-            return BidReply(auction_id=ann.auction_id, bidder=self.rid, reason=q.reason)
+            # A full queue with a task I could give back: the order holds a swap round for the task, and asks me.
+            swappable = {"releasable": 1.0} if ann.improve is None and self._releasable() is not None else {}
+            return BidReply(auction_id=ann.auction_id, bidder=self.rid, reason=q.reason, detail=swappable)
         detail = {"to_pickup_m": q.to_pickup_m, "carry_m": q.carry_m, "queue_s": q.queue_s}
         if q.from_xy is not None:
             detail.update(from_x_m=q.from_xy[0], from_y_m=q.from_xy[1])

@@ -79,18 +79,16 @@ class Pricer:
 
     def offer(self, rec: TaskRecord, improve: Improve, *, here_xy: XY, held: Sequence[TaskRecord],
               releasable: TaskRecord | None, now_s: float) -> Quote:
-        """My offer in a swap round for ``rec``, awarded to ``improve.holder``: with room, a transfer (I append
-        it; the cell saves the holder's price minus my bid); full, a swap with ``releasable`` — the last task I
-        hold, not picked up (``agents.allocation.swap_gain``); else the reason for none."""
+        """My offer in a swap round for ``rec``, awarded to ``improve.holder``: with my queue full, to take it in
+        place of ``releasable`` — the last task I hold, not picked up — and give that one back
+        (``agents.allocation.swap_gain``); else the reason for none (with room I bid in the auction, and the
+        holder's bid was lower)."""
         if improve.holder == self.spec.id:
             return Quote(reason="the holder")
         if rec.task_id in {t.task_id for t in held}:
             return Quote(reason="mine already")
         if len(held) < self.params.max_queue:
-            q = self.quote(rec, here_xy=here_xy, held=held, now_s=now_s)
-            if q.cost is None or not math.isfinite(q.cost):
-                return Quote(reason=q.reason or "cannot reach it")
-            return replace(q, gain=improve.price - q.cost)
+            return Quote(reason="room in my queue: I bid in the auction")
         if releasable is None or held[-1].task_id != releasable.task_id or releasable.kind != "transport":
             return Quote(reason="queue full, and nothing to give back")
         base = list(held[:-1])

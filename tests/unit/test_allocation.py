@@ -156,8 +156,10 @@ def test_swap_gain_on_a_hand_made_crossing() -> None:
 
 
 def test_best_improvement_takes_the_largest_saving_above_the_threshold_ties_by_bidder() -> None:
-    offers = [Improvement(bidder="R3", cost=5.0, gain=2.0), Improvement(bidder="R2", cost=6.0, gain=2.0, release="T9"),
-              Improvement(bidder="R1", cost=4.0, gain=0.4), Improvement(bidder="R4", cost=math.inf, gain=9.0)]
+    offers = [Improvement(bidder="R3", cost=5.0, gain=2.0, release="T8"),
+              Improvement(bidder="R2", cost=6.0, gain=2.0, release="T9"),
+              Improvement(bidder="R1", cost=4.0, gain=0.4, release="T7"),
+              Improvement(bidder="R4", cost=math.inf, gain=9.0, release="T6")]
     best = best_improvement(offers, 0.5)
     assert best is not None and (best.bidder, best.release) == ("R2", "T9")
     assert best_improvement(offers[2:3], 0.5) is None  # saves less than the threshold
@@ -168,9 +170,9 @@ def test_best_improvement_takes_the_largest_saving_above_the_threshold_ties_by_b
 def test_the_cells_swap_rounds_come_within_5_percent_of_the_optimum_where_the_sequential_auction_does_not(
         capacity: int) -> None:
     """50 tasks x 50 robots, the seeds of bench/auction.py's first five: the swaps the cell runs (one round after
-    each award, a given-back task auctioned again) against the Hungarian optimum (one task per robot). With room
-    for two tasks a robot's offers are transfers too; the allocation is never worse than one task per robot's
-    optimum by more than 5 % in the median, while the sequential auction alone is ~7 % above it."""
+    each award, a given-back task auctioned again) against the Hungarian optimum (one task per robot): within 5 %
+    in the median, where the sequential auction alone is ~7 % above it. With room for two tasks per robot the
+    swaps start once robots are full; the result is still within 5 % of the one-task optimum."""
     swap_ratios, seq_ratios = [], []
     for seed in range(5):
         tasks, robots = batch(50, 50, seed)
@@ -178,7 +180,7 @@ def test_the_cells_swap_rounds_come_within_5_percent_of_the_optimum_where_the_se
         alloc = auction_with_swaps(tasks, robots, capacity=capacity, min_gain=0.5)
         check_complete(dict(alloc.routes), tasks, capacity=capacity)
         assert alloc.total_cost == pytest.approx(allocation_cost(alloc.routes, robots))
-        assert alloc.contracts == alloc.detail["swaps"] + alloc.detail["transfers"] > 0
+        assert alloc.contracts == alloc.detail["swaps"] > 0
         swap_ratios.append(alloc.total_cost / opt.total_cost)
         seq_ratios.append(sequential_auction(tasks, robots, capacity=1).total_cost / opt.total_cost)
     if capacity == 1:
