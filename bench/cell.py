@@ -18,6 +18,9 @@ prints:
 - with ``--predictions same_tick,previous_tick``: each floor once per way the robots read the higher-priority
   robots' predictions (``motion.predictions``: the previous tick's shifted, all robots solving at once — the
   default — or the paper's same-tick sequence), side by side (rows ``floor/prev`` and ``floor/same``);
+- with ``--nmpc full,rti``: each floor once per NMPC mode (``motion.nmpc_mode``: solved in full every tick — the
+  default — or one real-time iteration per tick with a full-solve fallback), side by side (``floor/full``,
+  ``floor/rti``);
 - with ``--determinism``: the paper floor (or ``--determinism-floors``) twice more, once idle and once under a CPU
   hog (one busy process per core), the same seed: whether the task assignment is the same, and the makespan ratio
   (target within 1 %).
@@ -25,7 +28,8 @@ prints:
 Targets on 2 cores (issue 14): paper >= 10x real time, 6 robots >= 3x, 12 robots >= 1.5x, 20 robots / 12
 machines >= 1x, every run ok.
 
-Run: ``python bench/cell.py [--only paper,cell,r12,r20] [--predictions previous_tick[,same_tick]] [--determinism
+Run: ``python bench/cell.py [--only paper,cell,r12,r20] [--predictions previous_tick[,same_tick]] [--nmpc full,rti]
+[--determinism
 [--determinism-floors paper,cell]] [--max-wall-s 3600] [--json]``.
 """
 
@@ -90,12 +94,12 @@ def floors(work: Path) -> dict[str, Path]:
             "r20": REPO / "scenarios" / "gen-r20-m12.toml"}
 
 
-def with_predictions(scenario: Path, mode: str, work: Path) -> Path:
-    """A copy of ``scenario`` (JSON) whose robots read predictions the ``mode`` way."""
+def with_motion(scenario: Path, mode: str, nmpc: str, work: Path) -> Path:
+    """A copy of ``scenario`` (JSON) whose robots read predictions the ``mode`` way and run the NMPC ``nmpc``."""
     sc = load_scenario(scenario)
-    out = work / f"{scenario.stem}-{mode}.json"
-    out.write_text(sc.model_copy(update={"motion": sc.motion.model_copy(update={"predictions": mode})})
-                   .model_dump_json(indent=1))
+    out = work / f"{scenario.stem}-{mode}-{nmpc}.json"
+    motion = sc.motion.model_copy(update={"predictions": mode, "nmpc_mode": nmpc})
+    out.write_text(sc.model_copy(update={"motion": motion}).model_dump_json(indent=1))
     return out
 
 
@@ -231,6 +235,8 @@ def main() -> None:
     ap.add_argument("--only", default="paper,cell,r12,r20", help="floors: paper, cell, r12, r20 (comma-separated)")
     ap.add_argument("--predictions", default="previous_tick",
                     help="previous_tick (the default), same_tick or both (comma-separated)")
+    ap.add_argument("--nmpc", default="full", help="full (the default), rti or both (comma-separated): "
+                    "motion.nmpc_mode")
     ap.add_argument("--determinism", action="store_true", help="floors idle vs under a CPU hog, same seed")
     ap.add_argument("--determinism-floors", default="paper", help="the floors --determinism runs (comma-separated)")
     ap.add_argument("--max-wall-s", type=float, default=3600.0, help="wall-time bound of one run")
@@ -242,14 +248,19 @@ def main() -> None:
     modes = a.predictions.split(",")
     if not set(modes) <= {"same_tick", "previous_tick"}:
         raise SystemExit(f"--predictions: same_tick and/or previous_tick, got {a.predictions!r}")
+    nmpcs = a.nmpc.split(",")
+    if not set(nmpcs) <= {"full", "rti"}:
+        raise SystemExit(f"--nmpc: full and/or rti, got {a.nmpc!r}")
     for name in (a.only.split(",") if a.only else []):  # --only "": no floor rows (the determinism check alone)
         if name not in table:
             raise SystemExit(f"unknown floor {name!r}: choose from {', '.join(table)}")
         for mode in modes:
-            floor = with_predictions(table[name], mode, work)
-            label = name if len(modes) == 1 else f"{name}/{'prev' if mode == 'previous_tick' else 'same'}"
-            rows.append(run_floor(label, floor, work / label.replace("/", "-"), max_wall_s=a.max_wall_s))
-            print_row(rows[-1], TARGET_RTF.get(name))
+            for nmpc in nmpcs:
+                floor = with_motion(table[name], mode, nmpc, work)
+                label = name + ("" if len(modes) == 1 else f"/{'prev' if mode == 'previous_tick' else 'same'}") + (
+                    "" if len(nmpcs) == 1 else f"/{nmpc}")
+                rows.append(run_floor(label, floor, work / label.replace("/", "-"), max_wall_s=a.max_wall_s))
+                print_row(rows[-1], TARGET_RTF.get(name))
     det: dict[str, Any] = {}
     for name in (a.determinism_floors.split(",") if a.determinism else []):
         if name not in table:

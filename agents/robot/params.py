@@ -115,6 +115,7 @@ class RobotParams:
 
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> RobotParams:
-        """The defaults, with what the scenario states (its ``motion.neighbour_radius_m`` and
-        ``motion.predictions``)."""
-        return cls(neighbour_radius_m=scenario.motion.neighbour_radius_m, predictions=scenario.motion.predictions)
+        """The defaults, with what the scenario states (its ``motion.neighbour_radius_m``, ``motion.predictions``
+        and ``motion.nmpc_mode``)."""
+        return cls(neighbour_radius_m=scenario.motion.neighbour_radius_m, predictions=scenario.motion.predictions,
+                   nmpc_mode=scenario.motion.nmpc_mode)
