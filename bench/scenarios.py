@@ -20,10 +20,10 @@ cases that FILE already holds for the same commit instead of running them again:
 and resumed.
 
 ``--no-swaps`` turns the orders' swap rounds off (``auction.swap_rounds``), to compare the allocation's effect
-on the makespan.
+on the makespan; ``--nmpc rti`` runs every robot's NMPC in real-time-iteration mode (``motion.nmpc_mode``).
 
 Run: ``python bench/scenarios.py [--per-size 50] [--sizes 2,4,8,12] [--seed 0] [--jobs 2] [--results FILE]
-[--no-swaps] [--json]``.
+[--no-swaps] [--nmpc rti] [--json]``.
 """
 
 from __future__ import annotations
@@ -63,6 +63,7 @@ class BenchSettings:
     jobs: int = 1
     results: Path | None = None
     swap_rounds: bool = True  # the orders' swap rounds after each transport award (``--no-swaps``: off)
+    nmpc_mode: str = "full"  # motion.nmpc_mode (``--nmpc rti``)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -72,10 +73,12 @@ class Case:
     orders: int
     seed: int
     swap_rounds: bool = True
+    nmpc_mode: str = "full"
 
     @property
     def name(self) -> str:
-        return f"r{self.robots}-m{self.machines}-o{self.orders}-s{self.seed}" + ("" if self.swap_rounds else "-noswap")
+        return (f"r{self.robots}-m{self.machines}-o{self.orders}-s{self.seed}" + ("" if self.swap_rounds else "-noswap")
+                + ("" if self.nmpc_mode == "full" else f"-{self.nmpc_mode}"))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -98,7 +101,7 @@ def cases(size: int, settings: BenchSettings) -> list[Case]:
         machines = rng.randint(max(3, size // 2), min(12, size + 2))
         orders = rng.randint(1, max(2, size // 2 + 1))
         out.append(Case(robots=size, machines=machines, orders=orders, seed=rng.randrange(1_000_000),
-                        swap_rounds=settings.swap_rounds))
+                        swap_rounds=settings.swap_rounds, nmpc_mode=settings.nmpc_mode))
     return out
 
 
@@ -124,8 +127,9 @@ def verdict(res: InProcessResult) -> str:
 def run_case(case: Case, settings: BenchSettings) -> Outcome:
     scenario = generate_scenario(GenerateParams(robots=case.robots, machines=case.machines, orders=case.orders,
                                                 seed=case.seed))
-    scenario = scenario.model_copy(update={"auction": scenario.auction.model_copy(
-        update={"swap_rounds": case.swap_rounds})})
+    scenario = scenario.model_copy(update={
+        "auction": scenario.auction.model_copy(update={"swap_rounds": case.swap_rounds}),
+        "motion": scenario.motion.model_copy(update={"nmpc_mode": case.nmpc_mode})})
     bound = makespan_lower_bound_s(scenario)
 
     async def bounded() -> InProcessResult:
@@ -257,11 +261,13 @@ def _parse(argv: list[str]) -> BenchSettings:
     ap.add_argument("--results", type=Path, default=None,
                     help="JSON-lines file: append each outcome; reuse those of the same commit on a rerun")
     ap.add_argument("--no-swaps", action="store_true", help="without the orders' swap rounds (to compare)")
+    ap.add_argument("--nmpc", choices=("full", "rti"), default="full", help="motion.nmpc_mode of every case")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     return BenchSettings(sizes=tuple(int(x) for x in a.sizes.split(",") if x.strip()), per_size=max(1, a.per_size),
                          seed=a.seed, max_wall_s=a.max_wall_s, max_sim_s=a.max_sim_s, as_json=a.json,
-                         jobs=max(1, a.jobs), results=a.results, swap_rounds=not a.no_swaps)
+                         jobs=max(1, a.jobs), results=a.results, swap_rounds=not a.no_swaps,
+                         nmpc_mode=a.nmpc)
 
 
 if __name__ == "__main__":
