@@ -22,7 +22,8 @@ hits all of them alike):
   own NLP and ipopt, warm-started by do-mpc); the cost is ``make_step``.
 
 Ratios printed: ``full/bare``, ``rti/bare`` (target: full within 1.2x of bare; RTI p50 <= 0.6 ms at K = 30 with
-3 neighbours), ``full/same`` and ``do-mpc/full``, each at p50. Then the long-term trajectory optimisation time
+3 neighbours), ``full/same`` and ``do-mpc/full``, each at p50. Then ``full`` and ``rti`` once more, each alone in a
+closed loop of its own (as a robot runs its one controller: no other solver between its ticks). Then the long-term trajectory optimisation time
 for 100 steps against 3 higher-priority robots. ``--plots DIR`` runs the Figure-5 scene (steps A-F) and writes
 its PNGs (``--mode`` picks the NMPC mode there).
 
@@ -533,8 +534,13 @@ def main(settings: BenchSettings) -> int:
             else:
                 skipped["do-mpc"] = _missing("skipped (--no-dompc)")
             stats = {**closed_loops(ctrls, params, m, settings.ticks, model), **skipped}
+            # A robot runs one controller: each of our modes again in a loop of its own (no other solver between
+            # its ticks to evict its caches), after the interleaved one.
+            alone = {mode: closed_loops({mode: Ours(twin(), mode)}, params, m, settings.ticks, model)[mode]
+                     for mode in ("full", "rti")}
             rows.append({
                 "K": n, "neighbours": m, **{k: asdict(v) for k, v in stats.items()},
+                "alone": {k: asdict(v) for k, v in alone.items()},
                 "full_over_bare": _ratio(stats["full"], stats["bare"]),
                 "rti_over_bare": _ratio(stats["rti"], stats["bare"]),
                 "full_over_same": _ratio(stats["full"], stats["same"]),
@@ -563,6 +569,13 @@ def main(settings: BenchSettings) -> int:
         print(f"{r['K']:>3} {r['neighbours']:>3} | {' '.join(cells)} | {100 * rti['rti_share']:4.0f}"
               f" {r['full_over_bare']:8.2f}x {r['rti_over_bare']:7.2f}x {r['full_over_same']:8.2f}x"
               f" {r['dompc_over_full']:9.2f}x")
+    print("our NMPC alone in its own closed loop, as a robot runs it [ms] p50/p95 (RTI target: p50 <= 0.6 ms at "
+          "K = 30, 3 neighbours)")
+    for r in rows:
+        al: dict[str, dict[str, Any]] = r["alone"]  # type: ignore[assignment]
+        print(f"{r['K']:>3} {r['neighbours']:>3} | full {al['full']['p50_ms']:6.2f}/{al['full']['p95_ms']:6.2f}  "
+              f"rti {al['rti']['p50_ms']:6.2f}/{al['rti']['p95_ms']:6.2f} (rti share "
+              f"{100 * al['rti']['rti_share']:3.0f} %, min distance {al['rti']['min_distance_m']:.3f} m)")
     print("the same steps' CPU time [ms] p50 (this process only: less sensitive to the machine's other load)")
     for r in rows:
         cpu: dict[str, float] = r["cpu"]  # type: ignore[assignment]
