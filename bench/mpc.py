@@ -23,9 +23,9 @@ hits all of them alike):
 
 Ratios printed: ``full/bare``, ``rti/bare`` (target: full within 1.2x of bare; RTI p50 <= 0.6 ms at K = 30 with
 3 neighbours), ``full/same`` and ``do-mpc/full``, each at p50. Then ``full`` and ``rti`` once more, each alone in a
-closed loop of its own (as a robot runs its one controller: no other solver between its ticks). Then the long-term trajectory optimisation time
-for 100 steps against 3 higher-priority robots. ``--plots DIR`` runs the Figure-5 scene (steps A-F) and writes
-its PNGs (``--mode`` picks the NMPC mode there).
+closed loop of its own (as a robot runs its one controller: no other solver between its ticks). Then the
+long-term trajectory optimisation time for 100 steps against 3 higher-priority robots. ``--plots DIR`` runs the
+Figure-5 scene (steps A-F) and writes its PNGs (``--mode`` picks the NMPC mode there).
 
 Run: ``.venv/bin/python bench/mpc.py [--json] [--ticks 150] [--horizons 30] [--neighbours 3] [--no-dompc]
 [--plots DIR] [--plant kinematic|mujoco] [--mode full|rti]``
