@@ -166,7 +166,14 @@ def test_a_secure_run_completes_and_no_process_doing_its_job_is_denied(tmp_path:
     res = microfab_run(scen, out, "--secure", str(secure_dir))
     assert res.returncode == 0, res.stderr[-4000:]
     assert (secure_dir / "ca").is_dir() and (secure_dir / "credentials" / "robot-R1.json").is_file()
-    assert "ACL denied" not in res.stderr, [ln for ln in res.stderr.splitlines() if "ACL denied" in ln][:5]
+    # Denials while the cell works — up to the first process stopped at the end. Once the launcher stops the
+    # processes, zenoh may still route a message towards a session that is closing (seen once in CI: "ACL denied
+    # plant: Query (egress) on fab/demo/hold/robot/R2/bridge-13", 8 ms before the router stopped, after the plant
+    # had): that is teardown, not a process doing its job.
+    lines = res.stderr.splitlines()
+    working = next((i for i, ln in enumerate(lines) if "stopped by signal" in ln), len(lines))
+    denied = [ln for ln in lines[:working] if "ACL denied" in ln]
+    assert denied == [], denied[:5]
     assert "tls/127.0.0.1:" in res.stderr  # the processes were started on TLS endpoints
     m = load(out, "metrics.json")
     assert m["ok"] and m["all_orders_done"], m["verdict"]
