@@ -276,10 +276,13 @@ class OrderAgent:
 
     async def swap_round(self, rec: TaskRecord, outcome: AuctionOutcome, auctioneer: Auctioneer) -> None:
         """One swap round for the transport task ``rec``, just awarded in ``outcome`` (module docstring)."""
+        # Only the robots whose queue was full and who hold a task they could give back can save anything (the
+        # others bid, and the holder's bid was the lowest): no such robot, no round.
+        asked = sorted(b.bidder for b in outcome.bids if b.cost is None and b.detail.get("releasable"))
         holder, price = rec.assignee, rec.price
         won = next((b for b in outcome.bids if b.bidder == holder), None)
         spec = next((r for r in self.ctx.scenario.robots if r.id == holder), None)
-        if (rec.status != "awarded" or holder is None or price is None or won is None or spec is None
+        if (not asked or rec.status != "awarded" or holder is None or price is None or won is None or spec is None
                 or "from_x_m" not in won.detail or "from_y_m" not in won.detail):
             return
         left = self.spec.budget - self.spent
@@ -287,11 +290,6 @@ class OrderAgent:
                        deadline_s=self.params().bid_deadline_s, budget_left=left + price, t_s=self.ctx.clock.now_s,
                        improve=Improve(holder=holder, from_x_m=won.detail["from_x_m"],
                                        from_y_m=won.detail["from_y_m"], cost_per_m=spec.cost_per_m, price=price))
-        # Only the robots whose queue was full and who hold a task they could give back can save anything (the
-        # others bid, and the holder's bid was the lowest): no such robot, no round.
-        asked = sorted(b.bidder for b in outcome.bids if b.cost is None and b.detail.get("releasable"))
-        if not asked:
-            return
         bids = await auctioneer.collect_bids_from(ann, asked)
         offers = [Improvement(bidder=b.bidder, cost=b.cost, gain=b.gain, release=b.release) for b in bids
                   if b.cost is not None and b.gain is not None and b.release is not None and b.bidder != holder

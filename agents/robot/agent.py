@@ -71,13 +71,7 @@ from bus.messages import (
 )
 from bus.protocol import Mode, Subscription
 from bus.samples import Received
-from fabcore.errors import (
-    BlackboardError,
-    BlackboardUnavailable,
-    BusTimeout,
-    GoalBlocked,
-    PlanningError,
-)
+from fabcore.errors import BlackboardError, BlackboardUnavailable, BusTimeout, GoalBlocked, PlanningError
 from fabcore.scenario import Machine, Robot, Station
 
 log = logging.getLogger("microfab.robot")
