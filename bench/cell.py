@@ -18,8 +18,8 @@ prints:
 - with ``--predictions same_tick,previous_tick``: each floor once per way the robots read the higher-priority
   robots' predictions (``motion.predictions``: the previous tick's shifted, all robots solving at once — the
   default — or the paper's same-tick sequence), side by side (rows ``floor/prev`` and ``floor/same``);
-- with ``--nmpc full,rti``: each floor once per NMPC mode (``motion.nmpc_mode``: solved in full every tick — the
-  default — or one real-time iteration per tick with a full-solve fallback), side by side (``floor/full``,
+- with ``--nmpc full,rti``: each floor once per NMPC mode (``motion.nmpc_mode``: one real-time iteration per
+  tick with a full-solve fallback — the default — or solved in full every tick), side by side (``floor/full``,
   ``floor/rti``);
 - with ``--determinism``: the paper floor (or ``--determinism-floors``) twice more, once idle and once under a CPU
   hog (one busy process per core), the same seed: whether the task assignment is the same, and the makespan ratio
@@ -235,7 +235,7 @@ def main() -> None:
     ap.add_argument("--only", default="paper,cell,r12,r20", help="floors: paper, cell, r12, r20 (comma-separated)")
     ap.add_argument("--predictions", default="previous_tick",
                     help="previous_tick (the default), same_tick or both (comma-separated)")
-    ap.add_argument("--nmpc", default="full", help="full (the default), rti or both (comma-separated): "
+    ap.add_argument("--nmpc", default="rti", help="rti (the default), full or both (comma-separated): "
                     "motion.nmpc_mode")
     ap.add_argument("--determinism", action="store_true", help="floors idle vs under a CPU hog, same seed")
     ap.add_argument("--determinism-floors", default="paper", help="the floors --determinism runs (comma-separated)")

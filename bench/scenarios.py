@@ -20,10 +20,11 @@ cases that FILE already holds for the same commit instead of running them again:
 and resumed.
 
 ``--no-swaps`` turns the orders' swap rounds off (``auction.swap_rounds``), to compare the allocation's effect
-on the makespan; ``--nmpc rti`` runs every robot's NMPC in real-time-iteration mode (``motion.nmpc_mode``).
+on the makespan; ``--nmpc full`` solves every robot's NMPC in full every tick instead of the default real-time iteration
+(``motion.nmpc_mode``).
 
 Run: ``python bench/scenarios.py [--per-size 50] [--sizes 2,4,8,12] [--seed 0] [--jobs 2] [--results FILE]
-[--no-swaps] [--nmpc rti] [--json]``.
+[--no-swaps] [--nmpc full] [--json]``.
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ class BenchSettings:
     jobs: int = 1
     results: Path | None = None
     swap_rounds: bool = True  # the orders' swap rounds after each transport award (``--no-swaps``: off)
-    nmpc_mode: str = "full"  # motion.nmpc_mode (``--nmpc rti``)
+    nmpc_mode: str = "rti"  # motion.nmpc_mode (``--nmpc full``: solved in full every tick)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -73,12 +74,12 @@ class Case:
     orders: int
     seed: int
     swap_rounds: bool = True
-    nmpc_mode: str = "full"
+    nmpc_mode: str = "rti"
 
     @property
     def name(self) -> str:
         return (f"r{self.robots}-m{self.machines}-o{self.orders}-s{self.seed}" + ("" if self.swap_rounds else "-noswap")
-                + ("" if self.nmpc_mode == "full" else f"-{self.nmpc_mode}"))
+                + ("" if self.nmpc_mode == "rti" else f"-{self.nmpc_mode}"))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -261,7 +262,7 @@ def _parse(argv: list[str]) -> BenchSettings:
     ap.add_argument("--results", type=Path, default=None,
                     help="JSON-lines file: append each outcome; reuse those of the same commit on a rerun")
     ap.add_argument("--no-swaps", action="store_true", help="without the orders' swap rounds (to compare)")
-    ap.add_argument("--nmpc", choices=("full", "rti"), default="full", help="motion.nmpc_mode of every case")
+    ap.add_argument("--nmpc", choices=("full", "rti"), default="rti", help="motion.nmpc_mode of every case")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     return BenchSettings(sizes=tuple(int(x) for x in a.sizes.split(",") if x.strip()), per_size=max(1, a.per_size),

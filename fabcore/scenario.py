@@ -222,7 +222,7 @@ class MotionParams(_Model):
         "avoided by at most 2·a_x·Δτ² plus tracking error, inside safety_margin_m) or this tick's (the paper's "
         "sequence: each tick's solves chain along the priorities)")
     nmpc_mode: Literal["full", "rti"] = Field(
-        default="full", description="full: the NMPC's NLP solved to convergence every tick; rti: one real-time "
+        default="rti", description="full: the NMPC's NLP solved to convergence every tick; rti: one real-time "
         "iteration (one QP, warm-started) per tick, solved in full where that QP fails or its result breaks a "
         "limit or δ (agents/robot/navigation/nmpc.py)")
 

@@ -45,7 +45,7 @@ class RobotParams:
       ``obstacle_radius_m`` — boxes (machines, stations, walls) within this are NMPC obstacles;
       ``obstacle_clearance_m`` — the chassis keeps this off a box's edge;
       ``max_neighbours`` — NMPC neighbour slots (nearest first);
-      ``nmpc_mode`` — ``"rti"`` (one QP per tick, solved in full when that QP fails or its result breaks a limit or
+      ``nmpc_mode`` — ``"rti"`` (default: one QP per tick, solved in full when that QP fails or its result breaks a limit or
       δ; it holds both in the Figure-5 tests, tests/integration/test_fig5.py) or ``"full"`` (the NLP solved to
       convergence every tick); ``nmpc.NmpcParams.mode``;
       ``predictions`` — which Q* of a higher-priority robot the NMPC avoids: ``"previous_tick"`` (default) its
@@ -93,7 +93,7 @@ class RobotParams:
     obstacle_radius_m: float = 0.6
     obstacle_clearance_m: float = 0.04
     max_neighbours: int = 3
-    nmpc_mode: Literal["full", "rti"] = "full"
+    nmpc_mode: Literal["full", "rti"] = "rti"
     predictions: Literal["same_tick", "previous_tick"] = "previous_tick"
     prediction_wait_s: float = 1.0
     slow_tick_warn_s: float = 1.0
