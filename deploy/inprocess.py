@@ -20,7 +20,7 @@ import logging
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -238,7 +238,7 @@ class _Cell:
         if kind == "machine":
             agent = MachineAgent(ctx=ctx, spec=sc.machine(agent_id))
         elif kind == "robot":
-            params = st.robot_params or replace(RobotParams.from_scenario(sc), solve_off_loop=False)
+            params = st.robot_params or RobotParams.from_scenario(sc)
             agent = RobotAgent(ctx, sc.robot(agent_id), params=params)
         else:
             agent = OrderAgent(ctx=ctx, spec=sc.order(agent_id))

@@ -45,9 +45,9 @@ class RobotParams:
       ``obstacle_radius_m`` — boxes (machines, stations, walls) within this are NMPC obstacles;
       ``obstacle_clearance_m`` — the chassis keeps this off a box's edge;
       ``max_neighbours`` — NMPC neighbour slots (nearest first);
-      ``nmpc_mode`` — ``"rti"`` (default: one QP per tick, solved in full when that QP fails or its result breaks a limit or
-      δ; it holds both in the Figure-5 tests, tests/integration/test_fig5.py) or ``"full"`` (the NLP solved to
-      convergence every tick); ``nmpc.NmpcParams.mode``;
+      ``nmpc_mode`` — ``"rti"`` (default: one QP per tick, solved in full when that QP fails or its result
+      breaks a limit or δ; it holds both in the Figure-5 tests, tests/integration/test_fig5.py) or ``"full"``
+      (the NLP solved to convergence every tick); ``nmpc.NmpcParams.mode``;
       ``predictions`` — which Q* of a higher-priority robot the NMPC avoids: ``"previous_tick"`` (default) its
       Q* of tick k-1 shifted by one step, so every robot solves tick k at once (no tick waits on a chain of
       solves); ``"same_tick"`` the paper's strict sequence (wait for its Q* of tick k: solves chain along the
@@ -63,10 +63,12 @@ class RobotParams:
       --predictions same_tick,previous_tick``; the six-robot crossing and the Figure-5 tests run both);
       ``prediction_wait_s`` — wall-clock bound on waiting for that Q*.
     Where the solve runs:
-      ``solve_off_loop`` — in a worker thread (the loop keeps serving bids and the bus meanwhile). CasADi 3.8
-      gives the GIL back and takes it again many times during one fatrop solve, so with other Python threads
-      busy a threaded solve costs several times an inline one (tests/unit/test_leg.py measures nothing; the
-      figures are in NOTES.md); the in-process tier, where every agent shares one loop, solves inline.
+      ``solve_off_loop`` — in a worker thread (the loop keeps serving bids and the bus meanwhile) instead of
+      on the event loop (the default). CasADi 3.8 gives the GIL back and takes it again many times during one
+      solve, so with zenoh's threads and the loop busy a threaded solve costs up to several times an inline one:
+      on the paper floor the NMPC's p50 went from 1.1-1.3 to 1.9-2.3 ms threaded, and the cell from 9.1-9.8x to
+      5.7-7.7x real time (NOTES.md, fifteenth session). Inline, a bid or a bus answer waits at most one solve
+      (an RTI ~1 ms, a full fallback solve tens of ms); in lock-step no deadline runs meanwhile.
     """
 
     arrive_tol_m: float = 0.12
@@ -97,7 +99,7 @@ class RobotParams:
     predictions: Literal["same_tick", "previous_tick"] = "previous_tick"
     prediction_wait_s: float = 1.0
     slow_tick_warn_s: float = 1.0
-    solve_off_loop: bool = True
+    solve_off_loop: bool = False
 
     def __post_init__(self) -> None:
         for name in ("arrive_tol_m", "replan_pause_s", "back_out_m", "stuck_s", "progress_m", "stop_speed_mps",
