@@ -78,16 +78,22 @@ class SimClock:
         self.mode: str | None = None  # the plant's: lockstep or realtime (None before the first tick)
         self._bridge: LivelinessToken | None = None
         self._bridge_timer: asyncio.TimerHandle | None = None
+        self._bridge_key: str | None = None
 
-    def bridge(self, *, max_wall_s: float = BRIDGE_MAX_S) -> None:
+    def bridge(self, *, max_wall_s: float = BRIDGE_MAX_S) -> str | None:
         """Hold the clock until this agent's next hold or alarm is in place (``release_bridge``), at most
         ``max_wall_s`` of wall time: for a step out of one wait into another with code between them — a robot
         leaving the lock-step at the end of a leg, to stand still for loading or to plan the next one — so that
-        no tick slips between the two (how many would depend on the machine's load)."""
-        if self._owner is None or self._bridge is not None:
-            return
-        self._bridge = self._bus.declare_token(self._bus.keys.hold(*self._owner, f"bridge-{next(SimClock._serial)}"))
-        self._bridge_timer = asyncio.get_running_loop().call_later(max_wall_s, self._bridge_expired, max_wall_s)
+        no tick slips between the two (how many would depend on the machine's load). Returns the bridge's key (None
+        without an owner), for a command that must not be stepped before the plant has seen it
+        (``RobotCmd.after_hold``)."""
+        if self._owner is None:
+            return None
+        if self._bridge is None:
+            self._bridge_key = self._bus.keys.hold(*self._owner, f"bridge-{next(SimClock._serial)}")
+            self._bridge = self._bus.declare_token(self._bridge_key)
+            self._bridge_timer = asyncio.get_running_loop().call_later(max_wall_s, self._bridge_expired, max_wall_s)
+        return self._bridge_key
 
     def _bridge_expired(self, max_wall_s: float) -> None:
         log.info("%s: no hold or alarm followed the bridge within %g s; letting go", self._owner, max_wall_s)
@@ -183,12 +189,13 @@ class Hold:
     _serial = itertools.count()
 
     def __init__(self, bus: MessageBus, kind: str, agent_id: str, what: str,
-                 on_acquired: Callable[[], None] | None = None) -> None:
+                 on_acquired: Callable[[], None] | None = None, *, key: str | None = None) -> None:
         self.bus = bus
         self.kind = kind
         self.agent_id = agent_id
         self.what = what
         self.on_acquired = on_acquired  # called after each acquisition (the clock's bridge lets go)
+        self.key = key  # a fixed key (one acquisition: e.g. ``Keys.pallet_hold``); else ``what``-<serial> each time
         self._token: LivelinessToken | None = None
 
     @property
@@ -197,8 +204,8 @@ class Hold:
 
     def acquire(self) -> None:
         if self._token is None:
-            name = f"{self.what}-{next(Hold._serial)}"
-            self._token = self.bus.declare_token(self.bus.keys.hold(self.kind, self.agent_id, name))
+            key = self.key or self.bus.keys.hold(self.kind, self.agent_id, f"{self.what}-{next(Hold._serial)}")
+            self._token = self.bus.declare_token(key)
             if self.on_acquired is not None:
                 self.on_acquired()
 

@@ -136,6 +136,7 @@ def check_id(what: str, value: str) -> str:
 
 _ALARM = re.compile(r"/hold/[^/]+/[^/]+/at-([0-9]+)-[0-9]+$")
 _TURN = re.compile(r"/hold/[^/]+/[^/]+/turn-[A-Za-z0-9_-]+$")
+_PALLET = re.compile(r"/hold/robot/([^/]+)/(attach|detach)-[0-9]+$")
 TURN_WHAT_MAX = 59  # the hold chunk ``turn-<what>`` is an id (64 characters at most)
 
 
@@ -149,6 +150,14 @@ def alarm_due_s(key: str) -> float | None:
 def is_turn(key: str) -> bool:
     """True for a turn request (``Keys.turn_request``): a hold the plant grants, one at a time."""
     return _TURN.search(key) is not None
+
+
+def pallet_hold(key: str) -> tuple[str, Literal["attach", "detach"]] | None:
+    """``(robot id, action)`` for a pallet hold (``Keys.pallet_hold``), or None for any other key."""
+    m = _PALLET.search(key)
+    if m is None:
+        return None
+    return m.group(1), "attach" if m.group(2) == "attach" else "detach"
 
 
 def alarm_due_us(t_s: float) -> int:
@@ -364,6 +373,15 @@ class Keys:
         if len(what) > TURN_WHAT_MAX or not re.fullmatch(r"[A-Za-z0-9_-]+", what):
             what = hashlib.blake2s(what.encode(), digest_size=8).hexdigest()
         return self.hold(kind, entity_id, f"turn-{what}")
+
+    def pallet_hold(self, robot_id: str, action: Literal["attach", "detach"], serial: int) -> str:
+        """The ``hold`` a robot declares to load (``attach``) or unload (``detach``) its pallet: the lock-step plant
+        does that in its next step. A hold, not only a command, because declarations reach the plant in the order
+        they were made but a command can reach it after a later declaration (the alarm of the loading time, the
+        release of the hold before): the plant has the action before it may step (``pallet_hold`` reads it)."""
+        if action not in ("attach", "detach") or serial < 0:
+            raise KeyExprError(f"a pallet hold is attach or detach with a serial >= 0, got {action!r}, {serial}")
+        return self.hold("robot", robot_id, f"{action}-{serial}")
 
     def seen(self, kind: str, entity_id: str, task_id: str, status: str) -> str:
         """The ``hold`` an agent declares the moment it sees a record it waits for reach ``status`` (the other

@@ -84,6 +84,10 @@ class RobotCmd(Message):
     omega_radps: float
     pallet: Literal["keep", "attach", "detach"] = "keep"
     active: bool = Field(True, description="False: the robot leaves the lock-step wait set")
+    after_hold: str | None = Field(None, max_length=512, description="lock-step: a hold key of this robot's, "
+                                   "declared before this command (the bridge at a leg's end); the plant does not "
+                                   "step this tick before it has seen that hold, which can reach it after the "
+                                   "command")
 
 
 class ContactEvent(Message):

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Literal, Protocol
 from blackboard.client import Blackboard
 from blackboard.scenario import ScenarioSource, load_scenario_for_process
 from bus.bridge import Bus
-from bus.keys import alarm_due_s, is_turn
+from bus.keys import alarm_due_s, is_turn, pallet_hold
 from bus.messages import AgentEvent, Clock, ContactEvent, Posture, RobotCmd, RobotDropped, Turn
 from bus.periodic import Changed, poll_until
 from bus.protocol import MessageBus
@@ -53,6 +53,7 @@ log = logging.getLogger("microfab.plant")
 Mode = Literal["lockstep", "realtime"]
 
 SCENARIO_TIMEOUT_S = 30.0
+SEEN_HOLDS_KEPT = 4096  # hold keys remembered as seen (each acquisition has a key of its own)
 GATE_POLL_S = 0.05  # lock-step: how often a tick still waiting looks for overdue robots
 TURN_REGRANT_S = 0.5  # wall time after which a grant still not taken is sent again (a sample may be lost)
 HOLD_MAX_S = 15.0  # wall time a hold (an agent's negotiation) may stop the lock-step clock at most
@@ -61,6 +62,24 @@ RESUME_WAIT_S = 5.0  # how long a starting plant waits for a blackboard to resum
 CUT_OFF_PROBE_S = 0.25  # lock-step: how often the plant checks that it still sees another agent on the bus
 PROBE_TIMEOUT_S = 0.5  # how long one such check waits for the liveliness answer (a paused router never answers)
 CUT_OFF_REPORT_S = 1.0  # a cut-off this long is logged as a warning (shorter ones are slow answers under load)
+
+
+class _RecentKeys:
+    """The last ``size`` keys added, for membership tests (a bounded memory: hold keys are unique per acquisition,
+    and a command names one it declared just before)."""
+
+    def __init__(self, size: int) -> None:
+        self._size = size
+        self._keys: dict[str, None] = {}
+
+    def add(self, key: str) -> None:
+        self._keys.pop(key, None)
+        self._keys[key] = None
+        if len(self._keys) > self._size:
+            del self._keys[next(iter(self._keys))]
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._keys
 
 
 class PlantBody(Protocol):
@@ -187,6 +206,8 @@ class PlantNode:
         self._wake = Changed()
         self._robot_ids = set(sim.robot_ids)
         self._pallet_pending: dict[str, str] = {}
+        self._seen_holds = _RecentKeys(SEEN_HOLDS_KEPT)  # hold keys seen appear or vanish lately
+        self._awaited: dict[str, float] = {}  # hold key named by a command, not seen yet -> since (wall)
         self._braking: set[str] = set()  # dropped robots the plant brings to a stop within their limits
         self._stale_holds: set[str] = set()
         self.holds: dict[str, float] = {}  # live hold tokens (agents negotiating) -> when first seen (wall)
@@ -214,6 +235,12 @@ class PlantNode:
             return
         if cmd.pallet != "keep":
             self._pallet_pending[cmd.robot_id] = cmd.pallet
+        if cmd.after_hold is not None and cmd.after_hold not in self._seen_holds and cmd.k >= self.k:
+            if cmd.after_hold.startswith(self.keys.hold("robot", cmd.robot_id, "x")[:-1]):
+                self._awaited.setdefault(cmd.after_hold, time.monotonic())
+            else:
+                log.warning("ignored after_hold %r of robot %s's command: not one of its holds", cmd.after_hold,
+                            cmd.robot_id)
         self.gate.offer(cmd, self.k)
         self._wake.notify()
 
@@ -233,6 +260,10 @@ class PlantNode:
 
     def _note_hold(self, key: str, alive: bool) -> None:
         due = alarm_due_s(key)
+        self._seen_holds.add(key)
+        self._awaited.pop(key, None)
+        if alive and (pallet := pallet_hold(key)) is not None and pallet[0] in self._robot_ids:
+            self._pallet_pending[pallet[0]] = pallet[1]  # done in the next step (the hold keeps it from before)
         if alive:
             if due is None:
                 self.holds.setdefault(key, time.monotonic())
@@ -258,6 +289,7 @@ class PlantNode:
         now = time.monotonic()
         t_s = self.sim.time_s
         held = [(key, self._granted.get(key, now) if is_turn(key) else since) for key, since in self.holds.items()]
+        held += list(self._awaited.items())  # named by a command, not seen yet (``RobotCmd.after_hold``)
         held += [(key, self._alarm_due_since.setdefault(key, now)) for key, due in self.alarms.items() if t_s >= due]
         active = []
         for key, since in held:
@@ -267,6 +299,7 @@ class PlantNode:
                 self._stale_holds.add(key)
                 log.warning("tick %d: %s has held the clock for %.0f s; no longer waiting for it", self.k, key,
                             HOLD_MAX_S)
+                self._awaited.pop(key, None)
         return active
 
     async def _wait_for_holds(self) -> None:
@@ -375,6 +408,9 @@ class PlantNode:
 
     def _drop(self, rid: str, reason: str) -> None:
         self.gate.drop(rid)
+        mine = self.keys.hold("robot", rid, "x")[:-1]
+        for key in [k for k in self._awaited if k.startswith(mine)]:
+            del self._awaited[key]
         self._braking.add(rid)  # a controlled stop at the robot's a_x / ω̇ limits (``_brake``), not a jolt
         self.gate.latest.pop(rid, None)
         log.warning("robot %s dropped from the lock-step wait at k=%d: %s", rid, self.k, reason)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import logging
 import math
 import random
@@ -76,6 +77,7 @@ from fabcore.scenario import Machine, Robot, Station
 
 log = logging.getLogger("microfab.robot")
 M = TypeVar("M", bound=BaseModel)
+_PALLET_SERIAL = itertools.count()  # the serials of this process's pallet holds (Keys.pallet_hold)
 
 XY = tuple[float, float]
 PATH_RESYNC_S = 2.0  # wall time between re-reads of the stored paths (RobotAgent._resync_paths)
@@ -757,18 +759,28 @@ class RobotAgent:
         finally:
             self._turn_pending = False
 
-    def _leaving_lockstep(self, last: Posture) -> None:
+    def _leaving_lockstep(self, last: Posture) -> str | None:
         """A leg ends at ``last``: the clock is bridged to whatever comes next (loading, a record, the next
-        leg), and handling counts from this tick — the same tick on an idle and on a loaded machine."""
+        leg), and handling counts from this tick — the same tick on an idle and on a loaded machine. Returns the
+        bridge's key, for the leg's last commands to name (``RobotCmd.after_hold``)."""
         self._still_since_s = last.t_s
-        self.ctx.clock.bridge()
+        return self.ctx.clock.bridge()
 
-    async def _hold(self, pallet: Pallet) -> None:
+    async def _hold(self, pallet: Literal["attach", "detach"]) -> None:
         """Load or unload: stand still (out of the lock-step wait) for ``handling_s`` from the end of the leg."""
         p = self.drivetrain.posture
-        if p is not None:
-            (self.drivetrain.attach_pallet if pallet == "attach" else self.drivetrain.detach_pallet)(p.k)
-        since = self._still_since_s if self._still_since_s is not None else self.ctx.clock.now_s
+        # The action is a hold of its own as well as a command (``Keys.pallet_hold``): the plant may take in the
+        # alarm below and the release of the hold before before the command, and would step without the action.
+        # The hold goes one loop pass later (``Hold.release``), after the alarm is declared.
+        action = Hold(self.ctx.bus, "robot", self.rid, "", on_acquired=self.ctx.clock.release_bridge,
+                      key=self.keys.pallet_hold(self.rid, pallet, next(_PALLET_SERIAL)))
+        action.acquire()
+        try:
+            if p is not None:
+                (self.drivetrain.attach_pallet if pallet == "attach" else self.drivetrain.detach_pallet)(p.k)
+            since = self._still_since_s if self._still_since_s is not None else self.ctx.clock.now_s
+        finally:
+            action.release()
         await self.ctx.clock.sleep_until(since + self.params.handling_s)
 
     async def _idle(self, parked: bool) -> bool:

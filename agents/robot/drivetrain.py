@@ -90,13 +90,16 @@ class Drivetrain(abc.ABC):
     @abc.abstractmethod
     def _send(self, cmd: RobotCmd) -> None: ...
 
-    def command(self, k: int, v_mps: float, omega_radps: float) -> None:
-        """Drive with (v, ω) during tick ``k``; the first command joins the lock-step wait set."""
-        self._send(RobotCmd(robot_id=self.robot_id, k=k, v_mps=v_mps, omega_radps=omega_radps, active=True))
+    def command(self, k: int, v_mps: float, omega_radps: float, *, after_hold: str | None = None) -> None:
+        """Drive with (v, ω) during tick ``k``; the first command joins the lock-step wait set. ``after_hold``: a
+        hold of this robot's the plant must have seen before it steps tick ``k`` (``RobotCmd.after_hold``)."""
+        self._send(RobotCmd(robot_id=self.robot_id, k=k, v_mps=v_mps, omega_radps=omega_radps, active=True,
+                            after_hold=after_hold))
 
-    def leave(self, k: int, *, pallet: Pallet = "keep") -> None:
+    def leave(self, k: int, *, pallet: Pallet = "keep", after_hold: str | None = None) -> None:
         """Stand still and leave the lock-step wait set from tick ``k`` on."""
-        self._send(RobotCmd(robot_id=self.robot_id, k=k, v_mps=0.0, omega_radps=0.0, pallet=pallet, active=False))
+        self._send(RobotCmd(robot_id=self.robot_id, k=k, v_mps=0.0, omega_radps=0.0, pallet=pallet, active=False,
+                            after_hold=after_hold))
 
     def attach_pallet(self, k: int) -> None:
         self.leave(k, pallet="attach")

@@ -135,7 +135,7 @@ OnResult = Callable[[Posture, NmpcResult], None]
 async def drive(leg: Leg, *, drivetrain: Drivetrain, world: World, publish: PublishPrediction,
                 on_result: OnResult | None = None, then: Pallet = "keep",
                 joined: Callable[[], None] | None = None,
-                leaving: Callable[[Posture], None] | None = None) -> LegOutcome:
+                leaving: Callable[[Posture], str | None] | None = None) -> LegOutcome:
     """Run ``leg`` tick by tick (steps A-F) until it ends; leave the lock-step with ``then`` done. ``joined`` is
     called once the robot has commanded its first tick (it is in the lock-step wait from then on), ``leaving``
     with the leg's last posture just before it leaves (a bridge of the clock to what the robot does next)."""
@@ -156,6 +156,7 @@ async def drive(leg: Leg, *, drivetrain: Drivetrain, world: World, publish: Publ
     drivetrain.command(p.k, 0.0, 0.0)
     if joined is not None:
         joined()
+    bridge: str | None = None  # the bridge to what the robot does next, once the leg ends (``leaving``)
     try:
         while True:
             p = await drivetrain.next_posture()  # (A)
@@ -181,7 +182,13 @@ async def drive(leg: Leg, *, drivetrain: Drivetrain, world: World, publish: Publ
             if on_result is not None:
                 on_result(p, res)
             d = leg.decide(p, res)
-            drivetrain.command(p.k, d.v_mps, d.omega_radps)  # (F)
+            if d.outcome is not None and leaving is not None:
+                # The leg ends with this tick: the bridge goes out first and this tick's command names it, so that
+                # the plant never steps this tick without it (a declaration and a command can reach the plant in
+                # either order) — the robot's next step starts at this tick on an idle and on a loaded machine.
+                bridge = leaving(p)
+                leaving = None
+            drivetrain.command(p.k, d.v_mps, d.omega_radps, after_hold=bridge)  # (F)
             took = loop.time() - t_tick
             if took > params.slow_tick_warn_s:
                 log.warning("%s: tick %d took %.2f s of wall time", leg.robot_id, p.k, took)
@@ -190,8 +197,8 @@ async def drive(leg: Leg, *, drivetrain: Drivetrain, world: World, publish: Publ
     finally:
         # Out of the wait set (also when cancelled): a robot that stops answering must not hold the clock.
         if leaving is not None:
-            leaving(p)
-        drivetrain.leave(p.k, pallet=then)
+            bridge = leaving(p)
+        drivetrain.leave(p.k, pallet=then, after_hold=bridge)
 
 
 async def _await_higher(world: World, p: Posture, k: int, me: Priority, bound_s: float) -> list[str]:

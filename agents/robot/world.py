@@ -193,7 +193,10 @@ class World:
         """The NMPC's neighbours at tick ``k`` for a robot at ``xy`` with priority ``me``: a higher-priority robot
         along its Q* of tick ``k_higher`` (``k``: the paper's same tick; ``k - 1``: the previous one), a lower one
         in the ring along its Q* of tick ``k - 1`` at the newest, anyone where it stood before tick ``k`` — the
-        same inputs however fast the others' samples came in."""
+        same inputs however fast the others' samples came in. Who is higher and driving is read from the Q* of
+        that tick itself (its priority), not from the published path: a leg that ends in tick ``k`` publishes its
+        idle path after its Q* of ``k``, and whether that path has arrived when I solve tick ``k`` depends on the
+        machine's load (the Q* before it has, whenever the path has: one session's samples arrive in order)."""
         out = []
         higher = set(self.higher(me))
         k_higher = k if k_higher is None else k_higher
@@ -204,7 +207,11 @@ class World:
             if dist > self.params.neighbour_radius_m:
                 continue
             here = np.asarray([[q.x_m, q.y_m]])
-            if rid in higher and (pred := self.prediction_of(rid, k_higher)) is not None:
+            exact = self._preds_by_k.get(rid, {}).get(k_higher)
+            if exact is not None and exact.priority.key() < me.key():
+                out.append(NeighbourPrediction(robot_id=rid, xy_m=_from_tick(exact, k, here)))
+            elif rid in higher and (pred := self.prediction_of(rid, k_higher)) is not None:
+                # Driving with a higher priority and its Q* of that tick missing (it came too late): its newest.
                 out.append(NeighbourPrediction(robot_id=rid, xy_m=_from_tick(pred, k, here)))
             elif not self.is_moving(rid):
                 out.append(NeighbourPrediction(robot_id=rid, xy_m=here))

@@ -134,3 +134,79 @@ def test_a_plant_cut_off_the_bus_holds_the_clock_even_when_nobody_drives() -> No
     assert k_robot_cut > k0 + 5, (k0, k_robot_cut)
     assert k_after == k_held, (k_held, k_after)
     assert ev.what == "plant_cut_off" and ev.detail["held_wall_s"] >= 1.0, ev
+
+
+def _hold_test_node(scen: Scenario, plant_bus: object) -> PlantNode:
+    return PlantNode(plant_bus, KinematicSim(scen), scen,  # type: ignore[arg-type]
+                     settings=PlantNodeSettings(bus=BusSettings(site=scen.site), max_rtf=None))
+
+
+def test_a_command_naming_a_hold_is_not_stepped_before_that_hold_is_seen() -> None:
+    """A leg's last command names the bridge its robot declared before it (``RobotCmd.after_hold``): a declaration
+    and a command can reach the plant in either order, and the tick must not be stepped in between. Here the
+    command comes first and the hold later; the tick waits for the hold, then for its release."""
+    scen = scenario()
+
+    async def go() -> tuple[int, int, int, int]:
+        net = MemoryNetwork()
+        async with net.bus(scen.site) as plant_bus, net.bus(scen.site) as bus:
+            k = bus.keys
+            node = _hold_test_node(scen, plant_bus)
+            bus.declare_token(k.alive("robot", "R1"))
+            postures = bus.subscribe(k.posture("R1"), mode="latest")
+            async with asyncio.TaskGroup() as tg:
+                plant = tg.create_task(node.run())
+                p = (await postures.next(5)).v
+                bus.put(k.cmd("R1"), RobotCmd(robot_id="R1", k=p.k, v_mps=0.0, omega_radps=0.0), block=True)
+                p = (await postures.next(5)).v  # in the wait set: each tick waits for R1
+                bridge = k.hold("robot", "R1", "bridge-7")
+                bus.put(k.cmd("R1"), RobotCmd(robot_id="R1", k=p.k, v_mps=0.0, omega_radps=0.0, after_hold=bridge),
+                        block=True)
+                bus.put(k.cmd("R1"), RobotCmd(robot_id="R1", k=p.k, v_mps=0.0, omega_radps=0.0, active=False,
+                                              after_hold=bridge), block=True)
+                await asyncio.sleep(0.3)
+                k_before_hold = node.k
+                token = bus.declare_token(bridge)
+                await asyncio.sleep(0.3)
+                k_held = node.k
+                token.undeclare()
+                await asyncio.sleep(0.3)
+                k_released = node.k
+                plant.cancel()
+        return p.k, k_before_hold, k_held, k_released
+
+    k_cmd, k_before_hold, k_held, k_released = asyncio.run(go())
+    assert k_before_hold == k_cmd and k_held == k_cmd, (k_cmd, k_before_hold, k_held)
+    assert k_released > k_cmd + 5, (k_cmd, k_released)
+
+
+def test_a_pallet_hold_loads_the_pallet_in_the_next_step_without_its_command() -> None:
+    """A robot loading declares ``hold/robot/<id>/attach-<n>`` (``Keys.pallet_hold``) before its attach command:
+    the plant has the action from the hold, so it loads in the next step even if the command is late (or lost)."""
+    scen = scenario()
+
+    async def go() -> tuple[bool, bool]:
+        net = MemoryNetwork()
+        async with net.bus(scen.site) as plant_bus, net.bus(scen.site) as bus:
+            k = bus.keys
+            sim = KinematicSim(scen)
+            node = PlantNode(plant_bus, sim, scen, settings=PlantNodeSettings(bus=BusSettings(site=scen.site),
+                                                                              max_rtf=None))
+            bus.declare_token(k.alive("robot", "R1"))
+            async with asyncio.TaskGroup() as tg:
+                plant = tg.create_task(node.run())
+                while node.k < 3:
+                    await asyncio.sleep(0.01)
+                token = bus.declare_token(k.pallet_hold("R1", "attach", 0))
+                await asyncio.sleep(0.2)
+                before = sim.carrying("R1")  # held: no step yet
+                token.undeclare()
+                k0 = node.k
+                while node.k < k0 + 2:
+                    await asyncio.sleep(0.01)
+                after = sim.carrying("R1")
+                plant.cancel()
+        return before, after
+
+    before, after = asyncio.run(go())
+    assert not before and after

@@ -174,3 +174,37 @@ def test_take_arrived_notes_what_waits_in_the_inboxes(scenario: Scenario) -> Non
     assert "R2" not in w.predictions
     w.take_arrived()
     assert w.predictions["R2"].k == 4 and not inbox
+
+
+def test_a_leg_that_ended_is_still_avoided_along_its_last_predictions_whenever_its_idle_path_arrives(
+        scenario: Scenario) -> None:
+    """R2 ends its leg in tick 10: it published its Q* of 10, then its idle path. My solve of tick 10 (the previous
+    tick's Q*, 9) and of 11 (10) must not depend on whether that path has arrived yet (the machine's load): the Q*
+    of the tick itself says who was driving, with which priority; from tick 12 on R2 stands where it stands."""
+    me = prio("R1", 5.0)
+    here = (1.0, 2.0)
+
+    def seen(idle_path_arrived: bool) -> list[list[tuple[float, float]]]:
+        w = world(scenario, neighbour_radius_m=2.0)
+        w.note_alive("R2", True)
+        w.note_path(path("R2", prio("R2", 1.0)))
+        for k in (9, 10):
+            w.note_posture(posture("R2", 1.5, 2.0, k=k))
+            w.note_prediction(PredictionMsg(robot_id="R2", priority=prio("R2", 1.0), k=k, t0_s=k / 10, dtau_s=0.1,
+                                            states=[(1.5, 2.0 + 0.1 * k, 0.0)] * 31))
+        if idle_path_arrived:
+            w.note_path(path("R2", prio("R2", 1.0), task_id="idle"))
+        out = []
+        for k in (10, 11):
+            got = next(n for n in w.neighbours(k, me, here, k_higher=k - 1) if n.robot_id == "R2")
+            out.append([tuple(map(float, xy)) for xy in got.xy_m])
+        w.note_path(path("R2", prio("R2", 1.0), task_id="idle"))
+        w.note_posture(posture("R2", 1.5, 2.0, k=11))
+        got = next(n for n in w.neighbours(12, me, here, k_higher=11) if n.robot_id == "R2")
+        out.append([tuple(map(float, xy)) for xy in got.xy_m])
+        return out
+
+    late, early = seen(False), seen(True)
+    assert late == early
+    assert late[0][0] == (1.5, 2.9) and late[1][0] == (1.5, 3.0) and len(late[0]) == 30  # Q* of 9, then of 10
+    assert late[2] == [(1.5, 2.0)]  # no Q* of 11: standing where it stands
