@@ -137,6 +137,7 @@ def check_id(what: str, value: str) -> str:
 _ALARM = re.compile(r"/hold/[^/]+/[^/]+/at-([0-9]+)-[0-9]+$")
 _TURN = re.compile(r"/hold/[^/]+/[^/]+/turn-[A-Za-z0-9_-]+$")
 _PALLET = re.compile(r"/hold/robot/([^/]+)/(attach|detach)-[0-9]+$")
+_JOIN = re.compile(r"/hold/robot/([^/]+)/join-([0-9]+)-[0-9]+$")
 TURN_WHAT_MAX = 59  # the hold chunk ``turn-<what>`` is an id (64 characters at most)
 
 
@@ -158,6 +159,12 @@ def pallet_hold(key: str) -> tuple[str, Literal["attach", "detach"]] | None:
     if m is None:
         return None
     return m.group(1), "attach" if m.group(2) == "attach" else "detach"
+
+
+def joining(key: str) -> tuple[str, int] | None:
+    """``(robot id, tick)`` for a join hold (``Keys.join_hold``), or None for any other key."""
+    m = _JOIN.search(key)
+    return (m.group(1), int(m.group(2))) if m else None
 
 
 def alarm_due_us(t_s: float) -> int:
@@ -382,6 +389,15 @@ class Keys:
         if action not in ("attach", "detach") or serial < 0:
             raise KeyExprError(f"a pallet hold is attach or detach with a serial >= 0, got {action!r}, {serial}")
         return self.hold("robot", robot_id, f"{action}-{serial}")
+
+    def join_hold(self, robot_id: str, k: int, serial: int) -> str:
+        """The ``hold`` a robot declares as it joins the lock-step wait at tick ``k`` (a leg begins), just before it
+        lets go of the hold of its planning: the plant waits for its commands from then on. A hold as well as the
+        join command because the release of the planning hold can reach the plant before that command, and a plant
+        that nobody else holds would step on without the robot (``joining`` reads it)."""
+        if k < 0 or serial < 0:
+            raise KeyExprError(f"a join hold has a tick and a serial >= 0, got {k}, {serial}")
+        return self.hold("robot", robot_id, f"join-{k}-{serial}")
 
     def seen(self, kind: str, entity_id: str, task_id: str, status: str) -> str:
         """The ``hold`` an agent declares the moment it sees a record it waits for reach ``status`` (the other

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Literal, Protocol
 from blackboard.client import Blackboard
 from blackboard.scenario import ScenarioSource, load_scenario_for_process
 from bus.bridge import Bus
-from bus.keys import alarm_due_s, is_turn, pallet_hold
+from bus.keys import alarm_due_s, is_turn, joining, pallet_hold
 from bus.messages import AgentEvent, Clock, ContactEvent, Posture, RobotCmd, RobotDropped, Turn
 from bus.periodic import Changed, poll_until
 from bus.protocol import MessageBus
@@ -173,6 +173,16 @@ class TickGate:
         elif cmd.k >= k_now:
             self.answered.add(rid)
 
+    def expect(self, rid: str, k0: int) -> None:
+        """Robot ``rid`` joins at tick ``k0`` (its join hold, ``Keys.join_hold``): waited for from now on, unless its
+        join command (or a later one) is in already."""
+        last = self.latest.get(rid)
+        if rid in self.participants or (last is not None and last.k >= k0):
+            return
+        self.participants.add(rid)
+        self._dropped.discard(rid)
+        self._last_heard[rid] = self.clock()
+
     def ready(self) -> bool:
         return self.participants <= self.answered
 
@@ -264,6 +274,8 @@ class PlantNode:
         self._awaited.pop(key, None)
         if alive and (pallet := pallet_hold(key)) is not None and pallet[0] in self._robot_ids:
             self._pallet_pending[pallet[0]] = pallet[1]  # done in the next step (the hold keeps it from before)
+        if alive and (join := joining(key)) is not None and join[0] in self._robot_ids:
+            self.gate.expect(*join)
         if alive:
             if due is None:
                 self.holds.setdefault(key, time.monotonic())

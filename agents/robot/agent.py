@@ -77,7 +77,7 @@ from fabcore.scenario import Machine, Robot, Station
 
 log = logging.getLogger("microfab.robot")
 M = TypeVar("M", bound=BaseModel)
-_PALLET_SERIAL = itertools.count()  # the serials of this process's pallet holds (Keys.pallet_hold)
+_PALLET_SERIAL = itertools.count()  # the serials of this process's pallet and join holds (Keys.pallet_hold, join_hold)
 
 XY = tuple[float, float]
 PATH_RESYNC_S = 2.0  # wall time between re-reads of the stored paths (RobotAgent._resync_paths)
@@ -678,7 +678,8 @@ class RobotAgent:
             try:
                 outcome = await drive(self.leg, drivetrain=self.drivetrain, world=self.world,
                                       publish=self._publish_prediction, on_result=self._on_result,
-                                      then=then, joined=hold.release, leaving=self._leaving_lockstep)
+                                      then=then, joined=lambda k: self._joined(hold, k),
+                                      leaving=self._leaving_lockstep)
             finally:
                 self.leg = None
                 self._publish_idle_path()  # standing still until the next leg: an obstacle for the others
@@ -758,6 +759,14 @@ class RobotAgent:
             yield
         finally:
             self._turn_pending = False
+
+    def _joined(self, planning: Hold, k: int) -> None:
+        """In the lock-step wait from tick ``k``: a join hold (``Keys.join_hold``) before the planning hold goes,
+        so that the plant knows to wait for me even if that release reaches it before my join command."""
+        join = Hold(self.ctx.bus, "robot", self.rid, "", key=self.keys.join_hold(self.rid, k, next(_PALLET_SERIAL)))
+        join.acquire()
+        planning.release()
+        join.release()
 
     def _leaving_lockstep(self, last: Posture) -> str | None:
         """A leg ends at ``last``: the clock is bridged to whatever comes next (loading, a record, the next

@@ -134,11 +134,12 @@ OnResult = Callable[[Posture, NmpcResult], None]
 
 async def drive(leg: Leg, *, drivetrain: Drivetrain, world: World, publish: PublishPrediction,
                 on_result: OnResult | None = None, then: Pallet = "keep",
-                joined: Callable[[], None] | None = None,
+                joined: Callable[[int], None] | None = None,
                 leaving: Callable[[Posture], str | None] | None = None) -> LegOutcome:
     """Run ``leg`` tick by tick (steps A-F) until it ends; leave the lock-step with ``then`` done. ``joined`` is
-    called once the robot has commanded its first tick (it is in the lock-step wait from then on), ``leaving``
-    with the leg's last posture just before it leaves (a bridge of the clock to what the robot does next)."""
+    called with the tick once the robot has commanded its first tick (it is in the lock-step wait from then on),
+    ``leaving`` with the leg's last posture just before it leaves (a bridge of the clock to what the robot does
+    next; it returns the bridge's key, which the leg's last commands name)."""
     params, nmpc = leg.params, leg.nmpc
     n, dtau = nmpc.params.horizon_steps, nmpc.params.dtau_s
     loop = asyncio.get_running_loop()
@@ -155,7 +156,7 @@ async def drive(leg: Leg, *, drivetrain: Drivetrain, world: World, publish: Publ
     publish(standing_still(leg, p, n, dtau))
     drivetrain.command(p.k, 0.0, 0.0)
     if joined is not None:
-        joined()
+        joined(p.k)
     bridge: str | None = None  # the bridge to what the robot does next, once the leg ends (``leaving``)
     try:
         while True:

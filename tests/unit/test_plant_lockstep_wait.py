@@ -210,3 +210,38 @@ def test_a_pallet_hold_loads_the_pallet_in_the_next_step_without_its_command() -
 
     before, after = asyncio.run(go())
     assert not before and after
+
+
+def test_a_join_hold_makes_the_plant_wait_for_a_join_command_that_comes_late() -> None:
+    """A robot starting a leg declares ``hold/robot/<id>/join-<k>-<n>`` (``Keys.join_hold``) before it lets go of its
+    planning hold: the plant waits for its commands from tick k on even if the join command is not in yet (nobody
+    else drives, so without it the plant would run on without the robot)."""
+    scen = scenario()
+
+    async def go() -> tuple[int, int, int]:
+        net = MemoryNetwork()
+        async with net.bus(scen.site) as plant_bus, net.bus(scen.site) as bus:
+            k = bus.keys
+            node = _hold_test_node(scen, plant_bus)
+            bus.declare_token(k.alive("robot", "R1"))
+            async with asyncio.TaskGroup() as tg:
+                plant = tg.create_task(node.run())
+                while node.k < 3:
+                    await asyncio.sleep(0.01)
+                planning = bus.declare_token(k.hold("robot", "R1", "leg-1"))
+                await asyncio.sleep(0.1)
+                k0 = node.k
+                join = bus.declare_token(k.join_hold("R1", k0, 0))
+                planning.undeclare()
+                join.undeclare()
+                await asyncio.sleep(0.12)  # the join command is late: the tick waits for it (within the 0.3-s timeout)
+                k_waiting = node.k
+                bus.put(k.cmd("R1"), RobotCmd(robot_id="R1", k=k0, v_mps=0.0, omega_radps=0.0), block=True)
+                await asyncio.sleep(0.1)
+                k_after = node.k
+                plant.cancel()
+        return k0, k_waiting, k_after
+
+    k0, k_waiting, k_after = asyncio.run(go())
+    assert k_waiting == k0, (k0, k_waiting)
+    assert k_after == k0 + 1, (k0, k_after)  # its join answered tick k0; now it is waited for at k0 + 1
