@@ -175,9 +175,10 @@ class TickGate:
 
     def expect(self, rid: str, k0: int) -> None:
         """Robot ``rid`` joins at tick ``k0`` (its join hold, ``Keys.join_hold``): waited for from now on, unless its
-        join command (or a later one) is in already."""
+        join command (or a later one) is in already. The previous leg's leave can be for ``k0`` itself (the clock
+        held from that leg's end to this one's start): only a leave for a later tick means this leg is over."""
         last = self.latest.get(rid)
-        if rid in self.participants or (last is not None and last.k >= k0):
+        if rid in self.participants or (last is not None and (last.k > k0 or (last.active and last.k == k0))):
             return
         self.participants.add(rid)
         self._dropped.discard(rid)

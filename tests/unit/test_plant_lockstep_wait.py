@@ -245,3 +245,36 @@ def test_a_join_hold_makes_the_plant_wait_for_a_join_command_that_comes_late() -
     k0, k_waiting, k_after = asyncio.run(go())
     assert k_waiting == k0, (k0, k_waiting)
     assert k_after == k0 + 1, (k0, k_after)  # its join answered tick k0; now it is waited for at k0 + 1
+
+
+def test_a_join_hold_counts_after_the_last_leg_left_in_the_same_tick() -> None:
+    """The leave of one leg and the join of the next are for the same tick when the clock was held in between
+    (a parking leg ends, the next leg is planned at once): the leave must not make the plant ignore the join hold."""
+    scen = scenario()
+
+    async def go() -> tuple[int, int]:
+        net = MemoryNetwork()
+        async with net.bus(scen.site) as plant_bus, net.bus(scen.site) as bus:
+            k = bus.keys
+            node = _hold_test_node(scen, plant_bus)
+            bus.declare_token(k.alive("robot", "R1"))
+            async with asyncio.TaskGroup() as tg:
+                plant = tg.create_task(node.run())
+                while node.k < 3:
+                    await asyncio.sleep(0.01)
+                planning = bus.declare_token(k.hold("robot", "R1", "leg-1"))
+                await asyncio.sleep(0.1)
+                k0 = node.k
+                bus.put(k.cmd("R1"), RobotCmd(robot_id="R1", k=k0, v_mps=0.0, omega_radps=0.0, active=False),
+                        block=True)  # the last leg's leave, for this very tick
+                await asyncio.sleep(0.05)
+                join = bus.declare_token(k.join_hold("R1", k0, 0))
+                planning.undeclare()
+                join.undeclare()
+                await asyncio.sleep(0.12)
+                k_waiting = node.k
+                plant.cancel()
+        return k0, k_waiting
+
+    k0, k_waiting = asyncio.run(go())
+    assert k_waiting == k0, (k0, k_waiting)
