@@ -213,6 +213,12 @@ class World:
             elif rid in higher and (pred := self.prediction_of(rid, k_higher)) is not None:
                 # Driving with a higher priority and its Q* of that tick missing (it came too late): its newest.
                 out.append(NeighbourPrediction(robot_id=rid, xy_m=_from_tick(pred, k, here)))
+            elif (prev := self._preds_by_k.get(rid, {}).get(k - 1)) is not None:
+                # It drove in tick k-1 (its Q* of that tick is in: it came before this tick's posture), whether or
+                # not the idle path of a leg that ended since has arrived: higher then, along it; lower, along it
+                # inside the ring, else it avoids me.
+                if prev.priority.key() < me.key() or dist < self.params.safety_ring_m:
+                    out.append(NeighbourPrediction(robot_id=rid, xy_m=_from_tick(prev, k, here)))
             elif not self.is_moving(rid):
                 out.append(NeighbourPrediction(robot_id=rid, xy_m=here))
             elif dist < self.params.safety_ring_m:

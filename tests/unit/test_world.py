@@ -208,3 +208,28 @@ def test_a_leg_that_ended_is_still_avoided_along_its_last_predictions_whenever_i
     assert late == early
     assert late[0][0] == (1.5, 2.9) and late[1][0] == (1.5, 3.0) and len(late[0]) == 30  # Q* of 9, then of 10
     assert late[2] == [(1.5, 2.0)]  # no Q* of 11: standing where it stands
+
+
+def test_a_lower_priority_robot_that_drove_last_tick_is_seen_the_same_whenever_its_idle_path_arrives(
+        scenario: Scenario) -> None:
+    """Inside the ring, a lower-priority robot whose leg ended in tick 10 is avoided along its Q* of 10 at tick 11
+    whether or not its idle path has come in; beyond the ring it is not avoided either way (it avoids me)."""
+    me = prio("R1", 1.0)
+    here = (1.0, 2.0)
+
+    def seen(idle_path_arrived: bool) -> dict[str, list[tuple[float, float]]]:
+        w = world(scenario, neighbour_radius_m=2.0, safety_ring_m=0.8)
+        for rid, x in (("R2", 1.5), ("R3", 2.5)):
+            w.note_alive(rid, True)
+            w.note_path(path(rid, prio(rid, 5.0)))
+            w.note_posture(posture(rid, x, 2.0, k=10))
+            w.note_prediction(PredictionMsg(robot_id=rid, priority=prio(rid, 5.0), k=10, t0_s=1.0, dtau_s=0.1,
+                                            states=[(x, 2.0 + 0.01 * i, 0.0) for i in range(31)]))
+            if idle_path_arrived:
+                w.note_path(path(rid, prio(rid, 5.0), task_id="idle"))
+        return {n.robot_id: [tuple(map(float, xy)) for xy in n.xy_m] for n in w.neighbours(11, me, here)
+                if not n.robot_id.startswith("box:")}
+
+    late, early = seen(False), seen(True)
+    assert late == early
+    assert list(late) == ["R2"] and len(late["R2"]) == 30
