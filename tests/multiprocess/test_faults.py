@@ -177,6 +177,18 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
         def robot_on_a_dock() -> str | None:
             return next((rid for rid, st in sorted(robot_status.items()) if st in ("loading", "unloading")), None)
 
+        async def signal_victim(pid: int, sig: signal.Signals) -> None:
+            """Send ``sig``; a victim already gone because the run has just ended (its last order done while the
+            fault waited its random 0-2 s) is RunOver — the run is checked like any other — anything else fails."""
+            try:
+                os.kill(pid, sig)
+            except ProcessLookupError:
+                for _ in range(50):
+                    if proc.poll() is not None:
+                        raise RunOver(f"{mode}: the run ended before {sig.name} reached pid {pid}") from None
+                    await asyncio.sleep(0.1)
+                raise
+
         async def apply_each() -> None:
             for kind in kinds:
                 on_dock = kind == "robot" and mode == "kill-restart-3s"
@@ -200,13 +212,13 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
                 a = Applied(kind=kind, victim=victim, pid=pid, t_sim_s=clock_t[0], wall_s=time.monotonic())
                 log.applied.append(a)
                 if mode == "stop-5s":
-                    os.kill(pid, signal.SIGSTOP)
+                    await signal_victim(pid, signal.SIGSTOP)
                     await asyncio.sleep(5.0)
                     os.kill(pid, signal.SIGCONT)
                     await until(lambda p=pid, v=victim: children(proc.pid).get(v) == p or
                                 children(proc.pid).get(v) is not None, f"{victim} after SIGCONT", 60.0)
                 else:
-                    os.kill(pid, signal.SIGKILL)
+                    await signal_victim(pid, signal.SIGKILL)
                     await until(lambda p=pid, v=victim: children(proc.pid).get(v) not in (None, p),
                                 f"{victim} restarted", 90.0)
                 await back_alive(alive_key)
