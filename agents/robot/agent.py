@@ -77,7 +77,7 @@ from fabcore.scenario import Machine, Robot, Station
 
 log = logging.getLogger("microfab.robot")
 M = TypeVar("M", bound=BaseModel)
-_PALLET_SERIAL = itertools.count()  # the serials of this process's pallet and join holds (Keys.pallet_hold, join_hold)
+_HOLD_SERIAL = itertools.count()  # the serials of this process's pallet and join holds (Keys.pallet_hold, join_hold)
 
 XY = tuple[float, float]
 PATH_RESYNC_S = 2.0  # wall time between re-reads of the stored paths (RobotAgent._resync_paths)
@@ -763,7 +763,7 @@ class RobotAgent:
     def _joined(self, planning: Hold, k: int) -> None:
         """In the lock-step wait from tick ``k``: a join hold (``Keys.join_hold``) before the planning hold goes,
         so that the plant knows to wait for me even if that release reaches it before my join command."""
-        join = Hold(self.ctx.bus, "robot", self.rid, "", key=self.keys.join_hold(self.rid, k, next(_PALLET_SERIAL)))
+        join = Hold(self.ctx.bus, "robot", self.rid, "", key=self.keys.join_hold(self.rid, k, next(_HOLD_SERIAL)))
         join.acquire()
         planning.release()
         join.release()
@@ -782,7 +782,7 @@ class RobotAgent:
         # alarm below and the release of the hold before before the command, and would step without the action.
         # The hold goes one loop pass later (``Hold.release``), after the alarm is declared.
         action = Hold(self.ctx.bus, "robot", self.rid, "", on_acquired=self.ctx.clock.release_bridge,
-                      key=self.keys.pallet_hold(self.rid, pallet, next(_PALLET_SERIAL)))
+                      key=self.keys.pallet_hold(self.rid, pallet, next(_HOLD_SERIAL)))
         action.acquire()
         try:
             if p is not None:

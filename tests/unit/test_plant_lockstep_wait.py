@@ -212,10 +212,9 @@ def test_a_pallet_hold_loads_the_pallet_in_the_next_step_without_its_command() -
     assert not before and after
 
 
-def test_a_join_hold_makes_the_plant_wait_for_a_join_command_that_comes_late() -> None:
-    """A robot starting a leg declares ``hold/robot/<id>/join-<k>-<n>`` (``Keys.join_hold``) before it lets go of its
-    planning hold: the plant waits for its commands from tick k on even if the join command is not in yet (nobody
-    else drives, so without it the plant would run on without the robot)."""
+def _join_with_a_late_command(*, leave_first: bool) -> tuple[int, int, int]:
+    """A planning hold, then (``leave_first``: the last leg's leave for this very tick) a join hold declared and
+    both let go, the join command only 0.12 s later: ``(k0, the tick meanwhile, the tick 0.1 s after it)``."""
     scen = scenario()
 
     async def go() -> tuple[int, int, int]:
@@ -231,6 +230,10 @@ def test_a_join_hold_makes_the_plant_wait_for_a_join_command_that_comes_late() -
                 planning = bus.declare_token(k.hold("robot", "R1", "leg-1"))
                 await asyncio.sleep(0.1)
                 k0 = node.k
+                if leave_first:
+                    bus.put(k.cmd("R1"), RobotCmd(robot_id="R1", k=k0, v_mps=0.0, omega_radps=0.0, active=False),
+                            block=True)
+                    await asyncio.sleep(0.05)
                 join = bus.declare_token(k.join_hold("R1", k0, 0))
                 planning.undeclare()
                 join.undeclare()
@@ -242,7 +245,14 @@ def test_a_join_hold_makes_the_plant_wait_for_a_join_command_that_comes_late() -
                 plant.cancel()
         return k0, k_waiting, k_after
 
-    k0, k_waiting, k_after = asyncio.run(go())
+    return asyncio.run(go())
+
+
+def test_a_join_hold_makes_the_plant_wait_for_a_join_command_that_comes_late() -> None:
+    """A robot starting a leg declares ``hold/robot/<id>/join-<k>-<n>`` (``Keys.join_hold``) before it lets go of its
+    planning hold: the plant waits for its commands from tick k on even if the join command is not in yet (nobody
+    else drives, so without it the plant would run on without the robot)."""
+    k0, k_waiting, k_after = _join_with_a_late_command(leave_first=False)
     assert k_waiting == k0, (k0, k_waiting)
     assert k_after == k0 + 1, (k0, k_after)  # its join answered tick k0; now it is waited for at k0 + 1
 
@@ -250,31 +260,5 @@ def test_a_join_hold_makes_the_plant_wait_for_a_join_command_that_comes_late() -
 def test_a_join_hold_counts_after_the_last_leg_left_in_the_same_tick() -> None:
     """The leave of one leg and the join of the next are for the same tick when the clock was held in between
     (a parking leg ends, the next leg is planned at once): the leave must not make the plant ignore the join hold."""
-    scen = scenario()
-
-    async def go() -> tuple[int, int]:
-        net = MemoryNetwork()
-        async with net.bus(scen.site) as plant_bus, net.bus(scen.site) as bus:
-            k = bus.keys
-            node = _hold_test_node(scen, plant_bus)
-            bus.declare_token(k.alive("robot", "R1"))
-            async with asyncio.TaskGroup() as tg:
-                plant = tg.create_task(node.run())
-                while node.k < 3:
-                    await asyncio.sleep(0.01)
-                planning = bus.declare_token(k.hold("robot", "R1", "leg-1"))
-                await asyncio.sleep(0.1)
-                k0 = node.k
-                bus.put(k.cmd("R1"), RobotCmd(robot_id="R1", k=k0, v_mps=0.0, omega_radps=0.0, active=False),
-                        block=True)  # the last leg's leave, for this very tick
-                await asyncio.sleep(0.05)
-                join = bus.declare_token(k.join_hold("R1", k0, 0))
-                planning.undeclare()
-                join.undeclare()
-                await asyncio.sleep(0.12)
-                k_waiting = node.k
-                plant.cancel()
-        return k0, k_waiting
-
-    k0, k_waiting = asyncio.run(go())
+    k0, k_waiting, _ = _join_with_a_late_command(leave_first=True)
     assert k_waiting == k0, (k0, k_waiting)
