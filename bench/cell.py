@@ -5,8 +5,11 @@ For each floor (``scenarios/paper.toml``, ``scenarios/cell.toml``, a generated 1
 ``scenarios/gen-r20-m12.toml``; ``--only`` picks) it runs ``microfab run FLOOR --max-rtf 0`` (no pace cap) and
 prints:
 
-- makespan (simulated s), wall time of the run (launch to exit), and the real-time factor: simulated time
-  over the wall time from the first auction (the clock starts once every agent is ready) to the end;
+- makespan (simulated s), wall time of the run (launch to exit), and the real-time factor ``rtf``: the clock's
+  pace, simulated time over wall time from the first clock tick the launcher saw (the clock starts once every
+  agent is ready) to the last (the run directory's ``clock.json``); ``rtf to exit`` is the simulated time over the
+  wall time from the first auction to the launcher's exit, i.e. with the stop of the processes and the report
+  (pictures, metrics) counted too, and ``tail`` that stop and report in seconds;
 - start-up: wall time from launch to the first auction;
 - min separation, robot-robot contacts, limit violations, NMPC p50/p95, the verdict;
 - CPU share per process kind (CPU seconds over the run's wall time, summed over the kind's processes, from
@@ -78,6 +81,8 @@ class Row:
     violations: int | None
     nmpc_p50_ms: float | None
     nmpc_p95_ms: float | None
+    rtf_to_exit: float | None = None
+    tail_s: float | None = None
     cpu_share: dict[str, float] = field(default_factory=dict)
     peak_rss_mb: dict[str, float] = field(default_factory=dict)
     robot_waiting_share: float | None = None
@@ -196,7 +201,15 @@ def run_floor(name: str, scenario: Path, out: Path, *, max_wall_s: float, seed: 
     first_auction = min((e["wall_s"] for e in events if e["event"].get("what") == "auction"), default=None)
     startup_s = first_auction - started if first_auction is not None else None
     end_s = m.get("end_s")
-    rtf = end_s / (started + wall_s - first_auction) if end_s and first_auction else None
+    exited = started + wall_s
+    rtf_to_exit = end_s / (exited - first_auction) if end_s and first_auction else None
+    try:
+        clock = json.loads((out / "clock.json").read_text())
+        span_s = float(clock["last_wall_s"]) - float(clock["first_wall_s"])
+        rtf = (float(clock["last_t_s"]) - float(clock["first_t_s"])) / span_s if span_s > 0 else None
+        tail_s: float | None = exited - float(clock["last_wall_s"])
+    except (OSError, ValueError, KeyError):
+        rtf, tail_s = None, None
     totals, each = cpu.by_kind()
     cpu_share = {k: round(v / wall_s, 3) for k, v in sorted(totals.items())}
     robots = each.get("robot", [])
@@ -208,7 +221,8 @@ def run_floor(name: str, scenario: Path, out: Path, *, max_wall_s: float, seed: 
     return Row(floor=name, robots=len(m.get("distance_m", {})), ok=bool(m["ok"]), verdict=list(m["verdict"]),
                makespan_s=m.get("makespan_s"), wall_s=round(wall_s, 1),
                startup_s=round(startup_s, 1) if startup_s is not None else None,
-               rtf=round(rtf, 2) if rtf else None, min_separation_m=m.get("min_separation_m"),
+               rtf=round(rtf, 2) if rtf else None, rtf_to_exit=round(rtf_to_exit, 2) if rtf_to_exit else None,
+               tail_s=round(tail_s, 1) if tail_s is not None else None, min_separation_m=m.get("min_separation_m"),
                robot_contacts=m.get("contacts", {}).get("robot_robot"), violations=n_viol,
                nmpc_p50_ms=nmpc.get("p50_ms"), nmpc_p95_ms=nmpc.get("p95_ms"), cpu_share=cpu_share,
                peak_rss_mb=cpu.peak_rss_by_kind(), robot_waiting_share=waiting,
@@ -217,7 +231,8 @@ def run_floor(name: str, scenario: Path, out: Path, *, max_wall_s: float, seed: 
 
 def print_row(r: Row, target: float | None) -> None:
     print(f"{r.floor:10} robots {r.robots:3}  ok {r.ok!s:5}  makespan {r.makespan_s} s  wall {r.wall_s} s  "
-          f"start-up {r.startup_s} s  rtf {r.rtf}x (target {target}x)  min sep {r.min_separation_m} m  "
+          f"start-up {r.startup_s} s  rtf {r.rtf}x (target {target}x; to exit {r.rtf_to_exit}x, tail {r.tail_s} s)  "
+          f"min sep {r.min_separation_m} m  "
           f"contacts {r.robot_contacts}  violations {r.violations}  NMPC p50/p95 {r.nmpc_p50_ms}/"
           f"{r.nmpc_p95_ms} ms  robots waiting {r.robot_waiting_share}  cpu {r.cpu_share}  "
           f"peak RSS MB {r.peak_rss_mb}"

@@ -83,6 +83,9 @@ class Recorder:
         self.t_s = 0.0
         self.k = 0
         self.postures = 0
+        # The first and last clock tick seen: (t_s, epoch wall seconds) — the clock's pace for clock.json.
+        self.first_tick: tuple[float, float] | None = None
+        self.last_tick: tuple[float, float] | None = None
 
     async def run(self) -> None:
         async with asyncio.TaskGroup() as tg:
@@ -95,6 +98,9 @@ class Recorder:
     async def _clock(self) -> None:
         async for r in self.bus.subscribe(self.bus.keys.clock(), Clock, mode="latest"):
             self.t_s, self.k = r.v.t_s, r.v.k
+            self.last_tick = (r.v.t_s, time.time())
+            if self.first_tick is None:
+                self.first_tick = self.last_tick
 
     async def _postures(self) -> None:
         f = self.files
@@ -242,6 +248,9 @@ async def run_cell(settings: RunSettings) -> int:
             rec_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await rec_task
+            if recorder.first_tick is not None and recorder.last_tick is not None:
+                files.write_clock(first_t_s=recorder.first_tick[0], first_wall_s=recorder.first_tick[1],
+                                  last_t_s=recorder.last_tick[0], last_wall_s=recorder.last_tick[1])
     except LaunchError as err:
         failure = str(err)
         ok = False

@@ -32,6 +32,8 @@ Run directory (all times ``t_s`` are simulated seconds, ``wall_s`` wall-clock se
     events.jsonl         EventRecord per line: {"wall_s": float, "key": str,
                                                 "event": ContactEvent | RobotDropped | AgentEvent}
     processes.json       {"name": exit_code | null, ...}
+    clock.json           {"first_t_s", "first_wall_s", "last_t_s", "last_wall_s"}: the first and last clock tick
+                         the launcher saw (epoch wall seconds): the pace of the clock, without start-up or report
     blackboard.sqlite3   the blackboard's database (with its -wal/-shm files while it runs)
     metrics.json         deploy.metrics.Metrics.model_dump_json(indent=2)
     gantt.png, trajectories.png, separation.png, inputs.png   (deploy.plots)
@@ -179,6 +181,10 @@ class RunDir:
         return self.root / "processes.json"
 
     @property
+    def clock(self) -> Path:
+        return self.root / "clock.json"
+
+    @property
     def blackboard_db(self) -> Path:
         return self.root / "blackboard.sqlite3"
 
@@ -309,6 +315,11 @@ class RunWriter:
         """Exit code of every launched process (None: unknown / still running) as ``processes.json``."""
         return self._write_json(self.run_dir.processes,
                                 {str(k): (None if v is None else int(v)) for k, v in exit_codes.items()})
+
+    def write_clock(self, *, first_t_s: float, first_wall_s: float, last_t_s: float, last_wall_s: float) -> Path:
+        """The first and last clock tick the launcher saw, with their epoch wall times, as ``clock.json``."""
+        return self._write_json(self.run_dir.clock, {"first_t_s": first_t_s, "first_wall_s": first_wall_s,
+                                                     "last_t_s": last_t_s, "last_wall_s": last_wall_s})
 
     @staticmethod
     def _write_json(path: Path, data: object) -> Path:

@@ -62,6 +62,7 @@ RESUME_WAIT_S = 5.0  # how long a starting plant waits for a blackboard to resum
 CUT_OFF_PROBE_S = 0.25  # lock-step: how often the plant checks that it still sees another agent on the bus
 PROBE_TIMEOUT_S = 0.5  # how long one such check waits for the liveliness answer (a paused router never answers)
 CUT_OFF_REPORT_S = 1.0  # a cut-off this long is logged as a warning (shorter ones are slow answers under load)
+PROBE_ASKS = 3  # a prompt answer that shows no other agent is asked again, up to this many times in all
 
 
 class _RecentKeys:
@@ -360,12 +361,22 @@ class PlantNode:
         (zenoh answers it locally), so a plant that sees only its own is cut off: its router paused or gone, its
         link down."""
         own = self.keys.alive("plant", self.settings.plant_id)
-        try:
-            seen = await self.bus.alive(self.keys.all_alive(), timeout_s=PROBE_TIMEOUT_S)
-        except BusError as err:
-            log.debug("liveliness check failed: %s", err)
-            return False
-        return bool(seen - {own})
+        for ask in range(1, PROBE_ASKS + 1):
+            asked = time.monotonic()
+            try:
+                seen = await self.bus.alive(self.keys.all_alive(), timeout_s=PROBE_TIMEOUT_S)
+            except BusError as err:
+                log.debug("liveliness check failed: %s", err)
+                return False
+            if seen - {own}:
+                return True
+            # A liveliness query through a router can finish promptly with part of the tokens alive, at times
+            # only the session's own (measured on cell.toml: 187 of 1,000 answers short of the 24 tokens). An
+            # answer that came back before its timeout is asked again; a paused router lets every ask time out.
+            if time.monotonic() - asked >= 0.9 * PROBE_TIMEOUT_S:
+                break
+            log.debug("liveliness answer %d of %d showed no other agent: asking again", ask, PROBE_ASKS)
+        return False
 
     async def _cut_off(self) -> bool:
         """Check (lock-step only) whether the plant is cut off; log and record the change either way. Real time

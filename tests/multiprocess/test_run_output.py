@@ -4,6 +4,7 @@ terminal escapes. A short run of the paper cell (stopped by --max-sim-s, so it i
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -42,3 +43,8 @@ def test_a_run_into_a_pipe_prints_plain_progress_lines_and_the_summary_table(tmp
         assert re.search(rf"│ {re.escape(row)} +│", table), f"{row!r} missing:\n{table}"
     assert "0/1 done; O1 running" in table, table
     assert (out_dir / "metrics.json").is_file()
+    # clock.json: the clock's pace between the first and the last tick the launcher saw — here capped at 1.5x.
+    clock = json.loads((out_dir / "clock.json").read_text())
+    assert clock["first_t_s"] < 1.0 and 11.0 < clock["last_t_s"] < 13.0, clock  # --max-sim-s 12
+    pace = (clock["last_t_s"] - clock["first_t_s"]) / (clock["last_wall_s"] - clock["first_wall_s"])
+    assert 0.3 < pace <= 1.5 * 1.05, (pace, clock)

@@ -13,7 +13,7 @@ from bus.messages import EVENT_ADAPTER, AgentEvent, RobotCmd, RobotDropped
 from bus.session import BusSettings
 from fabcore.scenario import Scenario, load_scenario
 from plant.kinematic import KinematicSim
-from plant.node import CUT_OFF_PROBE_S, GATE_POLL_S, PROBE_TIMEOUT_S, PlantNode, PlantNodeSettings
+from plant.node import CUT_OFF_PROBE_S, GATE_POLL_S, PROBE_ASKS, PROBE_TIMEOUT_S, PlantNode, PlantNodeSettings
 
 ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 0.3
@@ -134,6 +134,34 @@ def test_a_plant_cut_off_the_bus_holds_the_clock_even_when_nobody_drives() -> No
     assert k_robot_cut > k0 + 5, (k0, k_robot_cut)
     assert k_after == k_held, (k_held, k_after)
     assert ev.what == "plant_cut_off" and ev.detail["held_wall_s"] >= 1.0, ev
+
+
+def test_a_prompt_liveliness_answer_without_the_others_is_asked_again() -> None:
+    """A liveliness query through a router can finish promptly with part of the tokens, at times only the plant's
+    own: such an answer is asked again (``PROBE_ASKS`` in all) before the plant holds the clock as cut off. Three
+    prompt answers without another agent are a cut-off."""
+    scen = scenario()
+
+    async def go(short_answers: int) -> tuple[bool, int]:
+        net = MemoryNetwork()
+        async with net.bus(scen.site) as plant_bus, net.bus(scen.site) as bus:
+            node = _hold_test_node(scen, plant_bus)
+            own = plant_bus.keys.alive("plant", node.settings.plant_id)
+            plant_bus.declare_token(own)
+            bus.declare_token(bus.keys.alive("robot", "R1"))
+            asks = [0]
+            real = plant_bus.alive
+
+            async def alive(selector: str, *, timeout_s: float = 1.0) -> set[str]:
+                asks[0] += 1
+                return {own} if asks[0] <= short_answers else await real(selector, timeout_s=timeout_s)
+
+            plant_bus.alive = alive  # type: ignore[method-assign]
+            return await node._sees_cell(), asks[0]
+
+    assert asyncio.run(go(0)) == (True, 1)
+    assert asyncio.run(go(PROBE_ASKS - 1)) == (True, PROBE_ASKS)
+    assert asyncio.run(go(PROBE_ASKS)) == (False, PROBE_ASKS)
 
 
 def _hold_test_node(scen: Scenario, plant_bus: object) -> PlantNode:
