@@ -80,6 +80,9 @@ def _figure(w_in: float, h_in: float, layout: Literal["constrained"] | None = No
 
 
 def _save(fig: Figure, path: Path, dpi: int, *, tight: bool = True) -> Path:
+    # A figure with a layout engine (constrained) fits its contents already; a tight bounding box would draw it
+    # once more to crop it (the inputs figure: ~1 of the report's 3 s on the paper floor).
+    tight = tight and fig.get_layout_engine() is None
     fig.savefig(path, dpi=dpi, bbox_inches="tight" if tight else None)
     fig.clear()
     return path

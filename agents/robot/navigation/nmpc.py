@@ -655,7 +655,8 @@ class Nmpc:
         it = RtiOut.unpack(self._lay, rti.res[0])
         w_new, roll, slack = it.w.copy(), it.rollout.copy(), it.slack
         ay_excess, clearance, violation = it.ay_excess, it.clearance, it.qp_violation
-        if not (math.isfinite(violation) and np.all(np.isfinite(w_new)) and np.all(np.isfinite(roll))):
+        # One sum sees any NaN or infinity in the iterate and its rollout (it is NaN or infinite then).
+        if not (math.isfinite(violation) and math.isfinite(float(w_new.sum()) + float(roll.sum()))):
             return None, "qp failed (non-finite result)"
         if violation > RTI_QP_FEAS_TOL:
             return None, f"qp failed (its solution violates its constraints by {violation:.2g})"
