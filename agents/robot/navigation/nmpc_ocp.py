@@ -75,7 +75,7 @@ RTI_OUT = (
     "clearance",  # min over k >= 1 and slots of ‖rollout_k − p_j*(k)‖ − δ (m)
     "slack",  # max_k σ_k of the new iterate
     "qp_violation",  # max violation of the QP's own (linearised) constraints and bounds by its solution
-    "lam_a_max",  # max |multiplier| of the QP's constraints
+    "qp_stationarity",  # max |H Δw + ∇ + Aᵀ λ_a + λ_x| of the QP's solution (0 at its optimum)
 )
 
 
@@ -89,13 +89,14 @@ class RtiOut:
     clearance: float
     slack: float
     qp_violation: float
+    qp_stationarity: float
 
     @classmethod
     def unpack(cls, layout: Layout, vec: FloatArray) -> RtiOut:
         nv, nr = layout.nvar, 3 * (layout.n + 1)
         tail = vec[nv + nr :].tolist()
         return cls(w=vec[:nv], rollout=vec[nv : nv + nr].reshape(layout.n + 1, 3), ay_excess=tail[0],
-                   clearance=tail[1], slack=tail[2], qp_violation=tail[3])
+                   clearance=tail[1], slack=tail[2], qp_violation=tail[3], qp_stationarity=tail[4])
 
 
 @dataclass(frozen=True)
@@ -263,9 +264,10 @@ class Ocp:
         ay, clear, slack = self.diagnostics(w_new, pm, roll)
         # NOTE: lam_a enters the output so that the QP's multiplier buffer exists (casadi's hpipm interface
         # writes it unconditionally; a null buffer crashes).
-        # NOTE: not a test of the QP's optimality — in hpipm's speed_abs mode the dynamics' multipliers in lam_a are
-        # not computed (a stationarity residual from them was 3e-3 at the median and up to 24 at QPs hpipm solved).
-        out = ca.vertcat(w_new, ca.vec(roll.T), ay, clear, slack, viol, ca.mmax(ca.fabs(sol["lam_a"])))
+        # How far the QP's solution is from stationarity, max |H Δw + ∇ + Aᵀ λ_a + λ_x| (CasADi's multiplier signs):
+        # an interior-point QP stopped early is feasible but not optimal.
+        stat = ca.mmax(ca.fabs(ca.mtimes(h_m, dw) + g_m + ca.mtimes(a_m.T, sol["lam_a"]) + sol["lam_x"]))
+        out = ca.vertcat(w_new, ca.vec(roll.T), ay, clear, slack, viol, stat)
         return ca.Function("nmpc_rti", [w_prev, pm], [out], ["w_prev", "p"], ["out"])
 
 
