@@ -696,10 +696,7 @@ class Nmpc:
         st = pr.stage
         rel_x, rel_y = xyth[:, 0] - st[:, 0], xyth[:, 1] - st[:, 1]
         c, s = np.cos(st[:, 2]), np.sin(st[:, 2])
-        states = np.empty((len(xyth), 5))  # (np.column_stack costs ~20 µs here)
-        states[:, :3] = xyth
-        states[:, 3] = rel_x * c + rel_y * s
-        states[:, 4] = rel_y * c - rel_x * s
+        states = np.column_stack([xyth, rel_x * c + rel_y * s, -rel_x * s + rel_y * c])
         rem0 = self._path.remaining(self._seg, pr.xy_m)
         return NmpcResult(
             status=status, v_mps=v_cmd, omega_radps=om_cmd, predicted_states=states,
@@ -869,18 +866,14 @@ class Nmpc:
         out[:] = (x0 + FAR_M, y0 + FAR_M)
         if not rows or m == 0:
             return _Slots(used=())
-        cand = np.empty((len(rows), n, 2))  # (C, N, 2) (a loop of row copies: np.stack costs ~20 µs here)
-        for i, row in enumerate(rows):
-            cand[i] = row
+        cand = np.stack(rows)  # (C, N, 2)
         ref = est[1 : n + 1] if est is not None else np.broadcast_to(xy0, (n, 2))
         d = np.hypot(cand[:, :, 0] - ref[None, :, 0], cand[:, :, 1] - ref[None, :, 1])  # (C, N)
         closest = np.minimum(d.min(axis=1), np.hypot(cand[:, 0, 0] - x0, cand[:, 0, 1] - y0))
         if len(rows) <= m:
-            near = closest.tolist()
-            order_l = sorted(range(len(rows)), key=near.__getitem__)  # stable, as argsort(kind="stable")
-            for j, i in enumerate(order_l):
-                out[j] = cand[i]
-            return _Slots(used=tuple([ids[i] for i in order_l]))
+            order = np.argsort(closest, kind="stable")
+            out[: len(rows)] = cand[order]
+            return _Slots(used=tuple(ids[i] for i in order))
         pick = np.argsort(d, axis=0, kind="stable")[:m]  # (m, N): the candidate in slot j at stage k
         out[:] = cand[pick, self._k0[None, :]]
         in_slot = np.zeros(d.shape, dtype=bool)

@@ -37,12 +37,6 @@ convex left side, so its linearisation under-estimates it and a QP point that me
 constraint meets the nonlinear one at the same position; the position after the first input is linear in
 that input (the heading is measured), so the next position is held exactly. Later positions differ from
 the rollout by the linearisation error of the dynamics, which ``RTI_OUT``'s figures let the caller check.
-
-The real-time iteration's QP has no collision slack (``make_rti(slack_free=True)``, the default): an iteration
-is accepted only with σ = 0 anyway, so σ is fixed at 0 and dropped — each stage is 7 variables wide instead of
-8 and hpipm solves the QP in about half the time (0.38 → 0.19 ms at K = 30 and 3 neighbours, NOTES.md); where
-the linearised collision constraints cannot all hold, the QP's solution violates them and the caller solves
-the tick in full, with the slack.
 """
 
 from __future__ import annotations
@@ -75,7 +69,7 @@ RTI_OUT = (
     "clearance",  # min over k >= 1 and slots of ‖rollout_k − p_j*(k)‖ − δ (m)
     "slack",  # max_k σ_k of the new iterate
     "qp_violation",  # max violation of the QP's own (linearised) constraints and bounds by its solution
-    "qp_stationarity",  # max |H Δw + ∇ + Aᵀ λ_a + λ_x| of the QP's solution (0 at its optimum)
+    "lam_a_max",  # max |multiplier| of the QP's constraints
 )
 
 
@@ -89,14 +83,13 @@ class RtiOut:
     clearance: float
     slack: float
     qp_violation: float
-    qp_stationarity: float
 
     @classmethod
     def unpack(cls, layout: Layout, vec: FloatArray) -> RtiOut:
         nv, nr = layout.nvar, 3 * (layout.n + 1)
         tail = vec[nv + nr :].tolist()
         return cls(w=vec[:nv], rollout=vec[nv : nv + nr].reshape(layout.n + 1, 3), ay_excess=tail[0],
-                   clearance=tail[1], slack=tail[2], qp_violation=tail[3], qp_stationarity=tail[4])
+                   clearance=tail[1], slack=tail[2], qp_violation=tail[3])
 
 
 @dataclass(frozen=True)
@@ -194,10 +187,9 @@ class Ocp:
     warm_guess: ca.Function  # (w_prev, p) -> w0: shifted by one stage, X_0 = x_init, slacks that fit
 
     def make_rti(self, qp_solver: str, *, qp_options: dict[str, Any] | None = None,
-                 regularisation: float = 1e-8, slack_free: bool = True) -> ca.Function:
+                 regularisation: float = 1e-8) -> ca.Function:
         """One real-time iteration ``rti(w_prev, p) -> RTI_OUT`` (packed) as one CasADi Function: one call per
         tick. The linearisation point is ``warm_guess(w_prev, p)`` (the previous solution shifted by a stage).
-        ``slack_free``: the QP without the collision slacks (σ = 0 in the returned iterate; module docstring).
 
         The QP is solved in the step Δw: ``min ½ Δwᵀ H Δw + ∇ᵀ Δw`` with the Gauss-Newton Hessian
         ``H = 2 Jᵣᵀ Jᵣ + reg·I``, s.t. the linearised constraints and the bounds shifted by ``w_lin``. A QP
@@ -207,30 +199,15 @@ class Ocp:
         """
         lay = self.layout
         w, par = self.nlp["x"], self.nlp["p"]
-        residuals, linear_cost, g = self.residuals, self.linear_cost, self.nlp["g"]
-        lbx_all, ubx_all = self.lbx, self.ubx
-        structure = dict(self.structure)
-        # The QP's variables: all of w, or w without the collision slacks (σ fixed at 0).
-        keep = np.arange(lay.nvar)
-        if slack_free:
-            keep = np.setdiff1d(keep, lay.u_idx[:, NU - 1])
-            w_q = ca.SX.sym("w_q", keep.size)
-            w_full = ca.SX.zeros(lay.nvar)
-            for i, j in enumerate(keep.tolist()):
-                w_full[j] = w_q[i]
-            residuals, linear_cost, g = (ca.substitute(e, w, w_full) for e in (residuals, linear_cost, g))
-            lbx_all, ubx_all = lbx_all[keep], ubx_all[keep]
-            structure["nu"] = [NU - 1] * lay.n + [0]
-            w = w_q
-        nq = keep.size
-        jr = ca.jacobian(residuals, w)
-        hess = 2.0 * ca.mtimes(jr.T, jr) + regularisation * ca.SX.eye(nq)
-        grad = 2.0 * ca.mtimes(jr.T, residuals) + ca.gradient(linear_cost, w)
+        jr = ca.jacobian(self.residuals, w)
+        hess = 2.0 * ca.mtimes(jr.T, jr) + regularisation * ca.SX.eye(lay.nvar)
+        grad = 2.0 * ca.mtimes(jr.T, self.residuals) + ca.gradient(self.linear_cost, w)
+        g = self.nlp["g"]
         jg = ca.jacobian(g, w)
         lin = ca.Function("nmpc_rti_lin", [w, par], [hess, ca.densify(grad), jg, ca.densify(g)])
         opts: dict[str, Any] = {"error_on_fail": False, "print_time": False}
         if qp_solver in ("hpipm", "fatrop"):
-            opts.update(structure)
+            opts.update(self.structure)
         if qp_solver == "fatrop":
             opts["structure_detection"] = "manual"
             opts["fatrop"] = {"print_level": 0}
@@ -241,33 +218,25 @@ class Ocp:
         qp = ca.conic("nmpc_rti_qp", qp_solver, {"h": hess.sparsity(), "a": jg.sparsity()}, opts)
         w_prev = ca.MX.sym("w_prev", lay.nvar)
         pm = ca.MX.sym("p", lay.npar)
-        wm_all = self.warm_guess(w_prev, pm)
-        wm = wm_all[keep.tolist()] if slack_free else wm_all
+        wm = self.warm_guess(w_prev, pm)
         h_m, g_m, a_m, gv_m = lin(wm, pm)
         # NOTE: infinite bounds are replaced by a large finite one (an interior-point QP keeps every bound).
         big = QP_BOUND
         lbg, ubg = ca.DM(np.maximum(self.lbg, -big)), ca.DM(np.minimum(self.ubg, big))
-        lbx, ubx = ca.DM(np.maximum(lbx_all, -big)), ca.DM(np.minimum(ubx_all, big))
+        lbx, ubx = ca.DM(np.maximum(self.lbx, -big)), ca.DM(np.minimum(self.ubx, big))
         # Every input given: a conic called inside an MX graph sees an absent input as a null pointer.
         lba, uba, lbdx, ubdx = lbg - gv_m, ubg - gv_m, lbx - wm, ubx - wm
         sol = qp(h=h_m, g=g_m, a=a_m, lba=lba, uba=uba, lbx=lbdx, ubx=ubdx,
-                 x0=ca.DM.zeros(nq), lam_x0=ca.DM.zeros(nq), lam_a0=ca.DM.zeros(self.lbg.size))
+                 x0=ca.DM.zeros(lay.nvar), lam_x0=ca.DM.zeros(lay.nvar), lam_a0=ca.DM.zeros(self.lbg.size))
         dw = sol["x"]
         adw = ca.mtimes(a_m, dw)
         viol = ca.mmax(ca.vertcat(lba - adw, adw - uba, lbdx - dw, dw - ubdx, 0.0))
-        if slack_free:
-            w_new = ca.MX.zeros(lay.nvar)
-            w_new[keep.tolist()] = wm + dw
-        else:
-            w_new = wm + dw
+        w_new = wm + dw
         roll = self.rollout(w_new, pm)
         ay, clear, slack = self.diagnostics(w_new, pm, roll)
         # NOTE: lam_a enters the output so that the QP's multiplier buffer exists (casadi's hpipm interface
         # writes it unconditionally; a null buffer crashes).
-        # How far the QP's solution is from stationarity, max |H Δw + ∇ + Aᵀ λ_a + λ_x| (CasADi's multiplier signs):
-        # an interior-point QP stopped early is feasible but not optimal.
-        stat = ca.mmax(ca.fabs(ca.mtimes(h_m, dw) + g_m + ca.mtimes(a_m.T, sol["lam_a"]) + sol["lam_x"]))
-        out = ca.vertcat(w_new, ca.vec(roll.T), ay, clear, slack, viol, stat)
+        out = ca.vertcat(w_new, ca.vec(roll.T), ay, clear, slack, viol, ca.mmax(ca.fabs(sol["lam_a"])))
         return ca.Function("nmpc_rti", [w_prev, pm], [out], ["w_prev", "p"], ["out"])
 
 
