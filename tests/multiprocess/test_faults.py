@@ -140,7 +140,7 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
                     if ev.what == "plant_cut_off":
                         log.plant_cut_offs.append(ev)
 
-        async def until(pred: Any, what: str, timeout_s: float = 300.0) -> Any:
+        async def until(pred: Any, what: str, timeout_s: float = 300.0, interval_s: float = 0.1) -> Any:
             deadline = time.monotonic() + timeout_s
             while time.monotonic() < deadline:
                 got = pred()
@@ -148,7 +148,7 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
                     return got
                 if proc.poll() is not None:
                     raise RunOver(f"{mode}: the run ended (exit code {proc.returncode}) while waiting for {what}")
-                await asyncio.sleep(0.1)
+                await asyncio.sleep(interval_s)
             raise AssertionError(f"{mode}: no {what} within {timeout_s} s (applied: {log})")
 
         async def back_alive(key: str, timeout_s: float = 90.0) -> None:
@@ -193,7 +193,9 @@ async def fault_every_kind(proc: subprocess.Popen[str], port: int, mode: str, lo
             for kind in kinds:
                 on_dock = kind == "robot" and mode == "kill-restart-3s"
                 if on_dock:  # killed at once while it loads or unloads: its body stands on the dock
-                    victim = f"robot {await until(robot_on_a_dock, 'robot loading or unloading at a dock')}"
+                    # Polled every 10 ms: at 12x real time a load of ~1 s simulated lasts ~80 ms of wall time.
+                    on = await until(robot_on_a_dock, "robot loading or unloading at a dock", interval_s=0.01)
+                    victim = f"robot {on}"
                 elif kind == "robot":
                     victim = f"robot {await until(carrying_robot, 'robot carrying a part')}"
                 elif kind == "machine":
