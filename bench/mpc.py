@@ -14,7 +14,7 @@ hits all of them alike):
 * ``bare`` — the baseline the targets refer to: the reference OCP written as directly as possible, one
   ``casadi.nlpsol`` with fatrop and its default options: the paper's state q = [x, y, θ, s, d] with its Euler
   steps (Eq. 5, 8-9, s and d too) plus the previous input (needed for Eq. 10 in fatrop's stage form), inputs
-  [v, ω, σ], the same cost, limits and softened R ≥ δ constraints, primal warm start from the shifted last
+  [v, ω, σ_r, σ_b], the same cost, limits and softened R ≥ δ constraints, primal warm start from the shifted last
   solution. Its parameters come from a twin ``Nmpc.prepare`` (not timed); the cost is the solver call alone;
 * ``same`` — our own NLP (``Nmpc.ocp``) solved by a bare fatrop call with our warm-start options, parameters and
   warm start built outside the timing: the floor for ``full`` (``full/same`` is our Python overhead);
@@ -163,7 +163,8 @@ def _shift(prev: np.ndarray | None, nvar: int, stage_w: int, x_init: np.ndarray,
 
 class BareFatrop:
     """The reference OCP written directly (see the module docstring): state [x, y, θ, s, d, v_prev, ω_prev],
-    input [v, ω, σ], one ``nlpsol`` with fatrop's defaults; timed over the solver call alone."""
+    input [v, ω, σ_r, σ_b] (robot and box slots' slacks, as ours), one ``nlpsol`` with fatrop's defaults; timed
+    over the solver call alone."""
 
     NXB = 7
 
@@ -171,16 +172,17 @@ class BareFatrop:
         self.twin = twin
         p, n, m = twin.params, twin.horizon_steps, twin.params.max_neighbours
         model = twin.model
-        nx, nu = self.NXB, 3
+        nx, nu = self.NXB, 4
         self.nvar = (n + 1) * nx + n * nu
         self.stage_w = nx + nu
         w = ca.SX.sym("w", self.nvar)
-        npar = (n + 1) * NSTAGE_P + 2 * m * n + nx
+        npar = (n + 1) * NSTAGE_P + 3 * m * n + nx  # stages, neighbour xy, box flags, X_0 (our layout)
         par = ca.SX.sym("p", npar)
         xs = [w[k * self.stage_w : k * self.stage_w + nx] for k in range(n + 1)]
         us = [w[k * self.stage_w + nx : (k + 1) * self.stage_w] for k in range(n)]
         sp = [par[k * NSTAGE_P : (k + 1) * NSTAGE_P] for k in range(n + 1)]
         nb0 = (n + 1) * NSTAGE_P
+        box0 = nb0 + 2 * m * n
         x_init = par[npar - nx :]
         r2 = (p.delta_m + p.safety_margin_m) ** 2
         cost = ca.SX(0)
@@ -191,11 +193,11 @@ class BareFatrop:
         ng: list[int] = []
         for k in range(n):
             x, u = xs[k], us[k]
-            v, om, sig = u[0], u[1], u[2]
+            v, om, sig, sig_b = u[0], u[1], u[2], u[3]
             cost += p.w_lateral * xs[k + 1][4] ** 2
             cost += p.w_progress * (v * ca.cos(x[2] - sp[k][2]) - sp[k][3]) ** 2
             cost += p.w_input_rate * ((v - x[5]) ** 2 + (om - x[6]) ** 2) + p.w_omega * om**2
-            cost += p.w_slack_l1 * sig + p.w_slack_l2 * sig**2
+            cost += p.w_slack_l1 * sig + p.w_slack_l2 * sig**2 + p.w_box_slack_l1 * sig_b + p.w_box_slack_l2 * sig_b**2
             q_next = model.step(x[:5], u[:2], sp[k][2], p.dtau_s)  # Eq. 8-9 on q = [x, y, θ, s, d]
             sd_next = model.reframe(q_next[3:5], sp[k][0:2], sp[k][2], sp[k + 1][0:2], sp[k + 1][2])
             g.append(xs[k + 1] - ca.vertcat(q_next[:3], sd_next, v, om))
@@ -215,7 +217,8 @@ class BareFatrop:
             eq += [False] * 3
             for j in range(m):
                 o = nb0 + 2 * (j * n + k)
-                g.append(ca.sumsqr(q_next[0:2] - par[o : o + 2]) + sig)
+                b = par[box0 + j * n + k]
+                g.append(ca.sumsqr(q_next[0:2] - par[o : o + 2]) + (1.0 - b) * sig + b * sig_b)
                 lbg.append(r2)
                 ubg.append(math.inf)
                 eq.append(False)
@@ -226,8 +229,8 @@ class BareFatrop:
         self.lbx, self.ubx = np.full(self.nvar, -np.inf), np.full(self.nvar, np.inf)
         for k in range(n):
             o = k * self.stage_w + nx
-            self.lbx[o : o + 3] = [v_min, -p.omega_max_radps, 0.0]
-            self.ubx[o : o + 3] = [p.v_max_mps, p.omega_max_radps, np.inf]
+            self.lbx[o : o + nu] = [v_min, -p.omega_max_radps, 0.0, 0.0]
+            self.ubx[o : o + nu] = [p.v_max_mps, p.omega_max_radps, np.inf, np.inf]
         opts: dict[str, Any] = {
                 "structure_detection": "manual", "nx": [nx] * (n + 1), "nu": [nu] * n + [0], "ng": ng, "N": n,
                 "equality": eq, "expand": True, "print_time": False, "error_on_fail": False,
@@ -320,11 +323,13 @@ class DoMpc:
         v = model.set_variable("_u", "v")
         om = model.set_variable("_u", "om")
         sig = model.set_variable("_u", "sig")
+        sig_b = model.set_variable("_u", "sig_b")
         ax = model.set_variable("_tvp", "ax")
         ay = model.set_variable("_tvp", "ay")
         phi = model.set_variable("_tvp", "phi")
         vd = model.set_variable("_tvp", "vd")
         nb = model.set_variable("_tvp", "nb", shape=(max(2 * m, 1), 1))  # neighbours at k+1
+        nbb = model.set_variable("_tvp", "nbb", shape=(max(m, 1), 1))  # 1 where the slot holds a box
         model.set_rhs("x", x + p.dtau_s * v * ca.cos(th))
         model.set_rhs("y", y + p.dtau_s * v * ca.sin(th))
         model.set_rhs("th", th + p.dtau_s * om)
@@ -335,8 +340,8 @@ class DoMpc:
         # The objective and constraints are written on the model's own symbols after setup.
         xs, us, tv = model.x, model.u, model.tvp
         x, y, th, vp, wp = xs["x"], xs["y"], xs["th"], xs["vp"], xs["wp"]
-        v, om, sig = us["v"], us["om"], us["sig"]
-        phi, vd, nb = tv["phi"], tv["vd"], tv["nb"]
+        v, om, sig, sig_b = us["v"], us["om"], us["sig"], us["sig_b"]
+        phi, vd, nb, nbb = tv["phi"], tv["vd"], tv["nb"], tv["nbb"]
         lat = model.aux["lat"]
         xn, yn = x + p.dtau_s * v * ca.cos(th), y + p.dtau_s * v * ca.sin(th)
         mpc = do_mpc.controller.MPC(model)
@@ -346,11 +351,12 @@ class DoMpc:
         mpc.settings.nlpsol_opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0}
         lterm = (p.w_lateral * lat**2 + p.w_progress * (v * ca.cos(th - phi) - vd) ** 2
                  + p.w_input_rate * ((v - vp) ** 2 + (om - wp) ** 2) + p.w_omega * om**2
-                 + p.w_slack_l1 * sig + p.w_slack_l2 * sig**2)
+                 + p.w_slack_l1 * sig + p.w_slack_l2 * sig**2 + p.w_box_slack_l1 * sig_b
+                 + p.w_box_slack_l2 * sig_b**2)
         mpc.set_objective(lterm=lterm, mterm=p.w_lateral * lat**2)
         v_min = -p.v_max_mps if p.allow_reverse else 0.0
         for name, lo, hi in (("v", v_min, p.v_max_mps), ("om", -p.omega_max_radps, p.omega_max_radps),
-                             ("sig", 0.0, 1e3)):
+                             ("sig", 0.0, 1e3), ("sig_b", 0.0, 1e3)):
             mpc.bounds["lower", "_u", name] = lo
             mpc.bounds["upper", "_u", name] = hi
         mpc.set_nl_cons("ax_hi", (v - vp) / p.dtau_s, ub=p.a_x_max_mps2)
@@ -361,7 +367,8 @@ class DoMpc:
         mpc.set_nl_cons("ay_lo", -v * om, ub=p.a_y_max_mps2)
         r2 = (p.delta_m + p.safety_margin_m) ** 2
         for j in range(m):
-            mpc.set_nl_cons(f"col{j}", r2 - (xn - nb[2 * j]) ** 2 - (yn - nb[2 * j + 1]) ** 2 - sig, ub=0.0)
+            mpc.set_nl_cons(f"col{j}", r2 - (xn - nb[2 * j]) ** 2 - (yn - nb[2 * j + 1]) ** 2
+                            - (1.0 - nbb[j]) * sig - nbb[j] * sig_b, ub=0.0)
         self._tvp = mpc.get_tvp_template()
         self._pr: Prepared | None = None
         mpc.set_tvp_fun(self._tvp_fun)
@@ -380,6 +387,7 @@ class DoMpc:
             self._tvp["_tvp", k, "phi"], self._tvp["_tvp", k, "vd"] = st[2], st[3]
             if self.m:
                 self._tvp["_tvp", k, "nb"] = nb[:, min(k, self.n - 1), :].ravel()
+                self._tvp["_tvp", k, "nbb"] = pr.nb_box[:, min(k, self.n - 1)]
         return self._tvp
 
     def tick(self, x_m: float, y_m: float, yaw_rad: float, neighbours: list[NeighbourPrediction]) -> Tick:

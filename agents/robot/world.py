@@ -237,7 +237,8 @@ class World:
     def box_points(self, xy: XY) -> list[NeighbourPrediction]:
         """Machines, stations and walls near ``xy`` as static NMPC neighbours: the point of each box nearest
         to the robot, moved into the box so that keeping ``keep_m`` from it keeps the chassis
-        ``obstacle_clearance_m`` off the box's edge (docks stay reachable). Beyond the paper: its NMPC only
+        ``obstacle_clearance_m`` off the box's edge (docks stay reachable), with the box itself (the NMPC takes
+        the point nearest to each stage of its own prediction). Beyond the paper: its NMPC only
         knew the other robot; without this a robot giving way can be pushed into a machine."""
         x, y = xy
         inset = self.keep_m - self.chassis_radius_m - self.params.obstacle_clearance_m
@@ -249,8 +250,10 @@ class World:
                 continue
             ux, uy = (px - x) / d, (py - y) / d
             box_id = getattr(b, "id", "wall")
-            out.append(NeighbourPrediction(robot_id=f"box:{box_id}",
-                                           xy_m=np.asarray([[px + inset * ux, py + inset * uy]])))
+            out.append(NeighbourPrediction(robot_id=f"box:{box_id}", box=True,
+                                           xy_m=np.asarray([[px + inset * ux, py + inset * uy]]),
+                                           box_rect_m=(b.x_min_m, b.y_min_m, b.x_max_m, b.y_max_m),
+                                           box_inset_m=inset))
         return out
 
 

@@ -252,22 +252,30 @@ def test_rti_keeps_delta_from_a_crossing_neighbour(model: UnicycleModel) -> None
 
 
 def test_rti_falls_back_to_the_full_solve_when_the_qp_fails(model: UnicycleModel) -> None:
-    """A QP stopped after one interior-point iteration is unfinished: every tick is solved in full instead."""
+    """A QP stopped after one interior-point iteration is unfinished: where its solution does not meet its own
+    constraints (a turn, a neighbour crossing the path), the tick is solved in full instead; the robot drives on
+    within its limits and clear of the neighbour."""
     p = NmpcParams(max_neighbours=1, mode="rti", rti_qp_options=(("hpipm", {"mode": "speed_abs", "iter_max": 1}),))
     c = Nmpc(model, params=p)
-    c.set_path([[0.0, 0.0], [3.0, 0.0]])
+    c.set_path([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]])
     q = np.array([0.0, 0.0, 0.0, 0.0, 0.0])
-    cmds = []
-    for k in range(20):
-        r = c.step(q[0], q[1], q[2])
-        assert r.status is NmpcStatus.OK and r.mode == "full" and r.solver == "fatrop"
-        if k > 0:
-            assert r.rti_fallback.startswith("qp failed"), r.rti_fallback
+    cmds, fallbacks, dmin = [], 0, math.inf
+    for k in range(60):
+        t_s = k * p.dtau_s
+        crossing = np.array([[1.2, -1.0 + 0.25 * (t_s + j * p.dtau_s)] for j in range(31)])
+        r = c.step(q[0], q[1], q[2], neighbours=[NeighbourPrediction(robot_id="R2", xy_m=crossing)])
+        assert r.ok, r.message
+        if r.mode == "full" and k > 0:
+            assert r.rti_fallback.startswith("qp failed") and r.solver == "fatrop", r.rti_fallback
             assert "rti fallback: qp failed" in r.message
+            fallbacks += 1
         cmds.append((r.v_mps, r.omega_radps))
         q = model.step_np(q, np.array([r.v_mps, r.omega_radps]), 0.0, p.dtau_s)
+        dmin = min(dmin, float(np.hypot(*(q[:2] - crossing[1]))))
+    assert fallbacks >= 30, fallbacks  # most one-iteration QPs leave their constraints unmet
     _check_limits(np.array(cmds), p)
-    assert q[0] > 0.2  # it drove on (full solves), speeding up within a_x
+    assert dmin >= p.delta_m, dmin
+    assert q[0] > 1.0  # it drove on
 
 
 def test_rti_falls_back_when_a_neighbour_appears_inside_delta(model: UnicycleModel) -> None:
@@ -285,7 +293,9 @@ def test_rti_falls_back_when_a_neighbour_appears_inside_delta(model: UnicycleMod
     v_before = r.v_mps
     blocker = NeighbourPrediction(robot_id="R2", xy_m=np.array([[q[0] + 0.3, q[1]]]))
     r = c.step(q[0], q[1], q[2], neighbours=[blocker])
-    assert r.mode == "full" and r.rti_fallback.startswith("collision slack")
+    # Without a collision slack (the RTI's QP has none: an accepted iteration needs none) the linearised
+    # constraint cannot hold: the QP's solution violates it, and the full solve uses the slack.
+    assert r.mode == "full" and r.rti_fallback.startswith("qp failed (its solution violates"), r.rti_fallback
     assert r.status is NmpcStatus.OK_SLACK and r.slack_max_m2 > 0.0
     assert r.v_mps < v_before - 0.5 * p.a_x_max_mps2 * p.dtau_s  # it brakes, within a_x
 
@@ -363,3 +373,58 @@ def test_more_neighbours_within_delta_than_slots_brake(model: UnicycleModel) -> 
     three.set_path([[0.0, 0.0], [3.0, 0.0]])
     r = three.step(0.0, 0.0, 0.0, neighbours=nbs)
     assert r.ok and not r.slots_rechosen and r.unseen_min_m == math.inf  # every neighbour has a slot
+
+
+def _squeeze(model: UnicycleModel, p: NmpcParams, *, box: bool, v_other_mps: float, y0_other_m: float,
+             ticks: int = 40) -> tuple[float, float]:
+    """A robot at rest beside a wall (its edge at y = 0.5, δ + margin = 0.45 away) and a robot that does not see
+    it driving at it from the other side (along x = 0, up to y = -0.05): keeping δ + margin from both is
+    impossible for a while. ``box``: the wall's slot is a box slot (else a robot slot, i.e. one slack for both,
+    as before the box slack). Returns the least distance to the wall's edge and to the robot."""
+    c = Nmpc(model, params=p)
+    c.set_path([[0.0, 0.0], [3.0, 0.0]])
+    q = np.array([0.0, 0.0, 0.0, 0.0, 0.0])
+    d_wall, d_robot = math.inf, math.inf
+    for k in range(ticks):
+        ys = [min(y0_other_m + v_other_mps * (k + j) * p.dtau_s, -0.05) for j in range(p.horizon_steps + 1)]
+        other = np.array([[0.0, y] for y in ys])
+        wall = NeighbourPrediction(robot_id="box:wall", xy_m=np.array([[q[0], 0.5]]), box=box,
+                                   box_rect_m=(-10.0, 0.5, 10.0, 1.0) if box else None)
+        r = c.step(q[0], q[1], q[2], neighbours=[NeighbourPrediction(robot_id="R2", xy_m=other), wall])
+        assert r.ok, r.message
+        q = model.step_np(q, np.array([r.v_mps, r.omega_radps]), 0.0, p.dtau_s)
+        d_wall = min(d_wall, 0.5 - float(q[1]))
+        d_robot = min(d_robot, float(np.hypot(*(q[:2] - other[1]))))
+    return d_wall, d_robot
+
+
+def test_a_robot_squeezed_against_a_wall_keeps_the_walls_clearance(model: UnicycleModel) -> None:
+    """The box slot's slack costs more than the robot slot's: squeezed between both, the robot gives up clearance
+    to the robot (which a real one also keeps), not to the wall. With one slack for both it fled into the wall."""
+    p = NmpcParams(max_neighbours=2)
+    keep = p.delta_m + p.safety_margin_m
+    d_wall, d_robot = _squeeze(model, p, box=True, v_other_mps=0.5, y0_other_m=-0.6)
+    assert d_wall >= keep - 0.005, (d_wall, d_robot)
+    d_wall_shared, d_robot_shared = _squeeze(model, p, box=False, v_other_mps=0.5, y0_other_m=-0.6)
+    assert d_wall_shared < keep - 0.1, (d_wall_shared, d_robot_shared)
+    assert d_robot >= d_robot_shared - 0.05, (d_robot, d_robot_shared)  # and the robot's clearance barely pays
+
+
+def test_box_points_are_taken_per_stage_along_the_prediction(model: UnicycleModel) -> None:
+    """A box given with its rectangle: each stage's slot holds the box's point nearest to where the robot
+    expects to be at that stage (moved the inset into the box), not the point nearest to where it is now."""
+    p = NmpcParams(max_neighbours=1)
+    c = Nmpc(model, params=p)
+    c.set_path([[0.0, 0.0], [3.0, 0.0]])
+    wall = NeighbourPrediction(robot_id="box:wall", xy_m=np.array([[0.0, 0.6]]), box=True,
+                               box_rect_m=(-1.0, 0.6, 5.0, 1.0), box_inset_m=0.05)
+    q = np.array([0.0, 0.0, 0.0, 0.0, 0.0])
+    for _ in range(15):  # driving along +x: the shifted prediction is ahead
+        r = c.step(q[0], q[1], q[2], neighbours=[wall])
+        q = model.step_np(q, np.array([r.v_mps, r.omega_radps]), 0.0, p.dtau_s)
+    pr = c.prepare(q[0], q[1], q[2], neighbours=[wall])
+    ahead = r.predicted_states[2:, 0]
+    assert np.all(pr.nb_box[0] == 1.0)
+    assert np.allclose(pr.nb_xy[0, :-1, 1], 0.65) and np.all(np.diff(pr.nb_xy[0, :, 0]) >= -1e-12)
+    assert np.allclose(pr.nb_xy[0, :-1, 0], ahead, atol=1e-6)
+    assert pr.nb_xy[0, -1, 0] > q[0] + 0.5  # the last stage's point is well ahead of the robot

@@ -7,9 +7,10 @@ status, predicted states Q*, solve time, which mode produced it), ``NmpcStatus``
 (a higher-priority robot's predicted positions) and ``Prepared`` (one tick's numeric problem data).
 
 The optimal control problem is ``nmpc_ocp.build_ocp`` (its docstring has the formulation): stage
-variables ``X_k = [x, y, θ, v_prev, ω_prev]``, ``U_k = [v, ω, σ]``; each stage follows the path segment
-assigned to it (its anchor, angle φ_k and desired speed v_D,k are parameters), re-assigned every tick from
-the shifted previous prediction, so multi-segment paths and corners need no rebuild.
+variables ``X_k = [x, y, θ, v_prev, ω_prev]``, ``U_k = [v, ω, σ_r, σ_b]`` (the collision slacks of robot and
+box slots); each stage follows the path segment assigned to it (its anchor, angle φ_k and desired speed v_D,k
+are parameters), re-assigned every tick from the shifted previous prediction, so multi-segment paths and
+corners need no rebuild.
 
 Two modes (``NmpcParams.mode``, or ``step(mode=...)``):
 
@@ -40,7 +41,18 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.robot.navigation.nmpc_ocp import NSTAGE_P, NU, NX, Buffered, Layout, Ocp, RtiOut, build_ocp
+from agents.robot.navigation.nmpc_ocp import (
+    FAR_D2,
+    NSTAGE_P,
+    NU,
+    NX,
+    SLACKS,
+    Buffered,
+    Layout,
+    Ocp,
+    RtiOut,
+    build_ocp,
+)
 from agents.robot.navigation.symbolic import BUILD_LOCK
 from agents.robot.navigation.unicycle import UnicycleModel
 from fabcore.errors import ControlError
@@ -102,6 +114,10 @@ class NmpcParams:
     w_omega: float = 0.05
     w_slack_l1: float = 1.0e3
     w_slack_l2: float = 1.0e4
+    # The slack of the slots that hold a box (machine, station, wall) costs more than a robot slot's: squeezed
+    # between both, a robot gives up clearance to the robot (which sees it too, and moves) before the station's.
+    w_box_slack_l1: float = 1.0e4
+    w_box_slack_l2: float = 1.0e5
     goal_decel_fraction: float = 0.6
     max_iter: int = 50
     tol: float = 1.0e-4
@@ -175,6 +191,13 @@ class NeighbourPrediction:
     robot_id: str
     xy_m: FloatArray  # shape (n, 2) (extra columns such as θ are ignored)
     shift_steps: int = 0
+    box: bool = False  # a static point of a machine, station or wall: its slot is relaxed by the box slack only
+    # A box's rectangle (x_min, y_min, x_max, y_max) and inset: the NMPC then takes, at each stage, the box's point
+    # nearest to where it expects to be at that stage, moved ``box_inset_m`` into the box (else ``xy_m`` held) —
+    # one point for the whole horizon, nearest to where the robot is now, lies behind a robot driving along a
+    # box's side, so the stages ahead saw the box farther than it is and a robot giving way swerved into it.
+    box_rect_m: tuple[float, float, float, float] | None = None
+    box_inset_m: float = 0.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -223,6 +246,7 @@ class Prepared:
     x_init: FloatArray  # [x, y, θ, v_prev, ω_prev]
     stage: FloatArray  # (N+1, NSTAGE_P): anchor x, anchor y, φ, v_D per stage
     nb_xy: FloatArray  # (max_neighbours, N, 2) neighbour positions for k = 1..N
+    nb_box: FloatArray  # (max_neighbours, N): 1.0 where the slot holds a box, else 0.0
     neighbours_used: tuple[str, ...]
     s_m: float
     d_m: float
@@ -346,6 +370,23 @@ class _Slots:
     cand_ids: tuple[str, ...] = ()
     cand_xy: FloatArray | None = None
     in_slot: NDArray[np.bool_] | None = None
+
+
+def _box_points_along(rect: tuple[float, float, float, float], inset_m: float, xy: FloatArray,
+                      held: FloatArray) -> FloatArray:
+    """For each position of ``xy`` (N, 2): the rectangle's point nearest to it, moved ``inset_m`` into the
+    rectangle along the direction from the position to it; ``held`` where a position is inside the rectangle."""
+    x_min, y_min, x_max, y_max = rect
+    near = np.empty_like(xy)
+    near[:, 0] = np.clip(xy[:, 0], x_min, x_max)
+    near[:, 1] = np.clip(xy[:, 1], y_min, y_max)
+    rel = near - xy
+    d = np.hypot(rel[:, 0], rel[:, 1])
+    inside = d < 1e-9
+    scale = inset_m / np.where(inside, 1.0, d)
+    out = near + rel * scale[:, None]
+    out[inside] = held
+    return out
 
 
 def _built_for(model: UnicycleModel, params: NmpcParams) -> _Built:
@@ -632,7 +673,7 @@ class Nmpc:
         self._lam_g_warm = sol["lam_g"]  # only an ipopt fallback reads them
         self._lam_x_warm = sol["lam_x"]
         inputs = self._lay.inputs(wopt)
-        slack = float(np.max(inputs[:, 2]))
+        slack = float(np.max(inputs[:, SLACKS]))
         status = NmpcStatus.OK_SLACK if slack > 1e-4 else NmpcStatus.OK
         if fallback:
             status = NmpcStatus.OK_FALLBACK
@@ -696,7 +737,10 @@ class Nmpc:
         st = pr.stage
         rel_x, rel_y = xyth[:, 0] - st[:, 0], xyth[:, 1] - st[:, 1]
         c, s = np.cos(st[:, 2]), np.sin(st[:, 2])
-        states = np.column_stack([xyth, rel_x * c + rel_y * s, -rel_x * s + rel_y * c])
+        states = np.empty((len(xyth), 5))  # (np.column_stack costs ~20 µs here)
+        states[:, :3] = xyth
+        states[:, 3] = rel_x * c + rel_y * s
+        states[:, 4] = rel_y * c - rel_x * s
         rem0 = self._path.remaining(self._seg, pr.xy_m)
         return NmpcResult(
             status=status, v_mps=v_cmd, omega_radps=om_cmd, predicted_states=states,
@@ -760,11 +804,12 @@ class Nmpc:
         th0 = ref + math.atan2(math.sin(yaw_rad - ref), math.cos(yaw_rad - ref))
         x_init = par[lay.x_init_offset :]
         x_init[:] = (x_m, y_m, th0, u_prev[0], u_prev[1])
-        nb = par[lay.nb_offset : lay.x_init_offset].reshape(self._m, n, 2)
+        nb = par[lay.nb_offset : lay.box_offset].reshape(self._m, n, 2)
+        nb_box = par[lay.box_offset : lay.x_init_offset].reshape(self._m, n)
         slot_ref = est if slot_ref_xy_m is None else np.asarray(slot_ref_xy_m, dtype=float)[: n + 1, :2]
-        slots = self._neighbour_params(xy0, neighbours, nb, slot_ref)
-        return Prepared(par=par, x_init=x_init, stage=stage, nb_xy=nb, neighbours_used=slots.used, s_m=s0,
-                        d_m=d0, xy_m=xy0, cand_ids=slots.cand_ids, cand_xy=slots.cand_xy,
+        slots = self._neighbour_params(xy0, neighbours, nb, nb_box, slot_ref)
+        return Prepared(par=par, x_init=x_init, stage=stage, nb_xy=nb, nb_box=nb_box, neighbours_used=slots.used,
+                        s_m=s0, d_m=d0, xy_m=xy0, cand_ids=slots.cand_ids, cand_xy=slots.cand_xy,
                         cand_in_slot=slots.in_slot)
 
     def note_applied(self, v_mps: float, omega_radps: float) -> None:
@@ -832,18 +877,20 @@ class Nmpc:
                 v = v_try
                 us[k, 0] = v
                 xs[k + 1] = [nxt[0], nxt[1], th, v, 0.0]
-        # Slack guess that makes every collision constraint hold at the guessed positions.
+        # Slack guesses that make every collision constraint hold at the guessed positions (robot and box slots).
         if self._m > 0:
-            d2 = np.min(np.sum((xs[None, 1:, :2] - pr.nb_xy) ** 2, axis=2), axis=0)
-            us[:, 2] = np.maximum(r2 - d2, 0.0) * 1.01
+            d2 = np.sum((xs[None, 1:, :2] - pr.nb_xy) ** 2, axis=2)  # (m, N)
+            us[:, 2] = np.maximum(r2 - np.min(d2 + FAR_D2 * pr.nb_box, axis=0), 0.0) * 1.01
+            us[:, 3] = np.maximum(r2 - np.min(d2 + FAR_D2 * (1.0 - pr.nb_box), axis=0), 0.0) * 1.01
         return lay.pack(xs, us)
 
     def _neighbour_params(
-        self, xy0: FloatArray, neighbours: Sequence[NeighbourPrediction], out: FloatArray,
+        self, xy0: FloatArray, neighbours: Sequence[NeighbourPrediction], out: FloatArray, out_box: FloatArray,
         est: FloatArray | None = None,
     ) -> _Slots:
         """Fill ``out`` (max_neighbours, N, 2) with the neighbours' positions for k = 1..N (unused slots parked
-        far away). Every neighbour within ``neighbour_radius_m`` is a candidate. With no more of them than slots,
+        far away) and ``out_box`` (max_neighbours, N) with 1.0 where the slot holds a box. Every neighbour within
+        ``neighbour_radius_m`` is a candidate. With no more of them than slots,
         each gets a slot for the whole horizon. With more, the slots are chosen *stage by stage*: at stage k the
         ``max_neighbours`` candidates nearest to ``est[k]`` (this robot's estimate of where it will be: the
         shifted previous prediction, or this tick's first solution) — a robot heading for where I will be comes
@@ -854,6 +901,8 @@ class Nmpc:
         x0, y0 = float(xy0[0]), float(xy0[1])
         ids: list[str] = []
         rows: list[FloatArray] = []
+        boxes: list[float] = []
+        ahead = est[1 : n + 1] if est is not None else None
         for nb in neighbours:
             xy = np.asarray(nb.xy_m, dtype=float)
             if xy.ndim != 2 or xy.shape[0] == 0:
@@ -862,20 +911,31 @@ class Nmpc:
             dist = math.hypot(float(xy[0, 0]) - x0, float(xy[0, 1]) - y0)
             if dist <= radius and math.isfinite(float(xy.sum())):
                 ids.append(nb.robot_id)
-                rows.append(xy[1 : n + 1] if len(xy) > n else xy[np.minimum(self._k1, len(xy) - 1)])
+                boxes.append(1.0 if nb.box else 0.0)
+                if nb.box_rect_m is not None and ahead is not None:
+                    rows.append(_box_points_along(nb.box_rect_m, nb.box_inset_m, ahead, xy[0]))
+                else:
+                    rows.append(xy[1 : n + 1] if len(xy) > n else xy[np.minimum(self._k1, len(xy) - 1)])
         out[:] = (x0 + FAR_M, y0 + FAR_M)
+        out_box[:] = 0.0
         if not rows or m == 0:
             return _Slots(used=())
-        cand = np.stack(rows)  # (C, N, 2)
+        cand = np.empty((len(rows), n, 2))  # (C, N, 2) (a loop of row copies: np.stack costs ~20 µs here)
+        for i, row in enumerate(rows):
+            cand[i] = row
         ref = est[1 : n + 1] if est is not None else np.broadcast_to(xy0, (n, 2))
         d = np.hypot(cand[:, :, 0] - ref[None, :, 0], cand[:, :, 1] - ref[None, :, 1])  # (C, N)
         closest = np.minimum(d.min(axis=1), np.hypot(cand[:, 0, 0] - x0, cand[:, 0, 1] - y0))
         if len(rows) <= m:
-            order = np.argsort(closest, kind="stable")
-            out[: len(rows)] = cand[order]
-            return _Slots(used=tuple(ids[i] for i in order))
+            near = closest.tolist()
+            order_l = sorted(range(len(rows)), key=near.__getitem__)  # stable, as argsort(kind="stable")
+            for j, i in enumerate(order_l):
+                out[j] = cand[i]
+                out_box[j] = boxes[i]
+            return _Slots(used=tuple([ids[i] for i in order_l]))
         pick = np.argsort(d, axis=0, kind="stable")[:m]  # (m, N): the candidate in slot j at stage k
         out[:] = cand[pick, self._k0[None, :]]
+        out_box[:] = np.asarray(boxes)[pick]
         in_slot = np.zeros(d.shape, dtype=bool)
         in_slot[pick, self._k0[None, :]] = True
         chosen = np.flatnonzero(in_slot.any(axis=1))

@@ -17,7 +17,11 @@ Formulation (horizon N, step Δτ, m neighbour slots):
 * stage variables interleaved ``[X_0, U_0, X_1, U_1, ..., X_N]`` (fatrop's and hpipm's stage order);
   ``X_k = [x, y, θ, v_prev, ω_prev]`` — the position and heading of the paper's ``q`` plus the previously
   applied input, so that the input-rate limits (Eq. 10) are path constraints of one stage;
-  ``U_k = [v, ω, σ]`` with ``σ >= 0`` the collision slack of the next position. The paper's path
+  ``U_k = [v, ω, σ_r, σ_b]`` with ``σ_r, σ_b >= 0`` the collision slacks of the next position: σ_r relaxes
+  the constraints of the slots that hold a robot, σ_b those that hold a box (a machine, station or wall point;
+  a per-slot, per-stage parameter says which), at a much higher price — with one slack shared by both, a robot
+  squeezed between a station and a robot driving at it paid for the robot's constraint and got the station's
+  relaxed with it, and was pushed into the station. The paper's path
   coordinates (s, d) are not states: relative to stage k's segment (anchor a_k, angle φ_k) they are an
   affine function of (x, y), and the paper's Euler step of (s, d) (Eq. 5, 8-9) is exactly that function of
   the Euler step of (x, y) — so dropping them changes neither the optimum nor the iterates, and makes each
@@ -26,17 +30,24 @@ Formulation (horizon N, step Δτ, m neighbour slots):
 * cost (Eq. 11 as a sum of squares plus a linear slack term, so a Gauss-Newton Hessian is exact for
   everything but the constraint curvature): ``Σ w_v (v cos(θ−φ_k) − v_D,k)² + w_d d_k²`` with
   ``d_k = −(x−a_x) sin φ_k + (y−a_y) cos φ_k``, small input-rate and turn-rate terms, and
-  ``w_σ1 σ + w_σ2 σ²``. ``v_D,k`` (a parameter) tapers to zero at the path's end.
+  ``w_σ1 σ_r + w_σ2 σ_r² + w_β1 σ_b + w_β2 σ_b²``. ``v_D,k`` (a parameter) tapers to zero at the path's end.
 * constraints of stage k: the initial state (k = 0), ``|Δv/Δτ| <= a_x,max``, ``|Δω/Δτ| <= ω̇_max``,
-  ``|v ω| <= a_y,max`` (Eq. 7, 10) and, for each neighbour slot j, ``‖p_{k+1} − p_j*(k+1)‖² + σ_k >=
-  (δ + margin)²`` (Eq. 13 softened) with p_{k+1} written through (X_k, U_k); bounds ``|v| <= v_max``
-  (``v >= 0`` without reverse), ``|ω| <= ω_max``, ``σ >= 0``.
+  ``|v ω| <= a_y,max`` (Eq. 7, 10) and, for each neighbour slot j, ``‖p_{k+1} − p_j*(k+1)‖² + (1 − b_jk) σ_r,k
+  + b_jk σ_b,k >= (δ + margin)²`` (Eq. 13 softened; ``b_jk`` = 1 where the slot holds a box) with p_{k+1}
+  written through (X_k, U_k); bounds ``|v| <= v_max`` (``v >= 0`` without reverse), ``|ω| <= ω_max``,
+  ``σ_r, σ_b >= 0``.
 
 The real-time iteration linearises the constraints: the collision constraint ``‖p − c‖² >= r²`` has a
 convex left side, so its linearisation under-estimates it and a QP point that meets the linearised
 constraint meets the nonlinear one at the same position; the position after the first input is linear in
 that input (the heading is measured), so the next position is held exactly. Later positions differ from
 the rollout by the linearisation error of the dynamics, which ``RTI_OUT``'s figures let the caller check.
+
+The real-time iteration's QP has no collision slacks (``make_rti(slack_free=True)``, the default): an iteration
+is accepted only with σ_r = σ_b = 0 anyway, so both are fixed at 0 and dropped — each stage is 7 variables wide
+instead of 9 and hpipm solves the QP in about half the time (NOTES.md); where the linearised collision
+constraints cannot all hold, the QP's solution violates them and the caller solves the tick in full, with the
+slacks.
 """
 
 from __future__ import annotations
@@ -58,16 +69,18 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 NX = 5  # x, y, θ, v_prev, ω_prev
-NU = 3  # v, ω, σ
+NU = 4  # v, ω, σ_r (robot slots), σ_b (box slots)
+SLACKS = slice(2, 4)  # the slacks within U_k
 NSTAGE_P = 4  # anchor x, anchor y, φ, v_D
 QP_BOUND = 1.0e4  # stands for an infinite bound in the real-time iteration's QP
+FAR_D2 = 1.0e4  # m²: a slot of the other kind counts as this far away when a slack is guessed
 #: What the real-time-iteration function returns, packed in one vector in this order (``RtiOut.unpack``).
 RTI_OUT = (
     "w",  # the new iterate (linearisation point + QP step), nvar
     "rollout",  # (N+1) x 3 row by row: x, y, θ of the nonlinear model driven by the new iterate's inputs
     "ay_excess",  # max_k |v_k ω_k| − a_y,max of the new iterate (<= 0: the limit holds)
     "clearance",  # min over k >= 1 and slots of ‖rollout_k − p_j*(k)‖ − δ (m)
-    "slack",  # max_k σ_k of the new iterate
+    "slack",  # max_k of σ_r,k and σ_b,k of the new iterate
     "qp_violation",  # max violation of the QP's own (linearised) constraints and bounds by its solution
     "lam_a_max",  # max |multiplier| of the QP's constraints
 )
@@ -103,6 +116,7 @@ class Layout:
     x_idx: IntArray  # (N+1, NX) indices of X_k in w
     u_idx: IntArray  # (N, NU) indices of U_k in w
     nb_offset: int  # p[nb_offset : nb_offset + 2 m N] = neighbour xy, slot-major, k = 1..N
+    box_offset: int  # p[box_offset : box_offset + m N] = 1 where slot j holds a box at stage k, slot-major
     x_init_offset: int  # p[x_init_offset:] = X_0 (measured)
 
     @classmethod
@@ -111,9 +125,10 @@ class Layout:
         x_idx = ks + np.arange(NX)[None, :]
         u_idx = ks[:n] + NX + np.arange(NU)[None, :]
         nb_offset = (n + 1) * NSTAGE_P
-        return cls(n=n, m=m, nvar=(n + 1) * NX + n * NU, npar=nb_offset + 2 * m * n + NX,
+        box_offset = nb_offset + 2 * m * n
+        return cls(n=n, m=m, nvar=(n + 1) * NX + n * NU, npar=box_offset + m * n + NX,
                    x_idx=x_idx.astype(np.int64), u_idx=u_idx.astype(np.int64), nb_offset=nb_offset,
-                   x_init_offset=nb_offset + 2 * m * n)
+                   box_offset=box_offset, x_init_offset=box_offset + m * n)
 
     def states(self, w: FloatArray) -> FloatArray:
         out: FloatArray = w[self.x_idx]
@@ -187,9 +202,10 @@ class Ocp:
     warm_guess: ca.Function  # (w_prev, p) -> w0: shifted by one stage, X_0 = x_init, slacks that fit
 
     def make_rti(self, qp_solver: str, *, qp_options: dict[str, Any] | None = None,
-                 regularisation: float = 1e-8) -> ca.Function:
+                 regularisation: float = 1e-8, slack_free: bool = True) -> ca.Function:
         """One real-time iteration ``rti(w_prev, p) -> RTI_OUT`` (packed) as one CasADi Function: one call per
         tick. The linearisation point is ``warm_guess(w_prev, p)`` (the previous solution shifted by a stage).
+        ``slack_free``: the QP without the collision slacks (σ = 0 in the returned iterate; module docstring).
 
         The QP is solved in the step Δw: ``min ½ Δwᵀ H Δw + ∇ᵀ Δw`` with the Gauss-Newton Hessian
         ``H = 2 Jᵣᵀ Jᵣ + reg·I``, s.t. the linearised constraints and the bounds shifted by ``w_lin``. A QP
@@ -199,15 +215,30 @@ class Ocp:
         """
         lay = self.layout
         w, par = self.nlp["x"], self.nlp["p"]
-        jr = ca.jacobian(self.residuals, w)
-        hess = 2.0 * ca.mtimes(jr.T, jr) + regularisation * ca.SX.eye(lay.nvar)
-        grad = 2.0 * ca.mtimes(jr.T, self.residuals) + ca.gradient(self.linear_cost, w)
-        g = self.nlp["g"]
+        residuals, linear_cost, g = self.residuals, self.linear_cost, self.nlp["g"]
+        lbx_all, ubx_all = self.lbx, self.ubx
+        structure = dict(self.structure)
+        # The QP's variables: all of w, or w without the collision slacks (fixed at 0).
+        keep = np.arange(lay.nvar)
+        if slack_free:
+            keep = np.setdiff1d(keep, lay.u_idx[:, SLACKS].ravel())
+            w_q = ca.SX.sym("w_q", keep.size)
+            w_full = ca.SX.zeros(lay.nvar)
+            for i, j in enumerate(keep.tolist()):
+                w_full[j] = w_q[i]
+            residuals, linear_cost, g = (ca.substitute(e, w, w_full) for e in (residuals, linear_cost, g))
+            lbx_all, ubx_all = lbx_all[keep], ubx_all[keep]
+            structure["nu"] = [NU - (SLACKS.stop - SLACKS.start)] * lay.n + [0]
+            w = w_q
+        nq = keep.size
+        jr = ca.jacobian(residuals, w)
+        hess = 2.0 * ca.mtimes(jr.T, jr) + regularisation * ca.SX.eye(nq)
+        grad = 2.0 * ca.mtimes(jr.T, residuals) + ca.gradient(linear_cost, w)
         jg = ca.jacobian(g, w)
         lin = ca.Function("nmpc_rti_lin", [w, par], [hess, ca.densify(grad), jg, ca.densify(g)])
         opts: dict[str, Any] = {"error_on_fail": False, "print_time": False}
         if qp_solver in ("hpipm", "fatrop"):
-            opts.update(self.structure)
+            opts.update(structure)
         if qp_solver == "fatrop":
             opts["structure_detection"] = "manual"
             opts["fatrop"] = {"print_level": 0}
@@ -218,20 +249,25 @@ class Ocp:
         qp = ca.conic("nmpc_rti_qp", qp_solver, {"h": hess.sparsity(), "a": jg.sparsity()}, opts)
         w_prev = ca.MX.sym("w_prev", lay.nvar)
         pm = ca.MX.sym("p", lay.npar)
-        wm = self.warm_guess(w_prev, pm)
+        wm_all = self.warm_guess(w_prev, pm)
+        wm = wm_all[keep.tolist()] if slack_free else wm_all
         h_m, g_m, a_m, gv_m = lin(wm, pm)
         # NOTE: infinite bounds are replaced by a large finite one (an interior-point QP keeps every bound).
         big = QP_BOUND
         lbg, ubg = ca.DM(np.maximum(self.lbg, -big)), ca.DM(np.minimum(self.ubg, big))
-        lbx, ubx = ca.DM(np.maximum(self.lbx, -big)), ca.DM(np.minimum(self.ubx, big))
+        lbx, ubx = ca.DM(np.maximum(lbx_all, -big)), ca.DM(np.minimum(ubx_all, big))
         # Every input given: a conic called inside an MX graph sees an absent input as a null pointer.
         lba, uba, lbdx, ubdx = lbg - gv_m, ubg - gv_m, lbx - wm, ubx - wm
         sol = qp(h=h_m, g=g_m, a=a_m, lba=lba, uba=uba, lbx=lbdx, ubx=ubdx,
-                 x0=ca.DM.zeros(lay.nvar), lam_x0=ca.DM.zeros(lay.nvar), lam_a0=ca.DM.zeros(self.lbg.size))
+                 x0=ca.DM.zeros(nq), lam_x0=ca.DM.zeros(nq), lam_a0=ca.DM.zeros(self.lbg.size))
         dw = sol["x"]
         adw = ca.mtimes(a_m, dw)
         viol = ca.mmax(ca.vertcat(lba - adw, adw - uba, lbdx - dw, dw - ubdx, 0.0))
-        w_new = wm + dw
+        if slack_free:
+            w_new = ca.MX.zeros(lay.nvar)
+            w_new[keep.tolist()] = wm + dw
+        else:
+            w_new = wm + dw
         roll = self.rollout(w_new, pm)
         ay, clear, slack = self.diagnostics(w_new, pm, roll)
         # NOTE: lam_a enters the output so that the QP's multiplier buffer exists (casadi's hpipm interface
@@ -262,6 +298,9 @@ def build_ocp(model: UnicycleModel, p: NmpcParams) -> Ocp:
         o = lay.nb_offset + 2 * (j * n + (k - 1))
         return par[o : o + 2]
 
+    def nb_box(k: int, j: int) -> ca.SX:  # k = 1..n: 1 if slot j holds a box
+        return par[lay.box_offset + j * n + (k - 1)]
+
     def lateral(x: ca.SX, sp: ca.SX) -> ca.SX:
         return -(x[0] - sp[0]) * ca.sin(sp[2]) + (x[1] - sp[1]) * ca.cos(sp[2])
 
@@ -273,6 +312,7 @@ def build_ocp(model: UnicycleModel, p: NmpcParams) -> Ocp:
     r2 = (p.delta_m + p.safety_margin_m) ** 2
     sw_lat, sw_prog = math.sqrt(p.w_lateral), math.sqrt(p.w_progress)
     sw_rate, sw_om, sw_s2 = math.sqrt(p.w_input_rate), math.sqrt(p.w_omega), math.sqrt(p.w_slack_l2)
+    sw_b2 = math.sqrt(p.w_box_slack_l2)
     res: list[ca.SX] = []
     lin_cost: ca.SX = ca.SX(0)
     g: list[ca.SX] = []
@@ -288,10 +328,10 @@ def build_ocp(model: UnicycleModel, p: NmpcParams) -> Ocp:
             ng.append(0)
             break
         u = uk(k)
-        v, om, sig = u[0], u[1], u[2]
+        v, om, sig, sig_b = u[0], u[1], u[2], u[3]
         res.append(sw_prog * (v * ca.cos(x[2] - sp[2]) - sp[3]))
-        res += [sw_rate * (v - x[3]), sw_rate * (om - x[4]), sw_om * om, sw_s2 * sig]
-        lin_cost += p.w_slack_l1 * sig
+        res += [sw_rate * (v - x[3]), sw_rate * (om - x[4]), sw_om * om, sw_s2 * sig, sw_b2 * sig_b]
+        lin_cost += p.w_slack_l1 * sig + p.w_box_slack_l1 * sig_b
         q_next = euler_xy_theta(x, u, sp[2])
         g.append(xk(k + 1) - ca.vertcat(q_next, v, om))
         lbg += [0.0] * NX
@@ -309,7 +349,8 @@ def build_ocp(model: UnicycleModel, p: NmpcParams) -> Ocp:
         ubg += [p.a_x_max_mps2, p.omega_dot_max_radps2, p.a_y_max_mps2]
         eq += [False] * 3
         for j in range(m):
-            g.append(ca.sumsqr(q_next[0:2] - nb_xy(k + 1, j)) + sig)
+            b = nb_box(k + 1, j)
+            g.append(ca.sumsqr(q_next[0:2] - nb_xy(k + 1, j)) + (1.0 - b) * sig + b * sig_b)
             lbg.append(r2)
             ubg.append(math.inf)
             eq.append(False)
@@ -319,8 +360,8 @@ def build_ocp(model: UnicycleModel, p: NmpcParams) -> Ocp:
     v_min = -p.v_max_mps if p.allow_reverse else 0.0
     lbx = np.full(lay.nvar, -np.inf)
     ubx = np.full(lay.nvar, np.inf)
-    lbx[lay.u_idx] = [v_min, -p.omega_max_radps, 0.0]
-    ubx[lay.u_idx] = [p.v_max_mps, p.omega_max_radps, np.inf]
+    lbx[lay.u_idx] = [v_min, -p.omega_max_radps, 0.0, 0.0]
+    ubx[lay.u_idx] = [p.v_max_mps, p.omega_max_radps, np.inf, np.inf]
     structure = {"nx": [NX] * (n + 1), "nu": [NU] * n + [0], "ng": ng, "N": n}
 
     # Rollout of the inputs through the nonlinear model, and the acceptance figures of an iterate.
@@ -333,7 +374,7 @@ def build_ocp(model: UnicycleModel, p: NmpcParams) -> Ocp:
     rs = ca.SX.sym("roll", n + 1, 3)
     us = [uk(k) for k in range(n)]
     ay = ca.mmax(ca.vertcat(*[ca.fabs(u[0] * u[1]) for u in us])) - p.a_y_max_mps2
-    slack = ca.mmax(ca.vertcat(*[u[2] for u in us]))
+    slack = ca.mmax(ca.vertcat(*[u[2] for u in us], *[u[3] for u in us]))
     if m > 0:
         dists = [ca.norm_2(rs[k, 0:2].T - nb_xy(k, j)) for k in range(1, n + 1) for j in range(m)]
         clear = ca.mmin(ca.vertcat(*dists)) - p.delta_m
@@ -342,7 +383,8 @@ def build_ocp(model: UnicycleModel, p: NmpcParams) -> Ocp:
     diagnostics = ca.Function("nmpc_rti_diag", [w, par, rs], [ay, clear, slack])
 
     # The warm start: [X_0, U_0, ..., X_N] shifted by one stage (the last input and state repeated), the
-    # measured X_0, and each slack just large enough for the collision constraints at the guessed positions.
+    # measured X_0, and each slack just large enough for its collision constraints at the guessed positions (a
+    # slot of the other kind counts as far away).
     sw = NX + NU
     src = np.concatenate([np.arange(sw, n * sw), np.arange(n * sw, n * sw + NX),
                           np.arange((n - 1) * sw + NX, n * sw), np.arange(n * sw, n * sw + NX)])
@@ -354,7 +396,11 @@ def build_ocp(model: UnicycleModel, p: NmpcParams) -> Ocp:
         if m > 0:
             o = (k + 1) * sw
             d2 = [(el[o] - nb_xy(k + 1, j)[0]) ** 2 + (el[o + 1] - nb_xy(k + 1, j)[1]) ** 2 for j in range(m)]
-            el[k * sw + NX + 2] = 1.01 * ca.fmax(r2 - ca.mmin(ca.vertcat(*d2)), 0.0)
+            bs = [nb_box(k + 1, j) for j in range(m)]
+            d2_r = ca.mmin(ca.vertcat(*[d + FAR_D2 * b for d, b in zip(d2, bs, strict=True)]))
+            d2_b = ca.mmin(ca.vertcat(*[d + FAR_D2 * (1.0 - b) for d, b in zip(d2, bs, strict=True)]))
+            el[k * sw + NX + 2] = 1.01 * ca.fmax(r2 - d2_r, 0.0)
+            el[k * sw + NX + 3] = 1.01 * ca.fmax(r2 - d2_b, 0.0)
     warm_guess = ca.Function("nmpc_warm_guess", [w_prev, par], [ca.vertcat(*el)])
     return Ocp(layout=lay, nlp=nlp, lbx=lbx, ubx=ubx, lbg=np.array(lbg), ubg=np.array(ubg), equality=eq,
                structure=structure, residuals=r, linear_cost=lin_cost, rollout=rollout,
