@@ -46,7 +46,6 @@ from agents.robot.navigation.nmpc_ocp import (
     NSTAGE_P,
     NU,
     NX,
-    SLACKS,
     Buffered,
     Layout,
     Ocp,
@@ -138,6 +137,8 @@ class NmpcParams:
             raise ControlError("rti_min_clearance_m must be within [0, safety_margin_m]")
         if self.rti_ay_tol_mps2 < 0.0:
             raise ControlError("rti_ay_tol_mps2 must be >= 0")
+        if not (self.w_slack_l1 > 0.0 and self.w_box_slack_l1 > 0.0):
+            raise ControlError("w_slack_l1 and w_box_slack_l1 must be positive")
 
     @classmethod
     def from_scenario(
@@ -673,7 +674,7 @@ class Nmpc:
         self._lam_g_warm = sol["lam_g"]  # only an ipopt fallback reads them
         self._lam_x_warm = sol["lam_x"]
         inputs = self._lay.inputs(wopt)
-        slack = float(np.max(inputs[:, SLACKS]))
+        slack = max(float(np.max(inputs[:, 2])), self._ocp.box_slack_scale * float(np.max(inputs[:, 3])))
         status = NmpcStatus.OK_SLACK if slack > 1e-4 else NmpcStatus.OK
         if fallback:
             status = NmpcStatus.OK_FALLBACK
@@ -881,7 +882,8 @@ class Nmpc:
         if self._m > 0:
             d2 = np.sum((xs[None, 1:, :2] - pr.nb_xy) ** 2, axis=2)  # (m, N)
             us[:, 2] = np.maximum(r2 - np.min(d2 + FAR_D2 * pr.nb_box, axis=0), 0.0) * 1.01
-            us[:, 3] = np.maximum(r2 - np.min(d2 + FAR_D2 * (1.0 - pr.nb_box), axis=0), 0.0) * 1.01
+            us[:, 3] = np.maximum(r2 - np.min(d2 + FAR_D2 * (1.0 - pr.nb_box), axis=0), 0.0) * (
+                1.01 / self._ocp.box_slack_scale)
         return lay.pack(xs, us)
 
     def _neighbour_params(

@@ -200,6 +200,7 @@ class Ocp:
     rollout: ca.Function  # (w, p) -> (N+1, 3) nonlinear rollout of w's inputs from X_0 = x_init
     diagnostics: ca.Function  # (w, p, rollout) -> (ay_excess, clearance, slack)
     warm_guess: ca.Function  # (w_prev, p) -> w0: shifted by one stage, X_0 = x_init, slacks that fit
+    box_slack_scale: float  # σ_b (m²) = box_slack_scale × its variable in w
 
     def make_rti(self, qp_solver: str, *, qp_options: dict[str, Any] | None = None,
                  regularisation: float = 1e-8, slack_free: bool = True) -> ca.Function:
@@ -310,6 +311,10 @@ def build_ocp(model: UnicycleModel, p: NmpcParams) -> Ocp:
 
     x_init = par[lay.x_init_offset :]
     r2 = (p.delta_m + p.safety_margin_m) ** 2
+    # The box slack's variable is σ_b / box_scale, so that its linear price is the robot slack's: an unused slack
+    # sits at its bound with a multiplier of that price, and one ten times dearer took fatrop twice the iterations
+    # (p50 2 -> 4 on bench/mpc.py's crossing). The problem is the same.
+    box_scale = p.w_slack_l1 / p.w_box_slack_l1
     sw_lat, sw_prog = math.sqrt(p.w_lateral), math.sqrt(p.w_progress)
     sw_rate, sw_om, sw_s2 = math.sqrt(p.w_input_rate), math.sqrt(p.w_omega), math.sqrt(p.w_slack_l2)
     sw_b2 = math.sqrt(p.w_box_slack_l2)
@@ -328,7 +333,7 @@ def build_ocp(model: UnicycleModel, p: NmpcParams) -> Ocp:
             ng.append(0)
             break
         u = uk(k)
-        v, om, sig, sig_b = u[0], u[1], u[2], u[3]
+        v, om, sig, sig_b = u[0], u[1], u[2], box_scale * u[3]  # σ_b in m² (the variable is scaled)
         res.append(sw_prog * (v * ca.cos(x[2] - sp[2]) - sp[3]))
         res += [sw_rate * (v - x[3]), sw_rate * (om - x[4]), sw_om * om, sw_s2 * sig, sw_b2 * sig_b]
         lin_cost += p.w_slack_l1 * sig + p.w_box_slack_l1 * sig_b
@@ -374,7 +379,7 @@ def build_ocp(model: UnicycleModel, p: NmpcParams) -> Ocp:
     rs = ca.SX.sym("roll", n + 1, 3)
     us = [uk(k) for k in range(n)]
     ay = ca.mmax(ca.vertcat(*[ca.fabs(u[0] * u[1]) for u in us])) - p.a_y_max_mps2
-    slack = ca.mmax(ca.vertcat(*[u[2] for u in us], *[u[3] for u in us]))
+    slack = ca.mmax(ca.vertcat(*[u[2] for u in us], *[box_scale * u[3] for u in us]))
     if m > 0:
         dists = [ca.norm_2(rs[k, 0:2].T - nb_xy(k, j)) for k in range(1, n + 1) for j in range(m)]
         clear = ca.mmin(ca.vertcat(*dists)) - p.delta_m
@@ -400,8 +405,8 @@ def build_ocp(model: UnicycleModel, p: NmpcParams) -> Ocp:
             d2_r = ca.mmin(ca.vertcat(*[d + FAR_D2 * b for d, b in zip(d2, bs, strict=True)]))
             d2_b = ca.mmin(ca.vertcat(*[d + FAR_D2 * (1.0 - b) for d, b in zip(d2, bs, strict=True)]))
             el[k * sw + NX + 2] = 1.01 * ca.fmax(r2 - d2_r, 0.0)
-            el[k * sw + NX + 3] = 1.01 * ca.fmax(r2 - d2_b, 0.0)
+            el[k * sw + NX + 3] = 1.01 / box_scale * ca.fmax(r2 - d2_b, 0.0)
     warm_guess = ca.Function("nmpc_warm_guess", [w_prev, par], [ca.vertcat(*el)])
     return Ocp(layout=lay, nlp=nlp, lbx=lbx, ubx=ubx, lbg=np.array(lbg), ubg=np.array(ubg), equality=eq,
                structure=structure, residuals=r, linear_cost=lin_cost, rollout=rollout,
-               diagnostics=diagnostics, warm_guess=warm_guess)
+               diagnostics=diagnostics, warm_guess=warm_guess, box_slack_scale=box_scale)
