@@ -176,13 +176,13 @@ class BareFatrop:
         self.nvar = (n + 1) * nx + n * nu
         self.stage_w = nx + nu
         w = ca.SX.sym("w", self.nvar)
-        npar = (n + 1) * NSTAGE_P + 3 * m * n + nx  # stages, neighbour xy, box flags, X_0 (our layout)
+        lay = twin.ocp.layout  # our parameter layout (stages, neighbour xy, box flags), with this X_0
+        npar = lay.x_init_offset + nx
         par = ca.SX.sym("p", npar)
         xs = [w[k * self.stage_w : k * self.stage_w + nx] for k in range(n + 1)]
         us = [w[k * self.stage_w + nx : (k + 1) * self.stage_w] for k in range(n)]
         sp = [par[k * NSTAGE_P : (k + 1) * NSTAGE_P] for k in range(n + 1)]
-        nb0 = (n + 1) * NSTAGE_P
-        box0 = nb0 + 2 * m * n
+        nb0, box0 = lay.nb_offset, lay.box_offset
         x_init = par[npar - nx :]
         r2 = (p.delta_m + p.safety_margin_m) ** 2
         cost = ca.SX(0)

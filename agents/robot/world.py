@@ -250,7 +250,7 @@ class World:
                 continue
             ux, uy = (px - x) / d, (py - y) / d
             box_id = getattr(b, "id", "wall")
-            out.append(NeighbourPrediction(robot_id=f"box:{box_id}", box=True,
+            out.append(NeighbourPrediction(robot_id=f"box:{box_id}",
                                            xy_m=np.asarray([[px + inset * ux, py + inset * uy]]),
                                            box_rect_m=(b.x_min_m, b.y_min_m, b.x_max_m, b.y_max_m),
                                            box_inset_m=inset))

@@ -388,7 +388,7 @@ def _squeeze(model: UnicycleModel, p: NmpcParams, *, box: bool, v_other_mps: flo
     for k in range(ticks):
         ys = [min(y0_other_m + v_other_mps * (k + j) * p.dtau_s, -0.05) for j in range(p.horizon_steps + 1)]
         other = np.array([[0.0, y] for y in ys])
-        wall = NeighbourPrediction(robot_id="box:wall", xy_m=np.array([[q[0], 0.5]]), box=box,
+        wall = NeighbourPrediction(robot_id="box:wall", xy_m=np.array([[q[0], 0.5]]),
                                    box_rect_m=(-10.0, 0.5, 10.0, 1.0) if box else None)
         r = c.step(q[0], q[1], q[2], neighbours=[NeighbourPrediction(robot_id="R2", xy_m=other), wall])
         assert r.ok, r.message
@@ -416,7 +416,7 @@ def test_box_points_are_taken_per_stage_along_the_prediction(model: UnicycleMode
     p = NmpcParams(max_neighbours=1)
     c = Nmpc(model, params=p)
     c.set_path([[0.0, 0.0], [3.0, 0.0]])
-    wall = NeighbourPrediction(robot_id="box:wall", xy_m=np.array([[0.0, 0.6]]), box=True,
+    wall = NeighbourPrediction(robot_id="box:wall", xy_m=np.array([[0.0, 0.6]]),
                                box_rect_m=(-1.0, 0.6, 5.0, 1.0), box_inset_m=0.05)
     q = np.array([0.0, 0.0, 0.0, 0.0, 0.0])
     for _ in range(15):  # driving along +x: the shifted prediction is ahead

@@ -192,13 +192,17 @@ class NeighbourPrediction:
     robot_id: str
     xy_m: FloatArray  # shape (n, 2) (extra columns such as θ are ignored)
     shift_steps: int = 0
-    box: bool = False  # a static point of a machine, station or wall: its slot is relaxed by the box slack only
-    # A box's rectangle (x_min, y_min, x_max, y_max) and inset: the NMPC then takes, at each stage, the box's point
-    # nearest to where it expects to be at that stage, moved ``box_inset_m`` into the box (else ``xy_m`` held) —
-    # one point for the whole horizon, nearest to where the robot is now, lies behind a robot driving along a
-    # box's side, so the stages ahead saw the box farther than it is and a robot giving way swerved into it.
+    # A machine's, station's or wall's rectangle (x_min, y_min, x_max, y_max) and inset make this a box: its slot is
+    # relaxed by the box slack only, and the NMPC takes, at each stage, the box's point nearest to where it expects
+    # to be at that stage, moved ``box_inset_m`` into the box — one point for the whole horizon, nearest to where
+    # the robot is now, lies behind a robot driving along a box's side, so the stages ahead saw the box farther
+    # than it is and a robot giving way swerved into it.
     box_rect_m: tuple[float, float, float, float] | None = None
     box_inset_m: float = 0.0
+
+    @property
+    def box(self) -> bool:
+        return self.box_rect_m is not None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -904,7 +908,7 @@ class Nmpc:
         ids: list[str] = []
         rows: list[FloatArray] = []
         boxes: list[float] = []
-        ahead = est[1 : n + 1] if est is not None else None
+        ahead = est[1 : n + 1] if est is not None else np.broadcast_to(xy0, (n, 2))
         for nb in neighbours:
             xy = np.asarray(nb.xy_m, dtype=float)
             if xy.ndim != 2 or xy.shape[0] == 0:
@@ -913,8 +917,8 @@ class Nmpc:
             dist = math.hypot(float(xy[0, 0]) - x0, float(xy[0, 1]) - y0)
             if dist <= radius and math.isfinite(float(xy.sum())):
                 ids.append(nb.robot_id)
-                boxes.append(1.0 if nb.box else 0.0)
-                if nb.box_rect_m is not None and ahead is not None:
+                boxes.append(1.0 if nb.box_rect_m is not None else 0.0)
+                if nb.box_rect_m is not None:
                     rows.append(_box_points_along(nb.box_rect_m, nb.box_inset_m, ahead, xy[0]))
                 else:
                     rows.append(xy[1 : n + 1] if len(xy) > n else xy[np.minimum(self._k1, len(xy) - 1)])

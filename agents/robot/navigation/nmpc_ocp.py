@@ -273,6 +273,8 @@ class Ocp:
         ay, clear, slack = self.diagnostics(w_new, pm, roll)
         # NOTE: lam_a enters the output so that the QP's multiplier buffer exists (casadi's hpipm interface
         # writes it unconditionally; a null buffer crashes).
+        # NOTE: not a test of the QP's optimality — in hpipm's speed_abs mode the dynamics' multipliers in lam_a are
+        # not computed (a stationarity residual from them was 3e-3 at the median and up to 24 at QPs hpipm solved).
         out = ca.vertcat(w_new, ca.vec(roll.T), ay, clear, slack, viol, ca.mmax(ca.fabs(sol["lam_a"])))
         return ca.Function("nmpc_rti", [w_prev, pm], [out], ["w_prev", "p"], ["out"])
 
